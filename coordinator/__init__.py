@@ -1,0 +1,1 @@
+"""The coordinator: the clock and the recorder; also the in-process simulator."""

@@ -1,0 +1,1 @@
+"""The jammer: DoS schedules and their statistics; the medium process (jammer.medium)."""

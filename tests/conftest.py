@@ -1,0 +1,37 @@
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIGS = ROOT / "configs"
+
+
+def run_cli(*args, timeout=600, **kw) -> subprocess.CompletedProcess:
+    """Run `qnash ARGS` as a real process."""
+    return subprocess.run([sys.executable, "-m", "qnash", *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout, cwd=kw.pop("cwd", ROOT), **kw)
+
+
+def cli_json(*args, **kw) -> dict:
+    p = run_cli(*args, "--json", **kw)
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.strip().splitlines()
+    assert len(lines) == 1, p.stdout
+    return json.loads(lines[0])
+
+
+@pytest.fixture
+def write_config(tmp_path):
+    """Write a variant of configs/paper-nodos.toml with some lines replaced."""
+    def make(replace: dict[str, str] | None = None, base="paper-nodos.toml", extra="") -> Path:
+        text = (CONFIGS / base).read_text()
+        for old, new in (replace or {}).items():
+            assert old in text, old
+            text = text.replace(old, new)
+        p = tmp_path / f"cfg{len(list(tmp_path.iterdir()))}.toml"
+        p.write_text(text + extra)
+        return p
+    return make

@@ -1,0 +1,65 @@
+import pytest
+
+from tests.conftest import CONFIGS, run_cli
+
+
+def _fails(p, *needles, cmd="simulate"):
+    r = run_cli(cmd, p)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert "Traceback" not in r.stderr
+    line = r.stderr.strip()
+    assert len(line.splitlines()) == 1, line
+    for n in needles:
+        assert n in line, line
+    return line
+
+
+def test_missing_key(write_config):
+    _fails(write_config({"delta = 0.001": ""}), "[algorithm].delta", "missing")
+
+
+def test_wrong_type(write_config):
+    _fails(write_config({"rounds = 20000": 'rounds = "many"'}), "[run].rounds", "integer")
+    _fails(write_config({"p0 = 0.1": "p0 = [0.1]"}), "[game].p0", "number")
+
+
+def test_unknown_key_is_not_ignored(write_config):
+    _fails(write_config({"gamma1 = 0.9992": "gama1 = 0.9992\ngamma1 = 0.9992"}), "[algorithm].gama1",
+           "unknown key")
+
+
+def test_disconnected_graph(write_config):
+    _fails(write_config({'kind = "ring"': 'kind = "edges"\nedges = [[1, 2], [3, 4], [4, 5]]'}),
+           "[graph]", "disconnected")
+
+
+def test_non_monotone_game(write_config):
+    _fails(write_config({"p0 = 0.1": "p0 = -2.0"}), "[game]", "Assumption 2")
+
+
+def test_quadratic_game_must_be_monotone(write_config, tmp_path):
+    text = (CONFIGS / "paper-nodos.toml").read_text()
+    start, end = text.index("[game]"), text.index("[graph]")
+    bad = text[:start] + '[game]\nkind = "quadratic"\nM = [[1.0, 3.0], [-3.0, -0.5]]\nb = [1.0, 1.0]\n\n' + text[end:]
+    p = tmp_path / "q.toml"
+    p.write_text(bad)
+    _fails(p, "[game]", "not strongly monotone")
+    good = bad.replace("[[1.0, 3.0], [-3.0, -0.5]]", "[[2.0, 0.5], [0.5, 2.0]]")
+    p.write_text(good)
+    assert run_cli("simulate", p, "--rounds", 100).returncode == 0
+
+
+def test_wrong_length_and_bad_toml(write_config, tmp_path):
+    _fails(write_config({"xd = [5.0, 10.0, 15.0, 20.0, 25.0]": "xd = [5.0, 10.0]"}), "[game].xd",
+           "expected 5 numbers")
+    p = tmp_path / "broken.toml"
+    p.write_text("[run\nDelta = ")
+    _fails(p, "not valid TOML")
+    _fails(tmp_path / "absent.toml", "absent.toml", "cannot read")
+
+
+@pytest.mark.parametrize("cmd", ["design", "schedule", "simulate"])
+def test_bad_flag_is_one_line_exit_2(cmd):
+    r = run_cli(cmd, CONFIGS / "paper.toml", "--bogus")
+    assert r.returncode == 2 and "--bogus" in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1

@@ -1,0 +1,87 @@
+import numpy as np
+import pytest
+
+from coordinator.simulate import simulate
+from players import Players
+from qnash.config import load
+from tests.conftest import CONFIGS, cli_json
+
+SIMULATE_KEYS = {"rounds", "successful_rounds", "x_final", "x_star", "error_final", "theta_final",
+                 "max_abs_q_x", "max_abs_q_y", "saturations", "bits_per_round", "wall_s",
+                 "rounds_per_s"}
+
+
+def test_paper_nodos_converges_to_the_ne():
+    r = cli_json("simulate", CONFIGS / "paper-nodos.toml")
+    assert SIMULATE_KEYS <= r.keys()
+    assert r["rounds"] == r["successful_rounds"] == 20000
+    assert r["error_final"] < 1e-6
+    assert r["saturations"] == [0] * 5
+    assert r["bits_per_round"] == 5 * 5 * 19
+
+
+def test_paper_under_98_percent_dos():
+    cfg = load(CONFIGS / "paper.toml")
+    r = cli_json("simulate", CONFIGS / "paper.toml")
+    assert r["error_final"] < 0.05
+    assert r["saturations"] == [0] * 5
+    jammed = cfg.jammed()
+    assert r["successful_rounds"] == int((~jammed).sum())
+    after0 = r["successful_rounds"] - (0 if jammed[0] else 1)
+    assert r["theta_final"] == pytest.approx(1.0 * 0.9992 ** after0, rel=1e-9)
+    s = cli_json("schedule", CONFIGS / "paper.toml")
+    assert s["resilience"] == pytest.approx(0.98, abs=0.005)
+    assert s["within_bound"] is True
+    assert s["transitions"] == 50 and s["dos_duration_s"] == pytest.approx(1465)
+    assert s["jammed_rounds"] == int(jammed.sum())
+
+
+def test_paper_r1_still_converges():
+    r = simulate(load(CONFIGS / "paper-r1.toml"))
+    assert r["error_final"] < 0.05
+    assert r["max_abs_q_x"] <= 1 and r["max_abs_q_y"] <= 1
+
+
+def test_half_quantizer_saturates(write_config):
+    """The variant of Section V's last paragraph: its range is +-1/2, so it saturates. (In this
+    reproduction it still converges; README says so.)"""
+    cfg = load(write_config({'quantizer = "uniform"': 'quantizer = "half"'}))
+    r = simulate(cfg, 5000)
+    assert sum(r["saturations"]) > 0
+    assert r["max_abs_q_x"] == 1 and r["max_abs_q_y"] == 1
+    assert r["x_final"] != simulate(load(CONFIGS / "paper-nodos.toml"), 5000)["x_final"]
+
+
+def test_jamming_every_round_freezes_x(write_config):
+    p = write_config({'kind = "none"': 'kind = "intervals"\nintervals = [[0.0, 1e9]]'})
+    s = cli_json("schedule", p)
+    assert s["within_bound"] is False and s["jammed_rounds"] == s["rounds"]
+    r = cli_json("simulate", p, "--rounds", 500)
+    assert r["successful_rounds"] == 0
+    assert r["x_final"] == [0.0] * 5
+    assert r["theta_final"] == 1.0
+
+
+@pytest.mark.parametrize("graph", ['kind = "star"', 'kind = "path"', 'kind = "complete"',
+                                   'kind = "edges"\nedges = [[1, 2], [2, 3], [3, 4], [4, 5], [1, 3]]\nweights = [1, 2, 0.5, 1, 1]'])
+def test_one_player_per_object_is_bit_identical_to_the_batch(write_config, graph):
+    """The player process holds Players([i]); the simulator Players(range(N)): same bits."""
+    cfg = load(write_config({'kind = "ring"': graph, 'kind = "none"':
+                             'kind = "periodic"\nperiod_s = 0.37\non_s = 0.2',
+                             "h = 0.44": "h = 0.2"}))
+    n, rounds = cfg.n, 400
+    jammed = cfg.jammed(rounds)
+    team = Players(cfg.game, cfg.graph, cfg.algo, range(n))
+    solo = [Players(cfg.game, cfg.graph, cfg.algo, [i]) for i in range(n)]
+    for k in range(rounds):
+        q = team.encode(k)
+        msgs = np.vstack([p.encode(k) for p in solo])
+        assert (msgs == q).all()
+        team.step(k, None if jammed[k] else q)
+        for i, p in enumerate(solo):
+            # a player hears only its neighbours
+            p.step(k, None if jammed[k] else {l: msgs[l] for l in cfg.graph.neighbours(i)})
+    for i, p in enumerate(solo):
+        assert p.s[0].tobytes() == team.s[i].tobytes()
+        assert p.theta[0] == team.theta[i]
+    assert jammed.any() and not jammed.all()
