@@ -91,6 +91,140 @@ def simulate(config: ConfigArg, rounds: RoundsOpt = None, json: JsonOpt = False)
     _print_summary(f"simulate {config}", res)
 
 
+RunOpt = Annotated[str, typer.Option("--run", envvar="QNASH_RUN",
+                                      help="Run name: the key prefix qnash/RUN/ on the bus.")]
+ConnectOpt = Annotated[Optional[list[str]], typer.Option(
+    "--connect", help="Zenoh endpoint of the router, e.g. tcp/10.0.0.1:7447 (repeatable; "
+    "default tcp/127.0.0.1:7447).", show_default=False)]
+ZenohOpt = Annotated[Optional[Path], typer.Option(
+    "--zenoh-config", help="Your own Zenoh JSON5 config (TLS, authentication, ...); "
+    "--connect/--listen still apply on top.", exists=True, dir_okay=False, show_default=False)]
+WaitOpt = Annotated[float, typer.Option("--wait", min=0, help="Seconds to keep retrying the "
+                                        "router and the coordinator at start.")]
+ModeOpt = Annotated[bool, typer.Option("--realtime/--lockstep", help="Tick every Delta "
+                                       "wall-clock seconds, or run rounds back to back (default).")]
+
+
+def _bus_errors(fn):
+    """Bus and run failures are one line and a non-zero exit, not a traceback."""
+    from qnash.bus import BusError
+    from qnash.runinfo import NoCoordinator
+
+    try:
+        return fn()
+    except (BusError, NoCoordinator) as e:
+        _fail(f"qnash: {e}", 1)
+    except RuntimeError as e:  # PlayerError, JammerError, CoordinatorError
+        _fail(f"qnash: {e}", 1)
+
+
+@app.command()
+def player(
+    id: Annotated[int, typer.Option("--id", min=1, help="This player's id, 1..N.", show_default=False)],
+    connect: ConnectOpt = None, run: RunOpt = "default", zenoh_config: ZenohOpt = None,
+    wait: WaitOpt = 30.0,
+) -> None:
+    """Run player ID: fetch the run's config from the coordinator, then play every round."""
+    from players.process import run_player
+
+    _bus_errors(lambda: run_player(id, run, connect, zenoh_config, wait))
+
+
+@app.command()
+def jammer(connect: ConnectOpt = None, run: RunOpt = "default", zenoh_config: ZenohOpt = None,
+           wait: WaitOpt = 30.0) -> None:
+    """Run the medium: forward each round's integers to the neighbours, or drop the round (DoS)."""
+    from jammer.medium import run_jammer
+
+    _bus_errors(lambda: run_jammer(run, connect, zenoh_config, wait))
+
+
+@app.command()
+def router(listen: Annotated[list[str], typer.Option("--listen", help="Endpoint(s) to listen on.")] = ["tcp/127.0.0.1:7447"],
+           zenoh_config: ZenohOpt = None) -> None:
+    """A Zenoh router (a Python session in router mode): no zenohd to install."""
+    import signal
+    import threading
+
+    from qnash.bus import open_session
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    signal.signal(signal.SIGINT, lambda *a: stop.set())
+
+    def serve():
+        with open_session(listen=listen, user_config=zenoh_config, wait_s=0):
+            print(f"qnash router listening on {', '.join(listen)}", file=sys.stderr, flush=True)
+            stop.wait()
+    _bus_errors(serve)
+
+
+@app.command()
+def coordinator(
+    config: Annotated[Path, typer.Argument(envvar="QNASH_CONFIG", help="Run config (TOML).",
+                                           show_default=False)],
+    listen: Annotated[Optional[list[str]], typer.Option(
+        "--listen", help="Also be the Zenoh router, listening here, e.g. tcp/0.0.0.0:7447.",
+        show_default=False)] = None,
+    connect: ConnectOpt = None, run: RunOpt = "default", zenoh_config: ZenohOpt = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="MCAP file to write "
+                                                "(default runs/RUN.mcap).", show_default=False)] = None,
+    realtime: ModeOpt = False,
+    rounds: Annotated[Optional[int], typer.Option("--rounds", min=1, envvar="QNASH_ROUNDS",
+                                                  help="Rounds to run (default: [run].rounds).")] = None,
+    wait: Annotated[float, typer.Option("--wait", min=0, help="Seconds to wait for every "
+                                        "player and the jammer.")] = 60.0,
+    json: JsonOpt = False,
+    progress: Annotated[bool, typer.Option("--progress", help="Progress bar on stderr.")] = False,
+) -> None:
+    """The clock and the recorder: serve CONFIG, wait for all players and the jammer, tick,
+    record every message and state into MCAP, then tell everyone to stop."""
+    import signal
+
+    from coordinator.process import run_coordinator
+
+    from .progress import Progress
+
+    cfg = _load(config)
+    k = rounds or cfg.rounds
+    mode = "realtime" if realtime else "lockstep"
+    signal.signal(signal.SIGTERM, _interrupt)  # finish the MCAP on SIGTERM too
+    with Progress(f"{mode} {config.name}", k, min_total=1 if progress else 10**18) as bar:
+        res = _bus_errors(lambda: run_coordinator(cfg, k, mode, run, listen, connect, zenoh_config,
+                                                  out, wait, progress=bar.update))
+    if json:
+        return output.emit_json(res)
+    _print_summary(f"{mode} emulation of {config} (trace: {res['mcap']})", res)
+
+
+@app.command()
+def up(
+    config: ConfigArg, realtime: ModeOpt = False, rounds: RoundsOpt = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="MCAP file to write "
+                                                "(default runs/<config>.mcap).", show_default=False)] = None,
+    json: JsonOpt = False,
+) -> None:
+    """The whole emulation on this machine: a Zenoh router, the coordinator, the jammer and N
+    players, each its own OS process; prints the summary and stops them all."""
+    from coordinator.up import up as run_up
+
+    cfg = _load(config)
+    out = out or Path("runs") / f"{config.stem}.mcap"
+    rc, res, why = run_up(config, cfg.n, "realtime" if realtime else "lockstep", rounds, out)
+    if res is not None:
+        if json:
+            output.emit_json(res)
+        else:
+            _print_summary(f"emulation of {config} ({cfg.n} players, trace: {res['mcap']})", res)
+            print(f"  exit codes  {res['exit_codes']}")
+    if rc:
+        _fail(f"qnash up: {why}", rc)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def _print_summary(title: str, res: dict) -> None:
     output.emit_table(title, [
         ("rounds", res["rounds"]), ("successful rounds", res["successful_rounds"]),
@@ -99,7 +233,7 @@ def _print_summary(title: str, res: dict) -> None:
         ("max |Q| for y", res["max_abs_q_y"]), ("saturations", res["saturations"]),
         ("bits per round", res["bits_per_round"]), ("wall (s)", res["wall_s"]),
         ("rounds/s", res["rounds_per_s"]),
-    ])
+    ] + [(k, res[k]) for k in ("decisions", "tick_lateness_ms", "late_rounds") if k in res])
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -109,7 +243,7 @@ def main(argv: list[str] | None = None) -> None:
         rc = cmd.main(args=argv, prog_name="qnash", standalone_mode=False)
     except ConfigError as e:
         _fail(f"qnash: config error: {e}")
-    except typer.Abort:
+    except (typer.Abort, KeyboardInterrupt):
         _fail("qnash: interrupted", 130)
     except typer.TyperException as e:  # click's usage errors, vendored by typer
         ctx = getattr(e, "ctx", None)
@@ -125,3 +259,7 @@ def main(argv: list[str] | None = None) -> None:
 def _fail(line: str, code: int = 2) -> None:
     sys.stderr.write(line + "\n")
     sys.exit(code)
+
+
+# Commands on recorded traces (info, replay, report, monitor, recover) live in their own module.
+from . import cli_trace  # noqa: E402,F401

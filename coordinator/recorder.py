@@ -1,0 +1,86 @@
+"""The MCAP trace: every bus message as its exact wire bytes, player states as JSON.
+
+Self-contained: the config and the DoS intervals are metadata records, the summary is
+written last. The open chunk is flushed every `flush_s` so a killed coordinator loses at
+most about that much.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from mcap.writer import CompressionType, Writer
+
+from qnash import wire
+from qnash.config import Config
+
+_INT = {"type": "integer"}
+_INTS = {"type": "array", "items": _INT}
+SCHEMAS = {
+    # msgpack channels: the schema documents the array layout of the wire bytes
+    "tick": {"title": "tick [k]", "type": "array", "prefixItems": [_INT]},
+    "tx": {"title": "tx [id, k, Q]", "type": "array", "prefixItems": [_INT, _INT, _INTS]},
+    "rx": {"title": "rx [k, [[l, Q], ...] | null]", "type": "array",
+           "prefixItems": [_INT, {"type": ["array", "null"]}]},
+    "round": {"title": "round [k, decision: 0 delivered, 1 jammed, 2 incomplete]", "type": "array",
+              "prefixItems": [_INT, _INT]},
+    "state": {"title": "player state after round k", "type": "object",
+              "properties": {"id": _INT, "k": _INT, "x": {"type": "number"},
+                             "theta": {"type": "number"}, "successes": _INT,
+                             "max_abs_q_x": _INT, "max_abs_q_y": _INT, "saturations": _INT},
+              "required": list(wire.STATE_FIELDS)},
+}
+
+
+class Recorder:
+    def __init__(self, path: Path, cfg: Config, rounds: int, mode: str, run: str,
+                 flush_s: float = 1.0):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(path, "wb")
+        self._w = Writer(self._f, compression=CompressionType.ZSTD)
+        self._w.start(profile="qnash", library="qnash")
+        self._schema = {
+            kind: self._w.register_schema(f"qnash.{kind}", "jsonschema", json.dumps(s).encode())
+            for kind, s in SCHEMAS.items()
+        }
+        self._channels: dict[str, int] = {}
+        self._seq = 0
+        self._flush_s, self._last_flush = flush_s, time.monotonic()
+        self._w.add_metadata("qnash.config", {
+            "toml": cfg.text, "rounds": str(rounds), "mode": mode, "run": run,
+            "Delta": repr(cfg.Delta), "seed": str(cfg.dos.get("seed")),
+        })
+        self._w.add_metadata("qnash.dos", {"intervals": json.dumps(cfg.schedule.intervals()),
+                                           "kind": str(cfg.dos.get("kind", "none"))})
+        self.counts: dict[str, int] = {}
+
+    def _channel(self, topic: str, kind: str) -> int:
+        ch = self._channels.get(topic)
+        if ch is None:
+            enc = "json" if kind == "state" else "msgpack"
+            ch = self._channels[topic] = self._w.register_channel(topic, enc, self._schema[kind])
+        return ch
+
+    def record(self, topic: str, kind: str, data: bytes, t_ns: int | None = None) -> None:
+        """kind: tick | tx | rx | round | state (state: wire bytes re-encoded as JSON)."""
+        if kind == "state":
+            data = json.dumps(wire.decode_state(data)).encode()
+        t = time.time_ns() if t_ns is None else t_ns
+        self._seq += 1
+        self._w.add_message(self._channel(topic, kind), log_time=t, data=data, publish_time=t,
+                            sequence=self._seq)
+        self.counts[kind] = self.counts.get(kind, 0) + 1
+        now = time.monotonic()
+        if now - self._last_flush >= self._flush_s:
+            self._w.flush()
+            self._last_flush = now
+
+    def metadata(self, name: str, data: dict[str, str]) -> None:
+        self._w.add_metadata(name, data)
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._w.finish()
+            self._f.close()

@@ -1,0 +1,49 @@
+"""Opening a Zenoh session: a config from endpoints (or the user's own file), retried."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import zenoh
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+class BusError(RuntimeError):
+    pass
+
+
+def config(connect: list[str] | None = None, listen: list[str] | None = None,
+           user_config: Path | None = None) -> zenoh.Config:
+    """Router mode when listening, else a client of the router at `connect`.
+
+    Endpoints are explicit and multicast scouting is off: multicast does not cross
+    containers or most sandboxes.
+    """
+    cfg = zenoh.Config.from_file(str(user_config)) if user_config else zenoh.Config()
+    if listen:
+        cfg.insert_json5("mode", json.dumps("router"))
+        cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    elif not user_config or connect:
+        cfg.insert_json5("mode", json.dumps("client"))
+    if connect or not (listen or user_config):
+        cfg.insert_json5("connect/endpoints", json.dumps(list(connect or [DEFAULT_ENDPOINT])))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    return cfg
+
+
+def open_session(connect=None, listen=None, user_config=None, wait_s: float = 30.0) -> zenoh.Session:
+    """zenoh.open, retried while the router is not up yet (clients fail at once otherwise)."""
+    zenoh.init_log_from_env_or("error")
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            return zenoh.open(config(connect, listen, user_config))
+        except zenoh.ZError as e:
+            if time.monotonic() > deadline:
+                where = ", ".join(connect or listen or [str(user_config or DEFAULT_ENDPOINT)])
+                raise BusError(f"cannot open a Zenoh session on {where} within {wait_s:g} s "
+                               f"({e})") from None
+            time.sleep(0.2)
