@@ -1,0 +1,106 @@
+"""Helpers for tests that start real processes over real Zenoh."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+from mcap.reader import make_reader
+
+from tests.conftest import ROOT, cli_json
+
+QNASH = [sys.executable, "-m", "qnash"]
+
+
+def simulate(config, rounds) -> dict:
+    return cli_json("simulate", config, "--rounds", rounds)
+
+
+def up(config, rounds, out: Path, *flags) -> dict:
+    return cli_json("up", config, "--rounds", rounds, "--out", out, *flags, timeout=900)
+
+
+def assert_same_result(a: dict, b: dict) -> None:
+    """Bit for bit: ==, not approx."""
+    for k in ("x_final", "theta_final", "successful_rounds", "saturations", "max_abs_q_x",
+              "max_abs_q_y"):
+        assert a[k] == b[k], (k, a[k], b[k])
+
+
+def messages(path: Path):
+    """(topic, message encoding, data) of every message in a recording."""
+    with open(path, "rb") as f:
+        r = make_reader(f)
+        for schema, channel, message in r.iter_messages(log_time_order=False):
+            yield channel.topic, channel.message_encoding, message.data
+
+
+def decisions(path: Path) -> dict[int, int]:
+    return {k: code for topic, _, data in messages(path) if topic.endswith("/round")
+            for k, code in [msgpack.unpackb(data)]}
+
+
+def children(pid: int) -> list[int]:
+    """Direct children of pid, from /proc."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(d.name))
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    stat = Path(f"/proc/{pid}/stat")
+    try:
+        return stat.read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def start(*args, **kw) -> subprocess.Popen:
+    return subprocess.Popen([*QNASH, *map(str, args)], cwd=ROOT, stdin=subprocess.DEVNULL, **kw)
+
+
+def wait_for(cond, timeout=60.0, what="condition"):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = cond()
+        if v:
+            return v
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def stop(procs) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def summary_of(path: Path) -> dict:
+    with open(path, "rb") as f:
+        for m in make_reader(f).iter_metadata():
+            if m.name == "qnash.summary":
+                return json.loads(m.metadata["json"])
+    raise AssertionError("no qnash.summary in " + str(path))

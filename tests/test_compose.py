@@ -1,0 +1,70 @@
+"""docker-compose.yml for real: seven containers (coordinator + jammer + 5 players) over a
+Zenoh router must end in exactly the state the in-process simulator computes.
+
+Runs .ci/docker.sh (installs docker.io, starts a private dockerd, builds offline). Skips
+where that cannot work (not root, no apt-get, no engine) unless CI=true, where it fails.
+Deselect with `-m "not docker"`.
+"""
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+ROOT = Path(__file__).resolve().parent.parent
+SCRIPT = ROOT / ".ci" / "docker.sh"
+CONFIG = "configs/paper-nodos.toml"
+ROUNDS = 2000
+CANNOT_RUN = 77  # docker.sh's exit code for "this machine cannot run it"
+
+pytestmark = pytest.mark.docker
+
+
+def not_here(reason: str) -> None:
+    """Skip, but fail in CI: there a skipped deployment test would hide a broken one."""
+    if os.environ.get("CI") == "true":
+        pytest.fail(f"compose test cannot run in CI: {reason}")
+    pytest.skip(reason)
+
+
+def compose_summary(runs: Path) -> dict:
+    mcaps = sorted(runs.glob("*.mcap"), key=lambda p: p.stat().st_mtime)
+    assert mcaps, f"no MCAP in {runs}"
+    with mcaps[-1].open("rb") as f:
+        for m in make_reader(f).iter_metadata():
+            if m.name == "qnash.summary":
+                return json.loads(m.metadata["json"])
+    raise AssertionError(f"no qnash.summary metadata in {mcaps[-1]}")
+
+
+def test_compose_matches_simulate(tmp_path):
+    if os.geteuid() != 0:
+        not_here("needs root: installs docker.io and runs its own dockerd")
+    if not shutil.which("apt-get") and not (shutil.which("dockerd") and shutil.which("docker-compose")
+                                            and shutil.which("debootstrap")):
+        not_here("no apt-get to install docker.io, docker-compose, debootstrap")
+
+    runs = tmp_path / "runs"
+    env = {**os.environ, "QNASH_CONFIG": CONFIG, "QNASH_ROUNDS": str(ROUNDS),
+           "QNASH_RUNS_DIR": str(runs)}
+    p = subprocess.run(["bash", str(SCRIPT)], cwd=ROOT, env=env, stdin=subprocess.DEVNULL,
+                       capture_output=True, text=True, timeout=1500)
+    if p.returncode == CANNOT_RUN:
+        not_here(p.stderr.strip().splitlines()[-1])
+    assert p.returncode == 0, f"docker.sh exited {p.returncode}\n{p.stderr[-4000:]}"
+
+    got = compose_summary(runs)
+    sim = subprocess.run([sys.executable, "-m", "qnash", "simulate", CONFIG, "--rounds",
+                          str(ROUNDS), "--json"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=600)
+    assert sim.returncode == 0, sim.stderr
+    want = json.loads(sim.stdout)
+    assert got["rounds"] == ROUNDS
+    for key in ("x_final", "theta_final", "successful_rounds"):
+        assert got[key] == want[key], key
+    # The summary the script printed is the one in the MCAP.
+    assert json.loads(p.stdout.strip().splitlines()[-1])["x_final"] == want["x_final"]
