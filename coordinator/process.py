@@ -10,8 +10,8 @@ stop and returns the summary.
 from __future__ import annotations
 
 import json
-import queue
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -26,8 +26,6 @@ from qnash.runinfo import RunInfo
 from .recorder import Recorder
 from .summary import summary
 
-MSG, ALIVE = 0, 1
-
 
 class CoordinatorError(RuntimeError):
     pass
@@ -38,139 +36,167 @@ def run_coordinator(cfg: Config, rounds: int, mode: str = "lockstep", run: str =
                     wait_s: float = 60.0, idle_s: float = 30.0, window: int = 256,
                     progress=None, log=None) -> dict:
     log = log or (lambda m: print(m, file=sys.stderr, flush=True))
-    info = RunInfo(cfg, rounds, mode)
     out = out or Path("runs") / f"{run}.mcap"
     rec = Recorder(out, cfg, rounds, mode, run)
     try:
-        return _run(cfg, rounds, mode, run, listen, connect, zenoh_config, out, wait_s, idle_s,
-                    window, progress, log, info, rec)
+        with open_session(connect=connect, listen=listen, user_config=zenoh_config,
+                          wait_s=wait_s) as session:
+            c = _Coordinator(session, cfg, rounds, mode, run, rec, log)
+            res = c.run(wait_s, idle_s, window, progress)
+            res["mcap"] = str(out)
+            rec.metadata("qnash.summary", {"json": json.dumps(res)})
+            rec.close()  # complete before anyone is told to stop
+            c.stop_everyone()
+        return res
     finally:
         rec.close()  # a valid MCAP with everything so far, also when the run fails
 
 
-def _run(cfg, rounds, mode, run, listen, connect, zenoh_config, out, wait_s, idle_s, window,
-         progress, log, info, rec) -> dict:
-    n = cfg.n
-    prefix = wire.key(run, "")
-    with open_session(connect=connect, listen=listen, user_config=zenoh_config, wait_s=wait_s) as session:
-        inbox: queue.SimpleQueue = queue.SimpleQueue()
-        reply = info.reply()
-        _config = session.declare_queryable(wire.key(run, "config"),
-                                  lambda query: query.reply(wire.key(run, "config"), reply))
-        _sub = session.declare_subscriber(wire.key(run, "**"), lambda s: inbox.put((MSG, s)))
-        _alive = session.liveliness().declare_subscriber(wire.key(run, "alive", "**"),
-                                                lambda s: inbox.put((ALIVE, s)), history=True)
-        ticks = session.declare_publisher(wire.key(run, "tick"))
-        _token = session.liveliness().declare_token(wire.key(run, "alive", "coordinator"))
+class _Coordinator:
+    def __init__(self, session: zenoh.Session, cfg: Config, rounds: int, mode: str, run: str,
+                 rec: Recorder, log):
+        self.s, self.cfg, self.rounds, self.mode, self.run_name = session, cfg, rounds, mode, run
+        self.rec, self.log, self.n = rec, log, cfg.n
+        reply = RunInfo(cfg, rounds, mode).reply()
+        self._config = session.declare_queryable(
+            wire.key(run, "config"), lambda q: q.reply(wire.key(run, "config"), reply))
+        self.inbox = session.declare_subscriber(wire.key(run, "**"), zenoh.handlers.FifoChannel(1 << 16))
+        self.present: set[str] = set()
+        self._alive = session.liveliness().declare_subscriber(
+            wire.key(run, "alive", "**"), self._on_alive, history=True)
+        self.ticks = [session.declare_publisher(k) for k in wire.tick_keys(run, self.n)]
+        self._wake_key = wire.key(run, "coordinator", "wake")
+        self._token = session.liveliness().declare_token(wire.key(run, "alive", "coordinator"))
+        self.finals: dict[int, dict] = {}
+        self.decisions = np.full(rounds, -1, dtype=np.int8)
+        self.closed = -1  # the last round the medium closed
+        self.lateness: list[float] = []
+        self._stop = threading.Event()
 
-        present: set[str] = set()
-        finals: dict[int, dict] = {}
-        decisions = np.full(rounds, -1, dtype=np.int8)
-        closed = -1  # last round the medium closed
+    # -- threads that only publish: they wake the main loop, which alone touches the state
+    def _on_alive(self, s):
+        role = str(s.key_expr).split("/alive/", 1)[1]
+        (self.present.add if s.kind == zenoh.SampleKind.PUT else self.present.discard)(role)
+        self.s.put(self._wake_key, b"")
 
-        def handle(kind, s) -> None:
-            nonlocal closed
-            topic = str(s.key_expr)
-            if kind == ALIVE:
-                role = topic[len(prefix) + len("alive/"):]
-                (present.add if s.kind == zenoh.SampleKind.PUT else present.discard)(role)
+    def _heartbeat(self):
+        while not self._stop.wait(0.5):
+            self.s.put(self._wake_key, b"")
+
+    def _ticker(self):
+        """Real time: tick k at start + k*Delta; tick `rounds` closes the last deadline."""
+        start = time.perf_counter() + 0.05
+        for k in range(self.rounds + 1):
+            target = start + k * self.cfg.Delta
+            while (now := time.perf_counter()) < target:
+                time.sleep(min(target - now, 0.002) if target - now > 0.0005 else 0)
+            self.tick(k)
+            self.lateness.append(time.perf_counter() - target)
+            if self._stop.is_set():
                 return
-            part = topic[len(prefix):].split("/", 1)[0]
-            data = s.payload.to_bytes()
-            if part not in ("tick", "tx", "rx", "round", "state"):
-                return
-            try:
-                if part == "state":
-                    st = wire.decode_state(data)
-                    if st["k"] == rounds - 1:
-                        finals[st["id"]] = st
-                elif part == "round":
-                    k, code = wire.decode_round(data)
-                    if 0 <= k < rounds:
-                        decisions[k] = code
-                        closed = max(closed, k)
-                rec.record(topic, part, data)
-            except wire.WireError as e:
-                log(f"coordinator: dropped a bad message on {topic} ({e})")
 
-        def drain(timeout: float) -> bool:
-            try:
-                handle(*inbox.get(timeout=max(timeout, 0.0)))
-            except queue.Empty:
-                return False
-            while True:  # everything already queued, without blocking
-                try:
-                    handle(*inbox.get_nowait())
-                except queue.Empty:
-                    return True
+    def tick(self, k: int) -> None:
+        data = wire.tick(k)
+        for pub in self.ticks:
+            pub.put(data)
 
-        needed = {f"player/{i}" for i in range(1, n + 1)} | {"jammer"}
+    # -- the main loop
+    def _handle(self, s) -> None:
+        topic = str(s.key_expr)
+        kind = wire.kind_of(topic)
+        if not kind:
+            return
+        data = s.payload.to_bytes()
+        try:
+            if kind == "state":
+                st = wire.decode_state(data)
+                if st["k"] == self.rounds - 1:
+                    self.finals[st["id"]] = st
+            elif kind == "round":
+                k, code = wire.decode_round(data)
+                if 0 <= k < self.rounds:
+                    self.decisions[k] = code
+                    self.closed = max(self.closed, k)
+            self.rec.record(topic, kind, data)
+        except wire.WireError as e:
+            self.log(f"coordinator: dropped a bad message on {topic} ({e})")
+
+    def _missing(self) -> list[str]:
+        needed = [f"player/{i}" for i in range(1, self.n + 1)] + ["jammer"]
+        return [r for r in needed if r not in self.present]
+
+    def run(self, wait_s: float, idle_s: float, window: int, progress) -> dict:
+        hb = threading.Thread(target=self._heartbeat, daemon=True)
+        hb.start()
+        try:
+            return self._run(wait_s, idle_s, window, progress)
+        finally:
+            self._stop.set()
+
+    def _run(self, wait_s, idle_s, window, progress) -> dict:
         t_wait, t_said = time.monotonic(), 0.0
-        while not needed <= present:
-            drain(0.5)
+        while missing := self._missing():
+            self._handle(self.inbox.recv())
             now = time.monotonic()
             if now - t_said >= 2.0:
-                missing = sorted(needed - present, key=_role_order)
-                log(f"coordinator: run {run!r} waiting for {', '.join(missing)}")
+                self.log(f"coordinator: run {self.run_name!r} waiting for {', '.join(missing)}")
                 t_said = now
             if now - t_wait > wait_s:
-                raise CoordinatorError(f"gave up after {wait_s:g} s; missing: "
-                                       f"{', '.join(sorted(needed - present, key=_role_order))}")
-        log(f"coordinator: run {run!r}: all {n} players and the jammer are here; "
-            f"{rounds} rounds, {mode}")
+                raise CoordinatorError(f"gave up after {wait_s:g} s; missing: {', '.join(missing)}")
+        self.log(f"coordinator: run {self.run_name!r}: all {self.n} players and the jammer are "
+                 f"here; {self.rounds} rounds, {self.mode}")
 
         t0 = time.perf_counter()
-        lateness = []
-        last_seen = time.monotonic()
-        if mode == "realtime":
-            start = time.perf_counter() + 0.05
-            for k in range(rounds + 1):  # tick `rounds` closes the last round's deadline
-                target = start + k * cfg.Delta
-                while (now := time.perf_counter()) < target:
-                    drain(target - now)
-                ticks.put(wire.tick(k))
-                lateness.append(time.perf_counter() - target)
-                if progress and k % 500 == 0:
-                    progress(min(k, rounds))
+        realtime = self.mode == "realtime"
+        if realtime:
+            ticker = threading.Thread(target=self._ticker, daemon=True)
+            ticker.start()
         else:
-            granted = min(rounds - 1, window - 1)
-            ticks.put(wire.tick(granted))
-        while closed < rounds - 1 or len(finals) < n:
-            if drain(1.0):
-                last_seen = time.monotonic()
-            elif time.monotonic() - last_seen > idle_s:
-                raise CoordinatorError(f"no progress for {idle_s:g} s after round {closed}; "
-                                       f"present: {', '.join(sorted(present, key=_role_order))}")
-            if mode != "realtime" and granted < rounds - 1 and closed + window // 2 >= granted:
-                granted = min(rounds - 1, closed + window)
-                ticks.put(wire.tick(granted))
-            if progress:
-                progress(closed + 1)
+            granted = min(self.rounds - 1, window - 1)
+            self.tick(granted)
+        last, last_t, t_prog = self.closed, time.monotonic(), 0.0
+        while self.closed < self.rounds - 1 or len(self.finals) < self.n:
+            self._handle(self.inbox.recv())
+            if not realtime and granted < self.rounds - 1 and self.closed + window // 2 >= granted:
+                granted = min(self.rounds - 1, self.closed + window)
+                self.tick(granted)
+            now = time.monotonic()
+            if self.closed != last:
+                last, last_t = self.closed, now
+            elif now - last_t > idle_s:
+                raise CoordinatorError(
+                    f"no progress for {idle_s:g} s after round {self.closed}; missing: "
+                    f"{', '.join(self._missing()) or 'nobody'}")
+            if progress and now - t_prog > 0.2:
+                progress(self.closed + 1)
+                t_prog = now
         wall = time.perf_counter() - t0
-        ticks.put(wire.tick(wire.STOP))
-        drain(0.05)
+        if realtime:
+            ticker.join()
+        return self._summary(wall)
 
-        ids = sorted(finals)
-        theta = {finals[i]["theta"] for i in ids}
+    def stop_everyone(self, timeout: float = 5.0) -> None:
+        """Tell every process to stop, and wait until they have left (or timeout)."""
+        self.tick(wire.STOP)
+        deadline = time.monotonic() + timeout
+        while self.present - {"coordinator"} and time.monotonic() < deadline:
+            time.sleep(0.01)
+
+    def _summary(self, wall: float) -> dict:
+        f = [self.finals[i] for i in sorted(self.finals)]
+        theta = {st["theta"] for st in f}
         if len(theta) != 1:
             raise CoordinatorError(f"theta is not synchronised across players: {sorted(theta)}")
-        res = summary(cfg, rounds, [finals[i]["x"] for i in ids], theta.pop(),
-                      finals[ids[0]]["successes"], [finals[i]["max_abs_q_x"] for i in ids],
-                      [finals[i]["max_abs_q_y"] for i in ids], [finals[i]["saturations"] for i in ids],
-                      wall)
-        res["mode"] = mode
-        res["decisions"] = {name: int((decisions == code).sum()) for code, name in wire.DECISIONS.items()}
-        res["messages"] = dict(rec.counts)
-        if mode == "realtime":
-            lat = np.array(lateness) * 1e3
+        res = summary(self.cfg, self.rounds, [st["x"] for st in f], theta.pop(),
+                      f[0]["successes"], [st["max_abs_q_x"] for st in f],
+                      [st["max_abs_q_y"] for st in f], [st["saturations"] for st in f], wall)
+        res["mode"] = self.mode
+        res["decisions"] = {name: int((self.decisions == code).sum())
+                            for code, name in wire.DECISIONS.items()}
+        res["messages"] = dict(self.rec.counts)
+        if self.mode == "realtime":
+            lat = np.array(self.lateness) * 1e3
             res["tick_lateness_ms"] = {"p50": float(np.percentile(lat, 50)),
                                        "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
             res["late_rounds"] = res["decisions"]["incomplete"]
-        res["mcap"] = str(out)
-        rec.metadata("qnash.summary", {"json": json.dumps(res)})
         return res
-
-
-def _role_order(role: str):
-    kind, _, i = role.partition("/")
-    return (kind != "player", int(i) if i.isdigit() else 0, kind)

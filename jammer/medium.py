@@ -8,52 +8,50 @@ next tick, in real time). Rounds are atomic, so theta stays synchronised in ever
 
 from __future__ import annotations
 
-import queue
 import sys
 
-from qnash import wire
-from qnash.bus import open_session
-from qnash.runinfo import fetch
+import zenoh
 
-TICK, TX = 0, 1
+from qnash import wire
+from qnash.bus import open_session, watch_coordinator
+from qnash.runinfo import fetch
 
 
 class JammerError(RuntimeError):
     pass
 
 
-def run_jammer(run: str = "default", connect=None, zenoh_config=None, wait_s: float = 30.0,
-               idle_s: float = 60.0) -> int:
+def run_jammer(run: str = "default", connect=None, zenoh_config=None, wait_s: float = 30.0) -> int:
     with open_session(connect=connect, user_config=zenoh_config, wait_s=wait_s) as session:
         info = fetch(session, run, wait_s)
         cfg, rounds, n, R = info.cfg, info.rounds, info.cfg.n, info.cfg.algo.R
         realtime = info.mode == "realtime"
         jammed = cfg.jammed(rounds)
         neighbours = [[l + 1 for l in cfg.graph.neighbours(i)] for i in range(n)]
-        rx = [session.declare_publisher(wire.key(run, "rx", i + 1)) for i in range(n)]
-        decision = session.declare_publisher(wire.key(run, "round"))
-        inbox: queue.SimpleQueue = queue.SimpleQueue()
-        _tx_sub = session.declare_subscriber(wire.key(run, "tx", "*"), lambda s: inbox.put((TX, s)))
-        _tick_sub = session.declare_subscriber(wire.key(run, "tick"), lambda s: inbox.put((TICK, s)))
+        rx = [session.declare_publisher(wire.rx_key(run, i + 1)) for i in range(n)]
+        decision = session.declare_publisher(wire.round_key(run))
+        # every player's integers and the clock, in order, through one subscriber
+        inbox = session.declare_subscriber(wire.key(run, "medium", "**"),
+                                           zenoh.handlers.FifoChannel(4096))
         _token = session.liveliness().declare_token(wire.key(run, "alive", "jammer"))
+        _watch = watch_coordinator(session, run, "jammer")
+        tick_key = wire.key(run, "medium", "tick")
 
         pending: dict[int, dict[int, list]] = {}
         k, ticked = 0, -1
         while True:
+            s = inbox.recv()
+            topic, data = str(s.key_expr), s.payload.to_bytes()
             try:
-                kind, sample = inbox.get(timeout=idle_s)
-            except queue.Empty:
-                raise JammerError(f"jammer: nothing from run {run!r} for {idle_s:g} s") from None
-            try:
-                if kind == TICK:
-                    g = wire.decode_tick(sample.payload.to_bytes())
+                if topic == tick_key:
+                    g = wire.decode_tick(data)
                     if g == wire.STOP:
                         return 0
                     ticked = max(ticked, g)
                 else:
-                    i, tk, q = wire.decode_tx(sample.payload.to_bytes(), n, R)
-                    if str(sample.key_expr) != wire.key(run, "tx", i):
-                        raise wire.WireError(f"sender id {i} does not match {sample.key_expr}")
+                    i, tk, q = wire.decode_tx(data, n, R)
+                    if topic != wire.tx_key(run, i):
+                        raise wire.WireError(f"sender id {i} does not match {topic}")
                     if tk >= k:
                         pending.setdefault(tk, {}).setdefault(i, q)
             except wire.WireError as e:

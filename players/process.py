@@ -1,30 +1,29 @@
 """A player process: one row of Players, its own encoders and decoders, over Zenoh.
 
 It knows only its id and where the bus is. Per round k it publishes its integers once the
-coordinator allows round k, then steps on what the medium delivers: its neighbours'
-integers, or the notice that round k is over with nothing for it (DoS, detected by absence).
+clock allows round k, then steps on what the medium delivers: its neighbours' integers, or
+the notice that round k is over with nothing for it (DoS, detected by absence).
 """
 
 from __future__ import annotations
 
-import queue
 import sys
 
+import zenoh
+
 from qnash import wire
-from qnash.bus import open_session
+from qnash.bus import open_session, watch_coordinator
 from qnash.runinfo import fetch
 
 from .player import Players
-
-TICK, RX = 0, 1
 
 
 class PlayerError(RuntimeError):
     pass
 
 
-def run_player(i: int, run: str = "default", connect=None, zenoh_config=None, wait_s: float = 30.0,
-               idle_s: float = 60.0) -> int:
+def run_player(i: int, run: str = "default", connect=None, zenoh_config=None,
+               wait_s: float = 30.0) -> int:
     with open_session(connect=connect, user_config=zenoh_config, wait_s=wait_s) as session:
         info = fetch(session, run, wait_s)
         cfg, rounds, n, R = info.cfg, info.rounds, info.cfg.n, info.cfg.algo.R
@@ -32,24 +31,24 @@ def run_player(i: int, run: str = "default", connect=None, zenoh_config=None, wa
             raise PlayerError(f"--id {i}: run {run!r} has players 1..{n}")
         me = Players(cfg.game, cfg.graph, cfg.algo, [i - 1])
         neighbours = set(cfg.graph.neighbours(i - 1))
-        inbox: queue.SimpleQueue = queue.SimpleQueue()
-        tx = session.declare_publisher(wire.key(run, "tx", i))
-        report = session.declare_publisher(wire.key(run, "state", i))
-        _rx_sub = session.declare_subscriber(wire.key(run, "rx", i), lambda s: inbox.put((RX, s.payload.to_bytes())))
-        _tick_sub = session.declare_subscriber(wire.key(run, "tick"), lambda s: inbox.put((TICK, s.payload.to_bytes())))
+        tx = session.declare_publisher(wire.tx_key(run, i))
+        report = session.declare_publisher(wire.state_key(run, i))
+        # ticks and the medium's deliveries, in order, through one subscriber
+        inbox = session.declare_subscriber(wire.key(run, "player", i, "*"),
+                                           zenoh.handlers.FifoChannel(1024))
         _token = session.liveliness().declare_token(wire.key(run, "alive", "player", i))
+        _watch = watch_coordinator(session, run, f"player {i}")
+        tick_key = wire.key(run, "player", i, "tick")
 
         granted, k, sent = -1, 0, False
         while True:
             if not sent and k < rounds and granted >= k:
                 tx.put(wire.tx(i, k, me.encode(k)[0].tolist()))
                 sent = True
+            s = inbox.recv()
+            data = s.payload.to_bytes()
             try:
-                kind, data = inbox.get(timeout=idle_s)
-            except queue.Empty:
-                raise PlayerError(f"player {i}: nothing from run {run!r} for {idle_s:g} s") from None
-            try:
-                if kind == TICK:
+                if str(s.key_expr) == tick_key:
                     g = wire.decode_tick(data)
                     if g == wire.STOP:
                         return 0

@@ -27,7 +27,8 @@ def config(connect: list[str] | None = None, listen: list[str] | None = None,
         cfg.insert_json5("mode", json.dumps("router"))
         cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
     elif not user_config or connect:
-        cfg.insert_json5("mode", json.dumps("client"))
+        import os
+        cfg.insert_json5("mode", json.dumps(os.environ.get("QNASH_ZMODE", "client")))
     if connect or not (listen or user_config):
         cfg.insert_json5("connect/endpoints", json.dumps(list(connect or [DEFAULT_ENDPOINT])))
     cfg.insert_json5("scouting/multicast/enabled", "false")
@@ -47,3 +48,29 @@ def open_session(connect=None, listen=None, user_config=None, wait_s: float = 30
                 raise BusError(f"cannot open a Zenoh session on {where} within {wait_s:g} s "
                                f"({e})") from None
             time.sleep(0.2)
+
+
+def watch_coordinator(session: zenoh.Session, run: str, who: str, grace_s: float = 3.0):
+    """Exit (code 3) with a clear message when the run's coordinator disappears.
+
+    The main loop blocks on a FIFO subscriber with no timeout; this is what keeps it from
+    hanging. The grace lets a normal stop, already on its way, win the race.
+    """
+    import os
+    import sys
+    import threading
+
+    from . import wire
+
+    def gone():
+        sys.stderr.write(f"qnash {who}: the coordinator of run {run!r} is gone; exiting\n")
+        sys.stderr.flush()
+        os._exit(3)
+
+    def on_change(sample):
+        if sample.kind == zenoh.SampleKind.DELETE:
+            t = threading.Timer(grace_s, gone)
+            t.daemon = True
+            t.start()
+
+    return session.liveliness().declare_subscriber(wire.key(run, "alive", "coordinator"), on_change)

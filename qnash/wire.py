@@ -1,17 +1,21 @@
 """The wire: key expressions and msgpack message layouts. Only integers travel to players.
 
-Key expressions (RUN defaults to "default"):
+Keys are grouped by their reader, so that every process reads all of a round through one
+FIFO subscriber (ordered per sender, and no Python callback on the hot path):
 
-  qnash/RUN/config           queryable (coordinator): {"toml", "rounds", "mode"}
-  qnash/RUN/tick             coordinator -> all: [k]   rounds up to k may start; [-1] = stop
-  qnash/RUN/tx/I             player I -> medium: [I, k, [Q_1 .. Q_N]]
-  qnash/RUN/rx/I             medium -> player I: [k, [[l, [Q_1 .. Q_N]], ...]] its neighbours'
-                             messages, or [k, None]: round k is over and nothing came (DoS)
-  qnash/RUN/round            medium -> coordinator: [k, decision]  0 delivered, 1 jammed by
-                             the schedule, 2 dropped as incomplete (a sender missing or late)
-  qnash/RUN/state/I          player I -> coordinator, after round k:
-                             [I, k, x_i, theta, successes, max|Q_x|, max|Q_y|, saturations]
-  qnash/RUN/alive/ROLE       liveliness tokens: player/I, jammer, coordinator
+  qnash/RUN/config                 queryable (coordinator): {"toml", "rounds", "mode"}
+  qnash/RUN/medium/tx/I            player I -> medium: [I, k, [Q_1 .. Q_N]]
+  qnash/RUN/medium/tick            coordinator -> medium: [k]
+  qnash/RUN/player/I/rx            medium -> player I: [k, [[l, [Q_1 .. Q_N]], ...]], its
+                                   neighbours' messages, or [k, None]: round k is over and
+                                   nothing came (DoS)
+  qnash/RUN/player/I/tick          coordinator -> player I: [k]
+                                   A tick [k] lets rounds up to k start; [-1] means stop.
+  qnash/RUN/coordinator/round      medium -> coordinator: [k, decision]: 0 delivered,
+                                   1 jammed by the schedule, 2 dropped as incomplete
+  qnash/RUN/coordinator/state/I    player I -> coordinator, after round k:
+                                   [I, k, x_i, theta, successes, max|Q_x|, max|Q_y|, saturations]
+  qnash/RUN/alive/ROLE             liveliness tokens: player/I, jammer, coordinator
 
 Player ids on the wire are 1-based, as in configs and the paper.
 """
@@ -31,6 +35,36 @@ class WireError(ValueError):
 
 def key(run: str, *parts) -> str:
     return "/".join(["qnash", run, *map(str, parts)])
+
+
+def tx_key(run, i):
+    return key(run, "medium", "tx", i)
+
+
+def rx_key(run, i):
+    return key(run, "player", i, "rx")
+
+
+def tick_keys(run, n):
+    """The clock's addressees: the medium, then every player."""
+    return [key(run, "medium", "tick")] + [key(run, "player", i, "tick") for i in range(1, n + 1)]
+
+
+def round_key(run):
+    return key(run, "coordinator", "round")
+
+
+def state_key(run, i):
+    return key(run, "coordinator", "state", i)
+
+
+def kind_of(topic: str) -> str:
+    """tx | rx | tick | round | state, from a key of this run ('' for others)."""
+    parts = topic.split("/")
+    if len(parts) < 4:
+        return ""
+    last = parts[-1] if parts[-1] in ("tx", "rx", "tick", "round", "state") else parts[-2]
+    return last if last in ("tx", "rx", "tick", "round", "state") else ""
 
 
 pack = msgpack.Packer(use_bin_type=True).pack

@@ -10,6 +10,7 @@ import pytest
 
 from coordinator.simulate import simulate as simulate_in_process
 from qnash.config import load
+from qnash.wire import kind_of, tx_key
 from tests.conftest import CONFIGS, ROOT
 from tests.emulation import (QNASH, alive, assert_same_result, children, decisions, messages,
                              simulate, summary_of, up, wait_for)
@@ -35,11 +36,11 @@ def test_lockstep_paper_equals_simulate_and_wire_carries_only_bounded_integers(t
         assert type(v) is int and -R <= v <= R, v
 
     for topic, enc, data in messages(out):
-        kind = topic.split("/")[2]
+        kind = kind_of(topic)
         if kind == "tx":
             assert enc == "msgpack"
             i, k, q = msgpack.unpackb(data)
-            assert len(q) == 5 and topic.endswith(f"/tx/{i}")
+            assert len(q) == 5 and topic == tx_key("default", i)
             for v in q:
                 ints(v)
             seen["tx"] += 1

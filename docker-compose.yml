@@ -1,0 +1,61 @@
+# The networked emulation: the coordinator (a Zenoh router in a Python session), the jammer
+# and five players, each in its own container running the command one would type on a
+# separate host. Runs to completion: the coordinator writes runs/<name>.mcap, prints the
+# summary JSON and exits; the others exit when it says stop.
+#
+#   docker compose up          # configs/paper.toml with its own number of rounds
+#   QNASH_CONFIG=configs/paper-nodos.toml QNASH_ROUNDS=2000 docker compose up
+#
+# Variables: QNASH_CONFIG (path inside the image, i.e. relative to the repo), QNASH_ROUNDS
+# (unset = the config's rounds), QNASH_RUNS_DIR (host folder for the MCAP, default ./runs),
+# QNASH_MCAP_NAME (MCAP file name without .mcap), BASE_IMAGE and PIP_ARGS (build args; see
+# Dockerfile and .ci/docker.sh for an offline build).
+version: "3.7"   # 3.7 for `init`; read by docker-compose 1.29 and `docker compose` v2
+
+x-qnash: &qnash
+  image: localhost/qnash:latest   # localhost/: never looked up on Docker Hub
+  init: true                      # a real PID 1: SIGTERM (down, Ctrl-C) stops Python at once
+  networks: [qnash]
+
+x-client: &client
+  <<: *qnash
+  # Build once (coordinator) before the clients need the image; not a readiness wait.
+  depends_on: [coordinator]
+
+services:
+  coordinator:
+    <<: *qnash
+    build:
+      context: .
+      args:
+        BASE_IMAGE: ${BASE_IMAGE:-python:3.11-slim}
+        PIP_ARGS: ${PIP_ARGS:-}
+    command: qnash coordinator --listen tcp/0.0.0.0:7447 --out /runs/${QNASH_MCAP_NAME:-run}.mcap --lockstep --json
+    environment:
+      - QNASH_CONFIG=${QNASH_CONFIG:-configs/paper.toml}
+      - QNASH_ROUNDS   # passed only if set where compose runs
+    volumes:
+      - ${QNASH_RUNS_DIR:-./runs}:/runs
+
+  jammer:
+    <<: *client
+    command: qnash jammer --connect tcp/coordinator:7447
+
+  player1:
+    <<: *client
+    command: qnash player --id 1 --connect tcp/coordinator:7447
+  player2:
+    <<: *client
+    command: qnash player --id 2 --connect tcp/coordinator:7447
+  player3:
+    <<: *client
+    command: qnash player --id 3 --connect tcp/coordinator:7447
+  player4:
+    <<: *client
+    command: qnash player --id 4 --connect tcp/coordinator:7447
+  player5:
+    <<: *client
+    command: qnash player --id 5 --connect tcp/coordinator:7447
+
+networks:
+  qnash: {}
