@@ -27,8 +27,7 @@ def config(connect: list[str] | None = None, listen: list[str] | None = None,
         cfg.insert_json5("mode", json.dumps("router"))
         cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
     elif not user_config or connect:
-        import os
-        cfg.insert_json5("mode", json.dumps(os.environ.get("QNASH_ZMODE", "client")))
+        cfg.insert_json5("mode", json.dumps("client"))
     if connect or not (listen or user_config):
         cfg.insert_json5("connect/endpoints", json.dumps(list(connect or [DEFAULT_ENDPOINT])))
     cfg.insert_json5("scouting/multicast/enabled", "false")
