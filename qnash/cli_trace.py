@@ -1,1 +1,295 @@
-"""CLI commands that work on recorded MCAP traces. Registered on qnash.cli.app."""
+"""CLI commands that work on recorded MCAP traces. Registered on qnash.cli.app.
+
+info, replay (--verify, or republish on Zenoh), report, recover, and monitor (a live view
+of a running or replayed run). A bad file or flag is one line and exit code 2.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from . import output
+from .cli import ConnectOpt, JsonOpt, RunOpt, ZenohOpt, _bus_errors, _fail, _interrupt, app
+
+WaitOpt = Annotated[Optional[float], typer.Option(
+    "--wait", min=0, help="Seconds to keep retrying the router at start.  [default: 5]",
+    show_default=False, metavar="S")]
+McapArg = Annotated[Path, typer.Argument(
+    help="A recording written by `qnash up` or `qnash coordinator`.",
+    exists=True, dir_okay=False, show_default=False)]
+
+
+def _native_stdout_to_stderr() -> None:
+    """Zenoh's (Rust) logger writes to file descriptor 1, which would break `--json`'s one
+    object on stdout: point fd 1 at stderr and keep the real stdout for Python alone."""
+    sys.stdout.flush()
+    ours = os.dup(1)
+    os.dup2(2, 1)
+    sys.stdout = os.fdopen(ours, "w", buffering=1)
+
+
+def _trace(cmd: str, path: Path):
+    from coordinator.trace import Trace, TraceError
+
+    try:
+        return Trace(path)
+    except TraceError as e:
+        _fail(f"qnash {cmd}: {e}")
+
+
+def _or_fail(cmd: str, fn):
+    """A recording that lacks what the command needs is bad input: one line, exit 2."""
+    from coordinator.trace import TraceError
+
+    try:
+        return fn()
+    except TraceError as e:
+        _fail(f"qnash {cmd}: {e}")
+
+
+@app.command()
+def info(file: McapArg, json: JsonOpt = False) -> None:
+    """What a recording holds: config, rounds, DoS share, players, channels and message
+    counts, the final error and the duration."""
+    from coordinator.trace import info as read
+
+    d = _or_fail("info", lambda: read(_trace("info", file)))
+    if json:
+        return output.emit_json(d)
+    c, dec = d["config"], d["decisions"]
+    state = ("complete" if d["finished"] else
+             "cut short: no summary" + ("" if d["complete"] else ", no footer (run `qnash recover`)"))
+    output.emit_table(f"{file} ({state})", [
+        ("run, mode", f"{d['run']}, {d['mode']}"),
+        ("players", f"{c['players']} ({c['game']} game, {c['graph']} graph)"),
+        ("algorithm", f"h = {c['h']}, delta = {c['delta']}, gamma1 = {c['gamma1']}, "
+                      f"theta0 = {c['theta0']}, R = {c['R']} ({c['quantizer']})"),
+        ("DoS", f"{c['dos']}" + (f", seed {c['seed']}" if c["seed"] is not None else "")),
+        ("rounds recorded", f"{d['recorded_rounds']} of {d['rounds']} (Delta = {c['Delta']} s)"),
+        ("decisions", f"{dec['delivered']} delivered, {dec['jammed']} jammed, "
+                      f"{dec['incomplete']} late"),
+        ("DoS share", "-" if d["dos_share"] is None else f"{d['dos_share']:.1%} "
+                      f"(schedule: {d['schedule_dos_share']:.1%})"),
+        ("||x - x*||", d["error_final"] if d["error_final"] is not None else "-"),
+        ("theta_final", d["theta_final"] if d["theta_final"] is not None else "-"),
+        ("duration (s)", d["duration_s"]),
+        ("messages", d["messages"]),
+    ])
+    width = max(len(ch["topic"]) for ch in d["channels"]) if d["channels"] else 0
+    print(f"  channels ({len(d['channels'])})")
+    for ch in d["channels"]:
+        print(f"    {ch['topic']:<{width}}  {ch['encoding']:<7}  {ch['messages']}")
+
+
+@app.command()
+def replay(
+    file: McapArg,
+    verify: Annotated[bool, typer.Option(
+        "--verify", help="Do not publish: re-run the recorded config through the Player state "
+        "machine, fed with the recorded delivery decisions, and check every tx, rx and state "
+        "message bit for bit. Exit 0 when identical, 1 naming the first differing round, "
+        "player and field (or a missing or altered config or schedule).")] = False,
+    rate: Annotated[Optional[float], typer.Option(
+        "--rate", help="Speed factor: 10 plays a 2 s recording in 0.2 s.  [default: 1]",
+        show_default=False)] = None,
+    loop: Annotated[bool, typer.Option("--loop", help="Play again from the start, until "
+                                       "Ctrl-C.")] = False,
+    start_offset: Annotated[Optional[float], typer.Option(
+        "--start-offset", help="Skip the first S seconds of the recording.", show_default=False,
+        metavar="S")] = None,
+    topics: Annotated[Optional[list[str]], typer.Option(
+        "--topics", help="Only messages whose key matches this Zenoh key expression, e.g. "
+        "'qnash/*/coordinator/**' (repeatable).", show_default=False, metavar="PATTERN")] = None,
+    connect: ConnectOpt = None, zenoh_config: ZenohOpt = None, wait: WaitOpt = None,
+    json: JsonOpt = False,
+) -> None:
+    """Republish FILE on Zenoh with its original timing scaled by --rate (like `ros2 bag
+    play`), serving its config as the coordinator did, so `qnash monitor` or any Zenoh
+    client sees the run again; or, with --verify, check it bit for bit."""
+    trace = _trace("replay", file)
+    if verify:
+        given = [f for f, v in (("--rate", rate), ("--loop", loop),
+                                ("--start-offset", start_offset), ("--topics", topics),
+                                ("--connect", connect), ("--zenoh-config", zenoh_config),
+                                ("--wait", wait)) if v is not None and v is not False]
+        if given:
+            _fail(f"qnash replay: --verify publishes nothing; drop {', '.join(given)}")
+        return _verify(trace, file, json)
+    rate = 1.0 if rate is None else rate
+    if not rate > 0:
+        _fail(f"qnash replay: --rate must be > 0, got {rate:g}")
+    if start_offset is not None and start_offset < 0:
+        _fail(f"qnash replay: --start-offset must be >= 0, got {start_offset:g}")
+    from coordinator.replay import patterns, replay as play, serve_config
+    from qnash.bus import open_session
+
+    try:
+        keys = patterns(trace, topics)
+    except ValueError as e:
+        _fail(f"qnash replay: {e}")
+    signal.signal(signal.SIGTERM, _interrupt)  # a loop ends cleanly on SIGTERM, as on Ctrl-C
+    _native_stdout_to_stderr()
+
+    def run():
+        with open_session(connect=connect, user_config=zenoh_config, wait_s=5.0 if wait is None else wait) as session:
+            _config = serve_config(session, trace)
+            print(f"qnash replay: {file} at rate {rate:g}" + (", looping" if loop else ""),
+                  file=sys.stderr, flush=True)
+            return play(trace, session, rate, loop, start_offset or 0.0, keys)
+    res = _bus_errors(run)
+    if json:
+        return output.emit_json(res)
+    print(f"replayed {res['messages']} messages in {res['wall_s']:.3g} s "
+          f"({res['passes']} pass{'es' if res['passes'] != 1 else ''})")
+
+
+def _verify(trace, file: Path, json: bool) -> None:
+    from coordinator.verify import NotVerified, verify
+
+    try:
+        res = verify(trace)
+    except NotVerified as e:
+        if json:
+            output.emit_json({"verified": False, "reason": str(e), "round": e.k,
+                              "player": e.player, "field": e.field})
+        _fail(f"qnash replay: {file}: not verified: {e}", 1)
+    if json:
+        return output.emit_json({"verified": True, **res})
+    m = res["messages"]
+    cut = "" if res["complete"] else (f" of {res['of']}: the run was cut short (no summary); "
+                                      "these are the rounds it holds")
+    print(f"verified {res['rounds']} rounds{cut} ({m['tx']} tx, {m['rx']} rx, {m['state']} "
+          "state messages bit for bit)")
+
+
+@app.command()
+def report(
+    file: McapArg,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Directory for the figures and "
+                                      "report.md (created).", show_default=False)],
+    json: JsonOpt = False,
+) -> None:
+    """Figures like the paper's for FILE, as PNGs, and report.md with its summary table.
+
+    fig1.png: x_i(k) with the DoS intervals as grey bands, and theta(k) on a log axis.
+    fig3.png: the quantized values Q for x and for y. fig4.png: ||x(k) - x*|| quantized
+    versus unquantized (the same config and deliveries re-run with exact values), its data
+    in fig4.csv."""
+    if out.exists() and not out.is_dir():
+        _fail(f"qnash report: --out {out}: exists and is not a directory")
+    from coordinator.report import report as write
+
+    trace = _trace("report", file)
+    try:
+        res = _or_fail("report", lambda: write(trace, out))
+    except OSError as e:
+        _fail(f"qnash report: --out {out}: {e.strerror}")
+    if json:
+        return output.emit_json(res)
+    print(f"report of {file}: {res['rounds']} rounds, ||x - x*|| = {res['error_final']:.6g} "
+          f"(unquantized {res['error_final_unquantized']:.6g})")
+    for name, p in res["files"].items():
+        print(f"  {name:<8}  {p}")
+
+
+@app.command()
+def recover(
+    file: McapArg,
+    o: Annotated[Path, typer.Option("-o", "--out", help="The valid MCAP to write.",
+                                    show_default=False, metavar="OUT.mcap")],
+    json: JsonOpt = False,
+) -> None:
+    """Rewrite FILE, whose writer was killed (no footer), into a valid MCAP holding every
+    chunk it flushed: all rounds up to the last flush."""
+    from coordinator.recover import recover as rewrite
+
+    _trace("recover", file)
+    try:
+        res = rewrite(file, o)
+    except ValueError as e:
+        _fail(f"qnash recover: {e}")
+    except OSError as e:
+        _fail(f"qnash recover: -o {o}: {e.strerror}")
+    if json:
+        return output.emit_json(res)
+    last = res["last_round"]
+    print(f"recovered {res['messages']} messages on {res['channels']} channels"
+          + (f", rounds 0..{last}" if last is not None else "")
+          + (" (the source was already complete)" if res["complete"] else "") + f" -> {o}")
+
+
+@app.command()
+def monitor(
+    connect: ConnectOpt = None, run: RunOpt = "default", zenoh_config: ZenohOpt = None,
+    wait: WaitOpt = None,
+    once: Annotated[bool, typer.Option("--once", help="Watch for --for seconds, print one "
+                                       "snapshot and exit (no live view).")] = False,
+    json: JsonOpt = False,
+    for_s: Annotated[float, typer.Option("--for", help="With --once/--json: seconds to watch "
+                                         "after the first message.", min=0, metavar="S")] = 1.0,
+    timeout: Annotated[float, typer.Option("--timeout", help="With --once/--json: seconds to "
+                                           "wait for the run's first message.", min=0,
+                                           metavar="S")] = 30.0,
+) -> None:
+    """A live view of a running (or replayed) emulation: round, DoS state, ||x - x*||, theta,
+    rounds/s and each player's saturations. --json prints one snapshot (implies --once)."""
+    import threading
+
+    from coordinator.monitor import View, attach, table
+    from qnash.bus import open_session
+
+    signal.signal(signal.SIGTERM, _interrupt)
+    _native_stdout_to_stderr()
+    view, stop = View(run), threading.Event()
+
+    def watch():
+        with open_session(connect=connect, user_config=zenoh_config, wait_s=5.0 if wait is None else wait) as session:
+            _subs = attach(session, view, stop)
+            try:
+                return _watch(view, once or json, for_s, timeout, table)
+            finally:
+                stop.set()
+    snap = _bus_errors(watch)
+    if snap is None:
+        _fail(f"qnash monitor: nothing from run {run!r} within {timeout:g} s", 1)
+    if json:
+        return output.emit_json(snap)
+    if once:
+        from rich.console import Console
+
+        Console().print(table(snap))
+
+
+def _watch(view, once: bool, for_s: float, timeout: float, table):
+    """Once: the snapshot after for_s seconds of messages (None if none came). Else live,
+    until the run finishes or Ctrl-C."""
+    if once:
+        deadline = time.monotonic() + timeout
+        while view.first_t is None:
+            if time.monotonic() > deadline:
+                return None
+            time.sleep(0.05)
+        time.sleep(for_s)
+        settle = time.monotonic() + 2.0  # the config (for x*) may still be on its way
+        while view.cfg is None and time.monotonic() < settle:
+            time.sleep(0.05)
+        return view.snapshot()
+    from rich.live import Live
+
+    snap = view.snapshot()
+    try:
+        with Live(table(snap), refresh_per_second=4, transient=False) as live:
+            while not snap["finished"]:
+                time.sleep(0.25)
+                snap = view.snapshot()
+                live.update(table(snap))
+    except KeyboardInterrupt:
+        pass  # Ctrl-C is how a live view ends
+    return snap
