@@ -9,7 +9,6 @@ from __future__ import annotations
 import os
 import signal
 import sys
-import time
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -22,8 +21,12 @@ WaitOpt = Annotated[Optional[float], typer.Option(
     "--wait", min=0, help="Seconds to keep retrying the router at start.  [default: 5]",
     show_default=False, metavar="S")]
 McapArg = Annotated[Path, typer.Argument(
-    help="A recording written by `qnash up` or `qnash coordinator`.",
+    metavar="FILE", help="A recording written by `qnash up` or `qnash coordinator`.",
     exists=True, dir_okay=False, show_default=False)]
+
+
+def _wait(wait: float | None) -> float:
+    return 5.0 if wait is None else wait
 
 
 def _native_stdout_to_stderr() -> None:
@@ -64,8 +67,9 @@ def info(file: McapArg, json: JsonOpt = False) -> None:
     if json:
         return output.emit_json(d)
     c, dec = d["config"], d["decisions"]
-    state = ("complete" if d["finished"] else
-             "cut short: no summary" + ("" if d["complete"] else ", no footer (run `qnash recover`)"))
+    state = "complete" if d["finished"] else "cut short: no summary"
+    if not d["complete"]:
+        state += ", no footer (run `qnash recover`)"
     output.emit_table(f"{file} ({state})", [
         ("run, mode", f"{d['run']}, {d['mode']}"),
         ("players", f"{c['players']} ({c['game']} game, {c['graph']} graph)"),
@@ -138,12 +142,16 @@ def replay(
     _native_stdout_to_stderr()
 
     def run():
-        with open_session(connect=connect, user_config=zenoh_config, wait_s=5.0 if wait is None else wait) as session:
-            _config = serve_config(session, trace)
+        with open_session(connect=connect, user_config=zenoh_config, wait_s=_wait(wait)) as session:
+            served = serve_config(session, trace)
             print(f"qnash replay: {file} at rate {rate:g}" + (", looping" if loop else ""),
                   file=sys.stderr, flush=True)
-            return play(trace, session, rate, loop, start_offset or 0.0, keys)
-    res = _bus_errors(run)
+            try:
+                return play(trace, session, rate, loop, start_offset or 0.0, keys)
+            finally:
+                if served is not None:
+                    served.undeclare()
+    res = _or_fail("replay", lambda: _bus_errors(run))
     if json:
         return output.emit_json(res)
     print(f"replayed {res['messages']} messages in {res['wall_s']:.3g} s "
@@ -210,10 +218,9 @@ def recover(
     chunk it flushed: all rounds up to the last flush."""
     from coordinator.recover import recover as rewrite
 
-    _trace("recover", file)
     try:
         res = rewrite(file, o)
-    except ValueError as e:
+    except ValueError as e:  # TraceError included
         _fail(f"qnash recover: {e}")
     except OSError as e:
         _fail(f"qnash recover: -o {o}: {e.strerror}")
@@ -240,22 +247,16 @@ def monitor(
 ) -> None:
     """A live view of a running (or replayed) emulation: round, DoS state, ||x - x*||, theta,
     rounds/s and each player's saturations. --json prints one snapshot (implies --once)."""
-    import threading
-
-    from coordinator.monitor import View, attach, table
+    from coordinator.monitor import View, Watch, table
     from qnash.bus import open_session
 
     signal.signal(signal.SIGTERM, _interrupt)
     _native_stdout_to_stderr()
-    view, stop = View(run), threading.Event()
 
     def watch():
-        with open_session(connect=connect, user_config=zenoh_config, wait_s=5.0 if wait is None else wait) as session:
-            _subs = attach(session, view, stop)
-            try:
-                return _watch(view, once or json, for_s, timeout, table)
-            finally:
-                stop.set()
+        with open_session(connect=connect, user_config=zenoh_config, wait_s=_wait(wait)) as s:
+            with Watch(s, View(run)) as w:
+                return w.once(for_s, timeout) if once or json else w.live()
     snap = _bus_errors(watch)
     if snap is None:
         _fail(f"qnash monitor: nothing from run {run!r} within {timeout:g} s", 1)
@@ -265,31 +266,3 @@ def monitor(
         from rich.console import Console
 
         Console().print(table(snap))
-
-
-def _watch(view, once: bool, for_s: float, timeout: float, table):
-    """Once: the snapshot after for_s seconds of messages (None if none came). Else live,
-    until the run finishes or Ctrl-C."""
-    if once:
-        deadline = time.monotonic() + timeout
-        while view.first_t is None:
-            if time.monotonic() > deadline:
-                return None
-            time.sleep(0.05)
-        time.sleep(for_s)
-        settle = time.monotonic() + 2.0  # the config (for x*) may still be on its way
-        while view.cfg is None and time.monotonic() < settle:
-            time.sleep(0.05)
-        return view.snapshot()
-    from rich.live import Live
-
-    snap = view.snapshot()
-    try:
-        with Live(table(snap), refresh_per_second=4, transient=False) as live:
-            while not snap["finished"]:
-                time.sleep(0.25)
-                snap = view.snapshot()
-                live.update(table(snap))
-    except KeyboardInterrupt:
-        pass  # Ctrl-C is how a live view ends
-    return snap

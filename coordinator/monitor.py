@@ -1,0 +1,209 @@
+"""`qnash monitor`: a live view of a running or replayed run, from the bus alone.
+
+It listens to the medium's round decisions and the players' states, asks the run's config
+(served by the coordinator, or by `qnash replay`) for x*, and shows: the round, whether it
+was jammed, ||x - x*||, theta, rounds/s and each player's saturations.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+
+import numpy as np
+import zenoh
+from rich.table import Table
+
+from qnash import wire
+from qnash.config import ConfigError, parse
+
+
+class View:
+    """What the monitor knows of a run. Bus callbacks write it, the display reads it."""
+
+    def __init__(self, run: str):
+        self.run = run
+        self._lock = threading.Lock()
+        self.cfg = None
+        self.rounds = self.mode = None
+        self.k = -1  # the last round the medium decided
+        self.decision: int | None = None
+        self.seen = {name: 0 for name in wire.DECISIONS.values()}  # since the monitor joined
+        self.states: dict[int, dict] = {}  # latest per player
+        self._x: dict[int, dict[int, float]] = {}  # k -> {player: x}, the last few rounds
+        self._pace: deque = deque()  # (time, k) over the last few seconds
+        self.present: set[str] = set()
+        self.coordinator_left = False
+        self.first_t: float | None = None
+
+    # -- fed by the bus
+    def on_round(self, data: bytes) -> None:
+        k, code = wire.decode_round(data)
+        now = time.monotonic()
+        with self._lock:
+            self.first_t = self.first_t or now
+            self.seen[wire.DECISIONS[code]] += 1
+            if k < self.k:  # the run started again (a looped replay)
+                self._pace.clear()
+            self.k, self.decision = k, code  # the medium decides rounds in order
+            self._pace.append((now, k))
+            while self._pace and now - self._pace[0][0] > 3.0:
+                self._pace.popleft()
+
+    def on_state(self, data: bytes) -> None:
+        st = wire.decode_state(data)
+        with self._lock:
+            self.first_t = self.first_t or time.monotonic()
+            self.states[st["id"]] = st
+            self._x.setdefault(st["k"], {})[st["id"]] = st["x"]
+            for old in [k for k in self._x if abs(k - st["k"]) > 16]:
+                del self._x[old]
+
+    def on_alive(self, sample) -> None:
+        role = str(sample.key_expr).split("/alive/", 1)[-1]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.present.add(role)
+            else:
+                self.present.discard(role)
+                self.coordinator_left |= role == "coordinator"
+
+    def on_config(self, toml: str, rounds: int, mode: str) -> None:
+        cfg = parse(toml, "the run's config")
+        with self._lock:
+            self.cfg, self.rounds, self.mode = cfg, rounds, mode
+
+    # -- read by the display
+    def snapshot(self) -> dict:
+        with self._lock:
+            n = self.cfg.n if self.cfg else (max(self.states) if self.states else 0)
+            full = [k for k, by in self._x.items() if n and len(by) == n]
+            error = x = error_k = None
+            if full:
+                error_k = max(full)
+                x = [self._x[error_k][i] for i in range(1, n + 1)]
+                if self.cfg is not None:
+                    error = float(np.linalg.norm(np.array(x) - self.cfg.game.x_star))
+            pace = None
+            if len(self._pace) >= 2 and self._pace[-1][0] > self._pace[0][0]:
+                (t0, k0), (t1, k1) = self._pace[0], self._pace[-1]
+                pace = (k1 - k0) / (t1 - t0)
+            finished = self.coordinator_left or (
+                self.rounds is not None and error_k == self.rounds - 1)
+            return {
+                "run": self.run, "mode": self.mode, "rounds": self.rounds,
+                "round": self.k, "dos": wire.DECISIONS.get(self.decision),
+                "seen": dict(self.seen),
+                "error": error, "error_round": error_k, "x": x,
+                "theta": self.states[min(self.states)]["theta"] if self.states else None,
+                "rounds_per_s": pace,
+                "saturations": [self.states[i]["saturations"] if i in self.states else None
+                                for i in range(1, n + 1)],
+                "players": sorted(self.states),
+                "present": sorted(self.present),
+                "finished": finished,
+            }
+
+
+def table(s: dict) -> Table:
+    t = Table(title=f"qnash run {s['run']!r}" + (f" ({s['mode']})" if s["mode"] else ""),
+              show_header=False, title_justify="left")
+    t.add_column(style="bold")
+    t.add_column()
+    of = f" / {s['rounds']}" if s["rounds"] else ""
+    t.add_row("round", f"{s['round']}{of}" if s["round"] >= 0 else "waiting")
+    t.add_row("DoS", {"jammed": "[red]jammed[/]", "incomplete": "[yellow]late[/]",
+                      "delivered": "[green]delivered[/]"}.get(s["dos"], "-"))
+    seen = s["seen"]
+    t.add_row("seen", f"{seen['delivered']} delivered, {seen['jammed']} jammed, "
+                      f"{seen['incomplete']} late")
+    t.add_row("||x - x*||", "-" if s["error"] is None else
+              f"{s['error']:.6g} (after round {s['error_round']})")
+    t.add_row("theta", "-" if s["theta"] is None else f"{s['theta']:.6g}")
+    t.add_row("rounds/s", "-" if s["rounds_per_s"] is None else f"{s['rounds_per_s']:.1f}")
+    t.add_row("saturations", ", ".join(f"{i + 1}: {v}" for i, v in enumerate(s["saturations"]))
+              or "-")
+    t.add_row("on the bus", ", ".join(s["present"]) or "-")
+    if s["finished"]:
+        t.add_row("", "[bold]finished[/]")
+    return t
+
+
+class Watch:
+    """The view's subscriptions on a session, and a thread asking for the run's config."""
+
+    def __init__(self, session: zenoh.Session, view: View):
+        self.view, self._stop = view, threading.Event()
+        run = view.run
+
+        def guard(fn):
+            def cb(sample):
+                try:
+                    fn(sample.payload.to_bytes())
+                except wire.WireError:
+                    pass  # a monitor shows what it can; the coordinator logs bad messages
+            return cb
+
+        # '**' also matches no chunk: keys qnash/RUN/round and qnash/RUN/coordinator/round alike
+        self._subs = [
+            session.declare_subscriber(wire.key(run, "**", "round"), guard(view.on_round)),
+            session.declare_subscriber(wire.key(run, "**", "state", "*"), guard(view.on_state)),
+            session.liveliness().declare_subscriber(wire.key(run, "alive", "**"), view.on_alive,
+                                                    history=True)]
+        self._asker = threading.Thread(target=self._ask_config, args=(session,), daemon=True)
+        self._asker.start()
+
+    def _ask_config(self, session: zenoh.Session) -> None:
+        """Until someone (the coordinator, or a replay) serves it: x* and the round count."""
+        key = wire.key(self.view.run, "config")
+        while not self._stop.is_set() and self.view.cfg is None:
+            for reply in session.get(key, timeout=1.0):
+                if reply.ok is not None:
+                    try:
+                        m = wire.unpack(reply.ok.payload.to_bytes())
+                        self.view.on_config(m["toml"], int(m["rounds"]), str(m["mode"]))
+                    except (wire.WireError, KeyError, TypeError, ValueError, ConfigError):
+                        pass
+            self._stop.wait(0.5)
+
+    def close(self) -> None:
+        """Before the session closes: nothing may still be using it."""
+        self._stop.set()
+        self._asker.join(timeout=3)
+        for s in self._subs:
+            s.undeclare()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def once(self, for_s: float, timeout: float) -> dict | None:
+        """The snapshot after for_s seconds of messages; None if none came within timeout."""
+        deadline = time.monotonic() + timeout
+        while self.view.first_t is None:
+            if time.monotonic() > deadline:
+                return None
+            time.sleep(0.05)
+        time.sleep(for_s)
+        settle = time.monotonic() + 2.0  # the config (for x*) may still be on its way
+        while self.view.cfg is None and time.monotonic() < settle:
+            time.sleep(0.05)
+        return self.view.snapshot()
+
+    def live(self) -> dict:
+        """Redraw the table four times a second until the run finishes or Ctrl-C."""
+        from rich.live import Live
+
+        snap = self.view.snapshot()
+        try:
+            with Live(table(snap), refresh_per_second=4) as live:
+                while not snap["finished"]:
+                    time.sleep(0.25)
+                    snap = self.view.snapshot()
+                    live.update(table(snap))
+        except KeyboardInterrupt:
+            pass  # Ctrl-C is how a live view ends
+        return snap

@@ -1,0 +1,103 @@
+"""`qnash replay`: put a recording back on the bus with its original timing, like `ros2 bag play`.
+
+Each message goes out on its recorded key, at its recorded offset from the start of the
+recording divided by the rate, in recorded order, as it was on the wire: the recorder keeps
+player states as JSON (for Foxglove), replay sends them as the players did (msgpack). The
+run's config is served as the coordinator served it, so a live subscriber (`qnash monitor`,
+any Zenoh client) sees the run again.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import zenoh
+
+from qnash import wire
+
+from .trace import Msg, Trace, TraceError
+
+
+def patterns(trace: Trace, topics: list[str] | None) -> list[zenoh.KeyExpr] | None:
+    """--topics as key expressions; each must match a recorded topic."""
+    if not topics:
+        return None
+    out = []
+    recorded = [c.topic for c in trace.channels.values()]
+    for t in topics:
+        try:
+            ke = zenoh.KeyExpr(t)
+        except zenoh.ZError:
+            raise ValueError(f"--topics {t!r}: not a Zenoh key expression "
+                             "(e.g. qnash/*/coordinator/**)") from None
+        if not any(ke.intersects(zenoh.KeyExpr(r)) for r in recorded):
+            raise ValueError(f"--topics {t!r}: matches none of the {len(recorded)} recorded topics")
+        out.append(ke)
+    return out
+
+
+def serve_config(session: zenoh.Session, trace: Trace):
+    """The config queryable, answered from the recording (players and monitors ask it)."""
+    try:
+        reply = wire.pack({"toml": trace.config_text, "rounds": trace.rounds, "mode": trace.mode})
+        key = wire.key(trace.run, "config")
+    except TraceError:
+        return None  # not a qnash recording: there is nothing to serve
+    return session.declare_queryable(key, lambda q: q.reply(key, reply))
+
+
+def on_the_wire(m: Msg) -> bytes:
+    """The bytes as they travelled: a recorded JSON state back in its msgpack wire form."""
+    if m.kind == "state" and m.data[:1] == b"{":
+        try:
+            st = json.loads(m.data)
+            return wire.state(*(st[f] for f in wire.STATE_FIELDS))
+        except (ValueError, KeyError, TypeError):
+            pass  # not a state the recorder wrote: send it as it is
+    return m.data
+
+
+def replay(trace: Trace, session: zenoh.Session, rate: float = 1.0, loop: bool = False,
+           start_offset: float = 0.0, topics: list[zenoh.KeyExpr] | None = None) -> dict:
+    """Publish the recording; returns {"messages", "passes", "wall_s", "rate"}, all passes.
+
+    Timing is kept against the pass's start, so a late message does not delay the rest.
+    With loop, it repeats until interrupted (KeyboardInterrupt then ends it cleanly).
+    """
+    pubs: dict[str, zenoh.Publisher] = {}
+    wanted: dict[str, bool] = {}
+    start = (trace.start_ns or 0) + int(start_offset * 1e9)
+    sent, passes, t_begin = 0, 0, time.perf_counter()
+    try:
+        while True:
+            t0 = time.perf_counter()
+            for m in trace.messages():
+                if m.log_time < start:
+                    continue
+                ok = wanted.get(m.topic)
+                if ok is None:
+                    ke = zenoh.KeyExpr(m.topic)
+                    ok = wanted[m.topic] = topics is None or any(p.intersects(ke) for p in topics)
+                if not ok:
+                    continue
+                wait = t0 + (m.log_time - start) / 1e9 / rate - time.perf_counter()
+                if wait > 0:
+                    time.sleep(wait)
+                pub = pubs.get(m.topic)
+                if pub is None:  # block rather than drop when the link is busy: all must arrive
+                    pub = pubs[m.topic] = session.declare_publisher(
+                        m.topic, congestion_control=zenoh.CongestionControl.BLOCK)
+                pub.put(on_the_wire(m))
+                sent += 1
+            passes += 1
+            if not loop:
+                break
+    except KeyboardInterrupt:
+        if not loop:
+            raise
+    finally:
+        for p in pubs.values():
+            p.undeclare()
+    return {"messages": sent, "passes": passes, "wall_s": time.perf_counter() - t_begin,
+            "rate": rate}

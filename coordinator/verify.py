@@ -1,0 +1,285 @@
+"""`replay --verify`: re-run a recording through the Player state machine, bit for bit.
+
+All N players are held in one Players object, as in the simulator, and fed with the
+medium's recorded decision for each round. Every recorded tx, rx and state message must
+equal, byte for byte, what the wire encoders make of the re-run; the first that does not is
+named by round, player and field. Before that, the recording is checked against itself:
+its config, its DoS schedule, the decisions and the summary must agree.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+
+from players import Players
+from qnash import wire
+from qnash.config import Config
+
+from .summary import bits_per_round, summary
+from .trace import CONFIG, DOS, Msg, Trace, TraceError
+
+# How many rounds a message may trail its round in the file (lockstep grants 256 ahead).
+LAG = 4096
+SUMMARY_FIELDS = ("rounds", "successful_rounds", "x_final", "x_star", "error_final", "theta_final",
+                  "max_abs_q_x", "max_abs_q_y", "saturations", "bits_per_round", "seed")
+
+
+class NotVerified(Exception):
+    """str() is one line; k, player and field locate the first difference when there is one."""
+
+    def __init__(self, reason: str, k: int | None = None, player: int | None = None,
+                 field: str | None = None):
+        where = ", ".join(p for p in (f"round {k}" if k is not None else "",
+                                      f"player {player}" if player is not None else "") if p)
+        super().__init__(f"{where}: {reason}" if where else reason)
+        self.k, self.player, self.field = k, player, field
+
+
+@dataclass
+class _Round:
+    decision: int | None = None
+    tx: dict[int, bytes] = field(default_factory=dict)
+    rx: dict[int, bytes] = field(default_factory=dict)
+    state: dict[int, bytes] = field(default_factory=dict)
+
+
+def verify(trace: Trace) -> dict:
+    """{"rounds": verified, "of": the run's rounds, "complete": bool, "messages": {...}}.
+
+    Raises NotVerified naming the first difference, or what is missing or altered. A config
+    edited after the run shows as "config altered" when the summary is there to tell; in a
+    killed run (no summary) it shows as its first differing message.
+    """
+    cfg = _config(trace)
+    try:
+        return _replay(trace, cfg)
+    except TraceError as e:
+        raise NotVerified(f"the recording is damaged: {e}") from None
+    except NotVerified as e:
+        if e.k is not None and trace.summary is not None and not _reproduces(trace, cfg):
+            err = NotVerified(f"config altered: the recorded config and decisions do not "
+                              f"reproduce the recorded summary (first difference: {e})")
+            err.k, err.player, err.field = e.k, e.player, e.field
+            raise err from None
+        raise
+
+
+def _reproduces(trace: Trace, cfg: Config) -> bool:
+    """Whether config + recorded decisions give the recorded outcome.
+
+    The re-run depends on nothing else, so a corrupt message leaves this true, while a config
+    that is not the one that ran makes it false.
+    """
+    from .simulate import simulate
+
+    res = simulate(cfg, trace.rounds, jammed=trace.decisions() != wire.DELIVERED)
+    return all(trace.summary.get(key) == res[key] for key in SUMMARY_FIELDS)
+
+
+def _replay(trace: Trace, cfg: Config) -> dict:
+    rounds, n = trace.rounds, cfg.n
+    jammed = cfg.jammed(rounds)
+    finished = trace.summary is not None
+    team = Players(cfg.game, cfg.graph, cfg.algo, range(n))
+    nbrs = [[l + 1 for l in cfg.graph.neighbours(i)] for i in range(n)]
+    counts = {"tx": 0, "rx": 0, "state": 0, "round": 0}
+    verified, rounds_in = 0, _rounds(trace, cfg)
+    for k, r in rounds_in:
+        if k >= rounds:
+            raise NotVerified(f"recorded, but the run has {rounds} rounds", k)
+        gaps: list[tuple[str, int | None]] = []
+        q = team.encode(k)
+        d = r.decision
+        # In real time a player may miss a round's deadline altogether: no tx, round incomplete.
+        _compare(k, "tx", r.tx, {i: wire.tx(i, k, q[i - 1].tolist()) for i in range(1, n + 1)},
+                 gaps if d != wire.INCOMPLETE else None)
+        if d is None:
+            gaps.append(("the medium's decision", None))
+        else:
+            if (d == wire.JAMMED) != bool(jammed[k]):
+                raise NotVerified(
+                    f"the medium's decision is {wire.DECISIONS[d]}, but the config's DoS schedule "
+                    f"{'jams' if jammed[k] else 'does not jam'} k*Delta = {k * cfg.Delta:g} s "
+                    "(schedule altered?)", k, field="round")
+            delivered = d == wire.DELIVERED
+            # the medium forwards to each player its neighbours' messages, or nothing (None)
+            rx = {i: wire.rx(k, [[l, q[l - 1].tolist()] for l in nbrs[i - 1]] if delivered else None)
+                  for i in range(1, n + 1)}
+            _compare(k, "rx", r.rx, rx, gaps)
+            team.step(k, q if delivered else None)
+            _compare(k, "state", r.state, {i: _state(team, i, k) for i in range(1, n + 1)}, gaps)
+        if gaps:
+            what, who = gaps[0]
+            if finished:
+                raise NotVerified(f"no {what} recorded", k, who)
+            _tail(k, rounds_in)  # a killed run: the rounds it holds are what it has
+            break
+        for kind in ("tx", "rx", "state"):
+            counts[kind] += len(getattr(r, kind))
+        counts["round"] += 1
+        verified = k + 1
+    if finished:
+        if verified < rounds:
+            raise NotVerified(f"the recording ends after round {verified - 1}; the run had "
+                              f"{rounds} rounds", verified)
+        _check_summary(trace, cfg, team, rounds)
+    return {"rounds": verified, "of": rounds, "complete": finished, "messages": counts}
+
+
+def _config(trace: Trace) -> Config:
+    """The recorded config and schedule, checked against each other and the summary."""
+    if CONFIG not in trace.metadata:
+        raise NotVerified(f"the recording has no config ({CONFIG} metadata is missing)")
+    if DOS not in trace.metadata:
+        raise NotVerified(f"the recording has no DoS schedule ({DOS} metadata is missing)")
+    try:
+        cfg = trace.config
+        meta = trace.metadata[CONFIG]
+        trace.rounds, trace.intervals  # noqa: B018 (readable, or TraceError)
+    except TraceError as e:
+        raise NotVerified(f"the recorded config is unusable: {e}") from None
+    for key, value in (("Delta", repr(cfg.Delta)), ("seed", str(cfg.dos.get("seed")))):
+        if meta.get(key) != value:
+            raise NotVerified(f"config altered: {CONFIG} says {key} = {meta.get(key)}, its TOML "
+                              f"says {value}", field=key)
+    if meta.get("mode") not in ("lockstep", "realtime"):
+        raise NotVerified(f"config altered: mode {meta.get('mode')!r}", field="mode")
+    recorded, derived = trace.intervals, cfg.schedule.intervals()
+    if recorded != derived:
+        q = next((q for q, (a, b) in enumerate(zip(recorded, derived)) if a != b),
+                 min(len(recorded), len(derived)))
+        raise NotVerified(f"schedule altered: the recorded DoS intervals ({len(recorded)}) differ "
+                          f"from the config's [dos] ({len(derived)}), first at interval {q + 1}",
+                          field="intervals")
+    s = trace.summary
+    if s is not None:
+        ref = {"rounds": trace.rounds, "x_star": [float(v) for v in cfg.game.x_star],
+               "bits_per_round": bits_per_round(cfg), "seed": cfg.dos.get("seed")}
+        for key in ref:
+            if s.get(key) != ref[key]:
+                raise NotVerified(f"config altered: the summary's {key} is {s.get(key)}, the "
+                                  f"config's is {ref[key]}", field=key)
+    return cfg
+
+
+def _rounds(trace: Trace, cfg: Config):
+    """(k, _Round) for k = 0, 1, ...: messages grouped by round, in about round order."""
+    n, R = cfg.n, cfg.algo.R
+    buf: dict[int, _Round] = {}
+    top, nxt = -1, 0
+    for m in trace.messages(("tx", "rx", "state", "round")):
+        k, i = _round_of(m, n, R)
+        if k < nxt:
+            raise NotVerified(f"{m.kind} recorded more than {LAG} rounds late", k, i)
+        r = buf.setdefault(k, _Round())
+        if m.kind == "round":
+            if r.decision is not None:
+                raise NotVerified("the medium's decision is recorded twice", k, field="round")
+            r.decision = wire.decode_round(m.data)[1]
+        else:
+            slot = getattr(r, m.kind)
+            if i in slot:
+                raise NotVerified(f"{m.kind} recorded twice", k, i, m.kind)
+            slot[i] = m.data
+        top = max(top, k)
+        while nxt < top - LAG:
+            yield nxt, buf.pop(nxt, _Round())
+            nxt += 1
+    while nxt <= top:
+        yield nxt, buf.pop(nxt, _Round())
+        nxt += 1
+
+
+def _round_of(m: Msg, n: int, R: int) -> tuple[int, int | None]:
+    try:
+        if m.kind == "tx":
+            i, k, _ = wire.decode_tx(m.data, n, R)
+            if i != m.player:
+                raise wire.WireError(f"sender {i} on the key of player {m.player}")
+        elif m.kind == "rx":
+            k, i = wire.decode_rx(m.data, n, R)[0], m.player
+        elif m.kind == "round":
+            k, i = wire.decode_round(m.data)[0], None
+        else:
+            st = json.loads(m.data)
+            k, i = st["k"], st["id"]
+            if i != m.player or not isinstance(k, int):
+                raise wire.WireError(f"state of player {i} on the key of player {m.player}")
+    except (wire.WireError, ValueError, KeyError, TypeError) as e:
+        raise NotVerified(f"{m.topic} message #{m.sequence} is malformed ({e})", player=m.player,
+                          field=m.kind) from None
+    if i is not None and not 1 <= i <= n:
+        raise NotVerified(f"{m.topic}: no player {i} in a run of {n}", field=m.kind)
+    return k, i
+
+
+def _state(team: Players, i: int, k: int) -> bytes:
+    p = i - 1
+    st = wire.state(i, k, team.x[p], team.theta[p], team.successes[p], team.max_abs_q_x[p],
+                    team.max_abs_q_y[p], team.saturations[p])
+    return json.dumps(wire.decode_state(st)).encode()  # as the recorder writes it
+
+
+def _compare(k: int, kind: str, got: dict[int, bytes], want: dict[int, bytes], gaps) -> None:
+    """Raise at the first player whose recorded bytes differ; note missing ones in gaps."""
+    if gaps is not None:
+        gaps.extend((f"{kind} of player {i}", i) for i in sorted(want) if i not in got)
+    i = next((i for i in sorted(want) if i in got and got[i] != want[i]), None)
+    if i is None:
+        return
+    fld, rec, rerun = _field(kind, got[i], want[i])
+    raise NotVerified(f"{kind} {fld} is {rec} in the recording, {rerun} in the re-run", k, i,
+                      f"{kind}.{fld}")
+
+
+def _field(kind: str, got: bytes, want: bytes) -> tuple[str, object, object]:
+    """The first differing field: Q_i (x component) or Q_i,j (y component), or a state field."""
+    if kind == "state":
+        a, b = json.loads(got), json.loads(want)
+        f = next((f for f in wire.STATE_FIELDS if a.get(f) != b.get(f)), "bytes")
+        return f, a.get(f, "absent"), b.get(f)
+    a, b = wire.unpack(got), wire.unpack(want)
+    if kind == "tx":
+        return _q_diff(a[0], a[2], b[2]) if _same_shape(a, b) else ("message", a, b)
+    if a[1] is None or b[1] is None or a[0] != b[0] or len(a[1]) != len(b[1]):
+        return "bundle", _bundle(a), _bundle(b)
+    for (la, qa), (lb, qb) in zip(a[1], b[1]):
+        if la != lb or len(qa) != len(qb):
+            return "bundle", _bundle(a), _bundle(b)
+        if qa != qb:
+            f, x, y = _q_diff(la, qa, qb)
+            return f"{f} (from player {la})", x, y
+    return "bytes", got.hex(), want.hex()
+
+
+def _same_shape(a, b) -> bool:
+    return (isinstance(a, list) and len(a) == 3 and a[:2] == b[:2] and isinstance(a[2], list)
+            and len(a[2]) == len(b[2]))
+
+
+def _q_diff(l: int, qa: list, qb: list) -> tuple[str, object, object]:
+    j = next(j for j in range(len(qb)) if qa[j] != qb[j]) + 1
+    return (f"Q_{l}" if j == l else f"Q_{l},{j}"), qa[j - 1], qb[j - 1]
+
+
+def _bundle(m) -> str:
+    return "jammed (None)" if m[1] is None else f"round {m[0]}, {len(m[1])} entries"
+
+
+def _tail(k: int, rounds_in) -> None:
+    """A killed run ends in at most two partial rounds; anything later is a gap."""
+    for j, r in rounds_in:
+        if j > k + 1 and (r.tx or r.rx or r.state or r.decision is not None):
+            raise NotVerified(f"recorded, but round {k} is incomplete", j)
+
+
+def _check_summary(trace: Trace, cfg: Config, team: Players, rounds: int) -> None:
+    s = trace.summary
+    ref = summary(cfg, rounds, team.x, team.theta[0], int(team.successes[0]), team.max_abs_q_x,
+                  team.max_abs_q_y, team.saturations, 1.0)
+    for key in SUMMARY_FIELDS:
+        if s.get(key) != ref[key]:
+            raise NotVerified(f"summary: {key} is {s.get(key)} in the recording, {ref[key]} in the "
+                              "re-run", field=f"summary.{key}")
+

@@ -1,0 +1,35 @@
+"""The unquantized reference of Fig. 4: Algorithm 1 with exact values on the wire.
+
+The same game, graph, gains and DoS holds, but y_ij and x_j themselves are used in eq. (6)
+instead of their decoded estimates: no encoders, no theta, no saturation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .game import Game
+from .graph import Graph
+from .player import Algorithm
+
+
+def unquantized(game: Game, graph: Graph, algo: Algorithm, delivered: np.ndarray) -> np.ndarray:
+    """x(k) for k = 0 .. len(delivered): row k is the actions before round k.
+
+    Y[i] is player i's vector: Y[i, i] = x_i, Y[i, j] = y_ij, the layout of players.Players.
+    """
+    n = game.n
+    A, L = graph.A, graph.laplacian
+    own = np.eye(n, dtype=bool)
+    Y = np.zeros((n, n))
+    Y[own] = game.x0
+    xs = np.empty((len(delivered) + 1, n))
+    xs[0] = game.x0
+    for k, ok in enumerate(delivered):
+        if ok:  # k not in H_q; under DoS u = 0 and sigma = 0: everything holds
+            grad = game.b + (game.M * Y).sum(axis=1)  # df_i/dx_i(x_i, y_-i), eq. (5)
+            # sum_l a_il (y_ij - y_lj) + a_ij (y_ij - x_j)   (eq. (6a), exact values)
+            cons = L @ Y + A * (Y - np.diag(Y)[None, :])
+            Y = np.where(own, Y - algo.delta * grad[:, None], Y - algo.h * cons)
+        xs[k + 1] = Y[own]
+    return xs
