@@ -1,8 +1,10 @@
-"""Emulation speed: lockstep rounds/s (N = 5 paper, N = 10 and 20 ring) and real-time tick
-lateness at Delta = 10 ms, each a real `qnash up` (router, coordinator, jammer, N players), against the
-bus's own floor (bench/floor.py) measured in the same run.
+"""Emulation speed against the bus's own floor (bench/floor.py), measured in the same run.
 
-    python bench/emulation.py [--rounds K] [--rt-rounds K]
+Each line is a real `qnash up` (router, coordinator, jammer, N players: separate processes):
+lockstep rounds/s and the round time as a multiple of the ping-pong round trip, the CPU
+time each process spent per round, and in real time the tick lateness and late rounds.
+
+    python bench/emulation.py [--rounds K] [--rt-rounds K] [--quick]
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import subprocess
 import sys
 import tempfile
@@ -21,45 +24,67 @@ sys.path.insert(0, str(ROOT))
 from bench.simulate import ring_config  # noqa: E402
 
 
-def up(config: Path, rounds: int, *flags) -> dict:
+def up(config: Path, rounds: int | None, *flags) -> dict:
     with tempfile.TemporaryDirectory() as d:
-        p = subprocess.run([sys.executable, "-m", "qnash", "up", str(config), "--rounds", str(rounds),
-                            "--out", f"{d}/bench.mcap", "--json", *flags], cwd=ROOT,
-                           capture_output=True, text=True)
+        p = subprocess.run([sys.executable, "-m", "qnash", "up", str(config), "--out",
+                            f"{d}/bench.mcap", "--json", *flags]
+                           + (["--rounds", str(rounds)] if rounds else []),
+                           cwd=ROOT, capture_output=True, text=True)
     if p.returncode:
         raise SystemExit(f"qnash up failed: {p.stderr.strip().splitlines()[-1:]}")
     return json.loads(p.stdout)
 
 
+def cpu_line(r: dict) -> str:
+    """CPU us per round: each role (players: mean of all)."""
+    k, c = r["rounds"], r["cpu_s"]
+    players = [v for name, v in c.items() if name.startswith("player")]
+    parts = [f"{role} {c[role] / k * 1e6:.0f}" for role in ("router", "coordinator", "jammer")]
+    parts.append(f"player {sum(players) / len(players) / k * 1e6:.0f} (x{len(players)})")
+    return "    CPU us/round: " + ", ".join(parts)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--rounds", type=int, default=5000)
-    ap.add_argument("--rt-rounds", type=int, default=2000)
+    ap.add_argument("--rounds", type=int, default=5000, help="rounds of the no-DoS and ring runs")
+    ap.add_argument("--rt-rounds", type=int, default=10000, help="rounds of the real-time runs")
+    ap.add_argument("--quick", action="store_true", help="paper.toml for 20,000 rounds, not all")
     a = ap.parse_args()
-    print(f"# {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
+    print(f"# {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+          f"load average {os.getloadavg()[0]:.1f}")
     from bench.floor import measure
 
     floor = measure()
     rtt = floor["rtt_p50_us"]
-    print(f"floor: ping-pong round trip p50 {rtt:.0f} us (two hops; ceiling {1e6 / rtt:.0f} rounds/s)")
-    print(f"{'run':<28} {'rounds':>7} {'rounds/s':>9} {'ms/round':>9} {'round/RTT':>10}")
+    print(f"floor: ping-pong round trip p50 {rtt:.0f} us (two hops; ceiling {1e6 / rtt:.0f} "
+          "rounds/s)")
+    print(f"{'run':<32} {'rounds':>7} {'wall s':>7} {'rounds/s':>9} {'ms/round':>9} "
+          f"{'round/RTT':>10}")
     with tempfile.TemporaryDirectory() as d:
-        runs = [("N=5 paper.toml lockstep", ROOT / "configs/paper.toml"),
-                ("N=5 paper-nodos lockstep", ROOT / "configs/paper-nodos.toml")]
+        runs = [("N=5 paper.toml (98 % DoS)", ROOT / "configs/paper.toml",
+                 20000 if a.quick else None),
+                ("N=5 paper-nodos.toml", ROOT / "configs/paper-nodos.toml", a.rounds)]
         for n in (10, 20):
             p = Path(d) / f"ring{n}.toml"
             p.write_text(ring_config(n, a.rounds))
-            runs.append((f"N={n} ring lockstep", p))
-        for name, cfg in runs:
-            r = up(cfg, a.rounds, "--lockstep")
+            runs.append((f"N={n} ring, no DoS", p, a.rounds))
+        for name, cfg, rounds in runs:
+            r = up(cfg, rounds, "--lockstep")
             ratio = 1e6 / r["rounds_per_s"] / rtt
-            print(f"{name:<28} {a.rounds:>7} {r['rounds_per_s']:>9.0f} {1e3 / r['rounds_per_s']:>9.3f} "
-                  f"{ratio:>9.1f}x")
-        r = up(ROOT / "configs/paper.toml", a.rt_rounds, "--realtime")
-        lat = r["tick_lateness_ms"]
-        print(f"\nreal time, Delta = 10 ms, {a.rt_rounds} rounds: tick lateness p50 {lat['p50']:.3f} ms, "
-              f"p99 {lat['p99']:.3f} ms, max {lat['max']:.3f} ms; rounds dropped as late: "
-              f"{r['late_rounds']}")
+            print(f"{name:<32} {r['rounds']:>7} {r['wall_s']:>7.1f} {r['rounds_per_s']:>9.0f} "
+                  f"{1e3 / r['rounds_per_s']:>9.3f} {ratio:>9.1f}x")
+            print(cpu_line(r))
+        print("target: round time <= 2x the round trip; paper.toml (150,000 rounds) < 100 s")
+        fast = Path(d) / "delta1ms.toml"
+        fast.write_text(re.sub(r"(?m)^Delta = 0\.01", "Delta = 0.001",
+                               (ROOT / "configs/paper-nodos.toml").read_text()))
+        for delta, cfg in (("10 ms", ROOT / "configs/paper-nodos.toml"), ("1 ms", fast)):
+            r = up(cfg, a.rt_rounds, "--realtime")
+            lat = r["tick_lateness_ms"]
+            print(f"real time, Delta = {delta}, {a.rt_rounds} rounds: tick lateness p50 "
+                  f"{lat['p50']:.3f} ms, p99 {lat['p99']:.3f} ms, max {lat['max']:.3f} ms; "
+                  f"rounds dropped as late: {r['late_rounds']}")
+        print("target: Delta = 10 ms: p99 < 1 ms, no round dropped as late")
 
 
 if __name__ == "__main__":

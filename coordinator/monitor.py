@@ -15,6 +15,7 @@ import numpy as np
 import zenoh
 from rich.table import Table
 
+from players.process import BATCH
 from qnash import wire
 from qnash.config import ConfigError, parse
 
@@ -52,13 +53,14 @@ class View:
                 self._pace.popleft()
 
     def on_state(self, data: bytes) -> None:
-        st = wire.decode_state(data)
-        with self._lock:
-            self.first_t = self.first_t or time.monotonic()
-            self.states[st["id"]] = st
-            self._x.setdefault(st["k"], {})[st["id"]] = st["x"]
-            for old in [k for k in self._x if abs(k - st["k"]) > 16]:
-                del self._x[old]
+        for st in wire.decode_states(data):  # a player's batch, or one state (a replay)
+            with self._lock:
+                self.first_t = self.first_t or time.monotonic()
+                self.states[st["id"]] = st
+                self._x.setdefault(st["k"], {})[st["id"]] = st["x"]
+                # players report in batches of up to BATCH rounds, not in step
+                for old in [k for k in self._x if abs(k - st["k"]) > 4 * BATCH]:
+                    del self._x[old]
 
     def on_alive(self, sample) -> None:
         role = str(sample.key_expr).split("/alive/", 1)[-1]

@@ -5,6 +5,12 @@ in real time one tick every Delta; in lockstep a grant of `window` rounds ahead 
 round the medium closed, so the clock is never on a round's critical path (player -> medium
 -> player). It records every message into MCAP and, after the last round, tells everyone to
 stop and returns the summary.
+
+The medium sends it each round once, with the exact bytes it got and sent; players send
+their states in batches. What it recorded is also what a restarted player or jammer
+rebuilds from (the history and last queryables). A process that leaves is reported and
+waited for (or, with on_missing="stop", the run stops with a valid MCAP); when it is back,
+the clock repeats its last tick, which makes everyone resend what may have been lost.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ import json
 import sys
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -34,14 +41,14 @@ class CoordinatorError(RuntimeError):
 def run_coordinator(cfg: Config, rounds: int, mode: str = "lockstep", run: str = "default",
                     listen=None, connect=None, zenoh_config=None, out: Path | None = None,
                     wait_s: float = 60.0, idle_s: float = 30.0, window: int = 256,
-                    progress=None, log=None) -> dict:
+                    progress=None, log=None, on_missing: str = "wait") -> dict:
     log = log or (lambda m: print(m, file=sys.stderr, flush=True))
     out = out or Path("runs") / f"{run}.mcap"
     rec = Recorder(out, cfg, rounds, mode, run)
     try:
         with open_session(connect=connect, listen=listen, user_config=zenoh_config,
                           wait_s=wait_s) as session:
-            c = _Coordinator(session, cfg, rounds, mode, run, rec, log)
+            c = _Coordinator(session, cfg, rounds, mode, run, rec, log, on_missing)
             res = c.run(wait_s, idle_s, window, progress)
             res["mcap"] = str(out)
             rec.metadata("qnash.summary", {"json": json.dumps(res)})
@@ -54,33 +61,58 @@ def run_coordinator(cfg: Config, rounds: int, mode: str = "lockstep", run: str =
 
 class _Coordinator:
     def __init__(self, session: zenoh.Session, cfg: Config, rounds: int, mode: str, run: str,
-                 rec: Recorder, log):
+                 rec: Recorder, log, on_missing: str):
         self.s, self.cfg, self.rounds, self.mode, self.run_name = session, cfg, rounds, mode, run
-        self.rec, self.log, self.n = rec, log, cfg.n
+        self.rec, self.log, self.n, self.on_missing = rec, log, cfg.n, on_missing
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        n, R = cfg.n, cfg.algo.R
+        self.R = R
         reply = RunInfo(cfg, rounds, mode).reply()
         self._config = session.declare_queryable(
             wire.key(run, "config"), lambda q: q.reply(wire.key(run, "config"), reply))
-        self.inbox = session.declare_subscriber(wire.key(run, "**"), zenoh.handlers.FifoChannel(1 << 16))
+        # restarts ask what was recorded; answered in the main loop, after what came before
+        self.queries = session.declare_queryable(wire.key(run, "coordinator", "**"),
+                                                 zenoh.handlers.FifoChannel(256))
+        self.inbox = session.declare_subscriber(wire.key(run, "coordinator", "**"),
+                                                zenoh.handlers.FifoChannel(1 << 16))
         self.present: set[str] = set()
+        self._presence: deque = deque()  # (role, here?) from the liveliness thread
         self._alive = session.liveliness().declare_subscriber(
             wire.key(run, "alive", "**"), self._on_alive, history=True)
-        self.ticks = [session.declare_publisher(k) for k in wire.tick_keys(run, self.n)]
+        self.tick_keys = wire.tick_keys(run, n)
+        self.ticks = [session.declare_publisher(k) for k in self.tick_keys]
+        self._ticked: deque = deque()  # (k, t_ns) published by the ticker thread, to record
         self._wake_key = wire.key(run, "coordinator", "wake")
         self._token = session.liveliness().declare_token(wire.key(run, "alive", "coordinator"))
+        self.prefix = wire.key(run, "")
+        self.state_keys = {wire.state_key(run, i): i for i in range(1, n + 1)}
+        self.tx_keys = [wire.tx_key(run, i) for i in range(1, n + 1)]
+        self.rx_keys = [wire.rx_key(run, i) for i in range(1, n + 1)]
+        self.round_key = wire.round_key(run)
+        self.drops = wire.Drops(run)
+        self.dropped: dict[str, dict[str, dict[str, int]]] = {}  # at -> key -> reason -> count
         self.finals: dict[int, dict] = {}
         self.decisions = np.full(rounds, -1, dtype=np.int8)
+        self.recent: dict[int, bytes] = {}  # last round -> the medium's bundle that closed it
+        self.state_seen = np.zeros((n, rounds), dtype=bool)
         self.closed = -1  # the last round the medium closed
+        self.contiguous = -1  # every round up to this one is recorded
+        self.last_tick = -1
+        self.running, self.missing_since = False, None
         self.lateness: list[float] = []
-        self._stop = threading.Event()
 
     # -- threads that only publish: they wake the main loop, which alone touches the state
     def _on_alive(self, s):
         role = str(s.key_expr).split("/alive/", 1)[1]
-        (self.present.add if s.kind == zenoh.SampleKind.PUT else self.present.discard)(role)
-        self.s.put(self._wake_key, b"")
+        here = s.kind == zenoh.SampleKind.PUT
+        (self.present.add if here else self.present.discard)(role)
+        self._presence.append((role, here))
+        if not self._stop.is_set():  # a put racing the session's close fails it
+            self.s.put(self._wake_key, b"")
 
     def _heartbeat(self):
-        while not self._stop.wait(0.5):
+        while not self._stop.wait(0.1):
             self.s.put(self._wake_key, b"")
 
     def _ticker(self):
@@ -90,53 +122,187 @@ class _Coordinator:
             target = start + k * self.cfg.Delta
             while (now := time.perf_counter()) < target:
                 time.sleep(min(target - now, 0.002) if target - now > 0.0005 else 0)
-            self.tick(k)
+            self._publish_tick(k)
             self.lateness.append(time.perf_counter() - target)
             if self._stop.is_set():
                 return
 
-    def tick(self, k: int) -> None:
+    def _publish_tick(self, k: int) -> None:
+        self.last_tick = max(self.last_tick, k)
         data = wire.tick(k)
         for pub in self.ticks:
             pub.put(data)
+        self._ticked.append((k, time.time_ns()))
+
+    def tick(self, k: int) -> None:
+        self._publish_tick(k)
+        self._record_ticks()
+
+    def _record_ticks(self) -> None:
+        while self._ticked:
+            k, t = self._ticked.popleft()
+            data = wire.tick(k)
+            for key in self.tick_keys:
+                self.rec.record(key, "tick", data, t)
 
     # -- the main loop
+    def _drop(self, topic: str, reason: str, why: str) -> None:
+        self.drops.count(topic, reason)
+        self._count("coordinator", topic.removeprefix(self.prefix), reason, 1)
+        self.log(f"coordinator: dropped a message on {topic} ({why})")
+
+    def _count(self, at: str, key: str, reason: str, c: int) -> None:
+        d = self.dropped.setdefault(at, {}).setdefault(key, {})
+        d[reason] = d.get(reason, 0) + c
+
     def _handle(self, s) -> None:
         topic = str(s.key_expr)
-        kind = wire.kind_of(topic)
-        if not kind:
-            return
         data = s.payload.to_bytes()
         try:
-            if kind == "state":
-                st = wire.decode_state(data)
-                if st["k"] == self.rounds - 1:
-                    self.finals[st["id"]] = st
-            elif kind == "round":
-                k, code = wire.decode_round(data)
-                if 0 <= k < self.rounds:
-                    self.decisions[k] = code
-                    self.closed = max(self.closed, k)
-            self.rec.record(topic, kind, data)
+            if topic == self.round_key:
+                self._on_round(data)
+            elif topic in self.state_keys:
+                self._on_states(self.state_keys[topic], topic, data)
+            elif wire.kind_of(topic) == "drops":
+                at = topic.rsplit("/", 1)[1]
+                for key, reason, c in wire.decode_drops(data):
+                    self._count(at, key, reason, c)
+                    self.log(f"coordinator: {at} dropped {c} message(s) on {key} ({reason})")
+                self.rec.record(topic, "drops", data)
+            elif topic != self._wake_key:
+                raise wire.WireError(f"no such key {topic}")
         except wire.WireError as e:
-            self.log(f"coordinator: dropped a bad message on {topic} ({e})")
+            self._drop(topic, e.reason, str(e))
+        self._record_ticks()
+        if (d := self.drops.take()) is not None:
+            self.rec.record(wire.drops_key(self.run_name, "coordinator"), "drops", d)
+
+    def _on_round(self, data: bytes) -> None:
+        k, code, tx, rx, count = wire.decode_bundle(data, self.n)
+        end = k + count  # a lockstep stretch of DoS closes rounds k..end-1 at once
+        if end > self.rounds:
+            raise wire.WireError(f"round {end - 1} >= {self.rounds}", wire.OUT_OF_RANGE)
+        if k > self.last_tick:
+            raise wire.WireError(f"round {k} not started yet", wire.FUTURE)
+        if (self.decisions[k:end] != -1).any():
+            raise wire.WireError(f"round {k} already recorded", wire.DUPLICATE)
+        for i, (t, r) in enumerate(zip(tx, rx), start=1):
+            # the exact bytes the medium handled: they must be round k's, from / to i
+            if t is not None and wire.decode_tx(t, self.n, self.R)[:2] != (i, k):
+                raise wire.WireError(f"round {k}: tx of player {i} is not its round-{k} message")
+            rk, b, c = wire.decode_rx_range(r, self.n, self.R)
+            if rk != k or c != count or (b is None) != (code != wire.DELIVERED):
+                raise wire.WireError(f"round {k}: rx to player {i} does not match the decision")
+        for i in range(self.n):
+            if tx[i] is not None:
+                self.rec.record(self.tx_keys[i], "tx", tx[i])
+        if count > 1:  # the trace keeps one rx and one decision per round
+            rx = [wire.rx(j, None) for j in range(k, end)]
+            for j in range(count):
+                for key in self.rx_keys:
+                    self.rec.record(key, "rx", rx[j])
+                self.rec.record(self.round_key, "round", wire.round_(k + j, code))
+        else:
+            for i in range(self.n):
+                self.rec.record(self.rx_keys[i], "rx", rx[i])
+            self.rec.record(self.round_key, "round", wire.round_(k, code))
+        self.recent[end - 1] = data
+        self.decisions[k:end] = code
+        self.closed = max(self.closed, end - 1)
+        while self.contiguous + 1 < self.rounds and self.decisions[self.contiguous + 1] != -1:
+            self.contiguous += 1
+        for j in [j for j in self.recent if j < self.contiguous]:
+            del self.recent[j]  # memory stays flat: the file has it
+
+    def _on_states(self, i: int, topic: str, data: bytes) -> None:
+        for st in wire.decode_states(data):
+            k = st["k"]
+            if st["id"] != i:
+                self._drop(topic, wire.ID_MISMATCH, f"state of player {st['id']}")
+            elif not 0 <= k < self.rounds:
+                self._drop(topic, wire.OUT_OF_RANGE, f"state of round {k}")
+            elif k > self.last_tick:
+                self._drop(topic, wire.FUTURE, f"state of round {k}, not started yet")
+            elif self.state_seen[i - 1, k]:
+                self._drop(topic, wire.DUPLICATE, f"state of round {k} again")
+            else:
+                self.state_seen[i - 1, k] = True
+                self.rec.record_json(topic, "state", st)
+                if k == self.rounds - 1:
+                    self.finals[i] = st
+
+    def _answer(self, q) -> None:
+        """A restarted (or new) player or jammer asks what was recorded. Everything that
+        arrived before the question is taken in first, so the answer covers every round the
+        asker could have seen."""
+        while (s := self.inbox.try_recv()) is not None:
+            self._handle(s)
+        key = str(q.key_expr)
+        C = self.contiguous
+        if key == wire.last_key(self.run_name):
+            data = self.recent[C] if C >= 0 else b""
+        elif key.startswith(wire.history_key(self.run_name, "")) and key.rsplit("/", 1)[1].isdigit() \
+                and 1 <= (i := int(key.rsplit("/", 1)[1])) <= self.n:
+            seen = self.state_seen[i - 1, :C + 1]
+            state_k = int(np.argmin(seen)) - 1 if not seen.all() else C
+            rx: list[bytes | None] = [None] * (C + 1)  # read back from the recording itself
+            for data in self.rec.recorded(self.rx_keys[i - 1]):
+                k = wire.decode_rx(data, self.n, self.R)[0]
+                if k <= C:
+                    rx[k] = data
+            data = wire.history(C, state_k, rx)
+        else:
+            return
+        q.reply(key, data)
+
+    def _pump(self) -> None:
+        """One step of the main loop: a message, then any questions and presence changes."""
+        self._handle(self.inbox.recv())
+        while (q := self.queries.try_recv()) is not None:
+            self._answer(q)
+        while self._presence:
+            role, here = self._presence.popleft()
+            if self.running and role in self._needed():
+                self._changed(role, here)
+
+    def _needed(self) -> list[str]:
+        return [f"player/{i}" for i in range(1, self.n + 1)] + ["jammer"]
 
     def _missing(self) -> list[str]:
-        needed = [f"player/{i}" for i in range(1, self.n + 1)] + ["jammer"]
-        return [r for r in needed if r not in self.present]
+        return [r for r in self._needed() if r not in self.present]
+
+    def _changed(self, role: str, here: bool) -> None:
+        who = role.replace("/", " ")
+        if not here:
+            self.log(f"coordinator: {who} left with round {self.closed + 1} open")
+            if self.on_missing == "stop":
+                raise CoordinatorError(f"{who} left with round {self.closed + 1} open; stopped "
+                                       f"(--on-missing stop); the MCAP is valid up to here")
+            self.missing_since = self.missing_since or time.monotonic()
+        else:
+            self.log(f"coordinator: {who} is here again; repeating tick {self.last_tick}")
+            if not self._missing():
+                self.missing_since = None
+            if self.last_tick >= 0:
+                self.tick(self.last_tick)  # a repeated tick: resend what may have been lost
 
     def run(self, wait_s: float, idle_s: float, window: int, progress) -> dict:
-        hb = threading.Thread(target=self._heartbeat, daemon=True)
-        hb.start()
+        self._spawn(self._heartbeat)
         try:
             return self._run(wait_s, idle_s, window, progress)
         finally:
             self._stop.set()
+            for t in self._threads:
+                t.join()  # no put may race the session's close
+
+    def _spawn(self, target) -> None:
+        self._threads.append(threading.Thread(target=target, daemon=True))
+        self._threads[-1].start()
 
     def _run(self, wait_s, idle_s, window, progress) -> dict:
         t_wait, t_said = time.monotonic(), 0.0
         while missing := self._missing():
-            self._handle(self.inbox.recv())
+            self._pump()
             now = time.monotonic()
             if now - t_said >= 2.0:
                 self.log(f"coordinator: run {self.run_name!r} waiting for {', '.join(missing)}")
@@ -145,24 +311,29 @@ class _Coordinator:
                 raise CoordinatorError(f"gave up after {wait_s:g} s; missing: {', '.join(missing)}")
         self.log(f"coordinator: run {self.run_name!r}: all {self.n} players and the jammer are "
                  f"here; {self.rounds} rounds, {self.mode}")
+        self.running = True
 
         t0 = time.perf_counter()
         realtime = self.mode == "realtime"
         if realtime:
-            ticker = threading.Thread(target=self._ticker, daemon=True)
-            ticker.start()
+            self._spawn(self._ticker)
         else:
             granted = min(self.rounds - 1, window - 1)
             self.tick(granted)
         last, last_t, t_prog = self.closed, time.monotonic(), 0.0
         while self.closed < self.rounds - 1 or len(self.finals) < self.n:
-            self._handle(self.inbox.recv())
+            self._pump()
             if not realtime and granted < self.rounds - 1 and self.closed + window // 2 >= granted:
                 granted = min(self.rounds - 1, self.closed + window)
                 self.tick(granted)
             now = time.monotonic()
             if self.closed != last:
                 last, last_t = self.closed, now
+            elif self.missing_since is not None:
+                if now - self.missing_since > wait_s:
+                    raise CoordinatorError(
+                        f"gave up after waiting {wait_s:g} s for {', '.join(self._missing())} "
+                        f"with round {self.closed + 1} open")
             elif now - last_t > idle_s:
                 raise CoordinatorError(
                     f"no progress for {idle_s:g} s after round {self.closed}; missing: "
@@ -172,12 +343,15 @@ class _Coordinator:
                 t_prog = now
         wall = time.perf_counter() - t0
         if realtime:
-            ticker.join()
+            self._threads[-1].join()  # the ticker: its last tick closes the last deadline
+        self._record_ticks()
         return self._summary(wall)
 
     def stop_everyone(self, timeout: float = 5.0) -> None:
         """Tell every process to stop, and wait until they have left (or timeout)."""
-        self.tick(wire.STOP)
+        data = wire.tick(wire.STOP)
+        for pub in self.ticks:
+            pub.put(data)
         deadline = time.monotonic() + timeout
         while self.present - {"coordinator"} and time.monotonic() < deadline:
             time.sleep(0.01)
@@ -194,6 +368,7 @@ class _Coordinator:
         res["decisions"] = {name: int((self.decisions == code).sum())
                             for code, name in wire.DECISIONS.items()}
         res["messages"] = dict(self.rec.counts)
+        res["dropped"] = self.dropped
         if self.mode == "realtime":
             lat = np.array(self.lateness) * 1e3
             res["tick_lateness_ms"] = {"p50": float(np.percentile(lat, 50)),

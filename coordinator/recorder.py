@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
@@ -31,6 +32,8 @@ SCHEMAS = {
                              "theta": {"type": "number"}, "successes": _INT,
                              "max_abs_q_x": _INT, "max_abs_q_y": _INT, "saturations": _INT},
               "required": list(wire.STATE_FIELDS)},
+    "drops": {"title": "dropped messages [[key, reason, count], ...]", "type": "array",
+              "items": {"type": "array", "prefixItems": [{"type": "string"}, {"type": "string"}, _INT]}},
 }
 
 
@@ -63,10 +66,11 @@ class Recorder:
             ch = self._channels[topic] = self._w.register_channel(topic, enc, self._schema[kind])
         return ch
 
+    def record_json(self, topic: str, kind: str, obj) -> None:
+        self.record(topic, kind, json.dumps(obj).encode())
+
     def record(self, topic: str, kind: str, data: bytes, t_ns: int | None = None) -> None:
-        """kind: tick | tx | rx | round | state (state: wire bytes re-encoded as JSON)."""
-        if kind == "state":
-            data = json.dumps(wire.decode_state(data)).encode()
+        """kind: tick | tx | rx | round | drops (msgpack wire bytes) | state (JSON)."""
         t = time.time_ns() if t_ns is None else t_ns
         self._seq += 1
         self._w.add_message(self._channel(topic, kind), log_time=t, data=data, publish_time=t,
@@ -76,6 +80,20 @@ class Recorder:
         if now - self._last_flush >= self._flush_s:
             self._w.flush()
             self._last_flush = now
+
+    def recorded(self, topic: str) -> Iterator[bytes]:
+        """Every message recorded so far on `topic`, in order, read back from the file."""
+        from mcap.records import Message
+
+        from .trace import read_records
+
+        self._w.flush()
+        self._f.flush()
+        channel = self._channels.get(topic)
+        with open(self._f.name, "rb") as f:
+            for r in read_records(f):
+                if isinstance(r, Message) and r.channel_id == channel:
+                    yield r.data
 
     def metadata(self, name: str, data: dict[str, str]) -> None:
         self._w.add_metadata(name, data)

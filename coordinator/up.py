@@ -9,6 +9,7 @@ before it returns, also on Ctrl-C or when one of them fails.
 from __future__ import annotations
 
 import json
+import os
 import signal
 import socket
 import subprocess
@@ -25,8 +26,9 @@ def free_port() -> int:
 
 class Up:
     def __init__(self, config: Path, n: int, mode: str, rounds: int | None, out: Path, run: str,
-                 extra: list[str] = ()):
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+                 extra: list[str] = (), zenoh_configs: dict[str, Path] | None = None,
+                 endpoint: str | None = None):
+        self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
         q = [sys.executable, "-m", "qnash"]
         bus = ["--connect", self.endpoint, "--run", run]
         self.argv = {"router": q + ["router", "--listen", self.endpoint]}
@@ -36,31 +38,55 @@ class Up:
         self.argv["jammer"] = q + ["jammer", *bus]
         for i in range(1, n + 1):
             self.argv[f"player{i}"] = q + ["player", "--id", str(i), *bus]
+        for name, path in (zenoh_configs or {}).items():  # e.g. qnash.secure's, per role
+            if name in self.argv:
+                self.argv[name] += ["--zenoh-config", str(path)]
         self.procs: dict[str, subprocess.Popen] = {}
+        self.cpu_s: dict[str, float] = {}  # user + system CPU seconds of each exited process
 
     def start(self) -> None:
-        for name, argv in self.argv.items():
-            # own session: a Ctrl-C reaches `up` alone, which then stops everyone in order
-            self.procs[name] = subprocess.Popen(
-                argv, start_new_session=True, stdin=subprocess.DEVNULL,
-                stdout=subprocess.PIPE if name == "coordinator" else subprocess.DEVNULL)
+        for name in self.argv:
+            self._start(name)
+        pids = ", ".join(f"{name} {p.pid}" for name, p in self.procs.items())
+        print(f"qnash up: router on {self.endpoint}; pids: {pids}", file=sys.stderr, flush=True)
+
+    def _start(self, name: str) -> None:
+        # own session: a Ctrl-C reaches `up` alone, which then stops everyone in order
+        self.procs[name] = subprocess.Popen(
+            self.argv[name], start_new_session=True, stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE if name == "coordinator" else subprocess.DEVNULL)
+
+    def poll(self, name: str) -> int | None:
+        """Popen.poll, but reaping with wait4 to keep the process's CPU time."""
+        p = self.procs[name]
+        if p.returncode is None:
+            try:
+                pid, status, ru = os.wait4(p.pid, os.WNOHANG)
+            except ChildProcessError:
+                return p.poll()
+            if pid:
+                p.returncode = os.waitstatus_to_exitcode(status)
+                self.cpu_s[name] = ru.ru_utime + ru.ru_stime
+        return p.returncode
 
     def wait(self) -> str | None:
         """Until the coordinator exits; the name of a process that failed first, if any."""
-        coord = self.procs["coordinator"]
-        while coord.poll() is None:
-            for name, p in self.procs.items():
-                if name != "coordinator" and p.poll() not in (None, 0):
+        while self.poll("coordinator") is None:
+            if (code := self.poll("router")) is not None:
+                # the router holds no state: a new one on the same endpoint, and every
+                # session reconnects to it (what was in flight is resent or dropped whole)
+                self._start("router")
+                print(f"qnash up: the router exited (code {code}); restarted it, pid "
+                      f"{self.procs['router'].pid}", file=sys.stderr, flush=True)
+            for name in self.procs:
+                if name not in ("coordinator", "router") and self.poll(name) not in (None, 0):
                     return name
             time.sleep(0.05)
         # the coordinator said stop: the others exit by themselves
         deadline = time.monotonic() + 10
-        for name, p in self.procs.items():
-            if name != "router":
-                try:
-                    p.wait(max(0.1, deadline - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    pass
+        while time.monotonic() < deadline and any(
+                self.poll(name) is None for name in self.procs if name != "router"):
+            time.sleep(0.02)
         return None
 
     def stop(self) -> None:
@@ -68,27 +94,26 @@ class Up:
         order = [n for n in self.procs if n != "router"] + ["router"]
         for name in order:
             p = self.procs.get(name)
-            if p and p.poll() is None:
+            if p and self.poll(name) is None:
                 p.terminate()
         deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and any(self.poll(n) is None for n in order):
+            time.sleep(0.02)
         for name in order:
-            p = self.procs.get(name)
-            if p is None:
-                continue
-            try:
-                p.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+            if self.poll(name) is None:
+                self.procs[name].kill()
+                while self.poll(name) is None:
+                    time.sleep(0.01)
 
     def exit_codes(self) -> dict[str, int | None]:
         return {name: p.returncode for name, p in self.procs.items()}
 
 
 def up(config: Path, n: int, mode: str, rounds: int | None, out: Path, run: str = "default",
-       extra: list[str] = ()) -> tuple[int, dict | None, str]:
+       extra: list[str] = (), zenoh_configs: dict[str, Path] | None = None,
+       endpoint: str | None = None) -> tuple[int, dict | None, str]:
     """Returns (exit code, summary or None, a one-line reason when it failed)."""
-    u = Up(config, n, mode, rounds, out, run, extra)
+    u = Up(config, n, mode, rounds, out, run, extra, zenoh_configs, endpoint)
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     failed = None
     try:
@@ -108,6 +133,7 @@ def up(config: Path, n: int, mode: str, rounds: int | None, out: Path, run: str 
         return codes["coordinator"], None, f"the coordinator exited with code {codes['coordinator']}"
     res = json.loads(coord_out.decode().strip().splitlines()[-1])
     res["exit_codes"] = codes
+    res["cpu_s"] = {name: round(c, 3) for name, c in u.cpu_s.items()}
     bad = [k for k, c in codes.items() if k != "router" and c != 0]
     return (1 if bad else 0), res, (f"{', '.join(bad)} did not exit cleanly" if bad else "")
 

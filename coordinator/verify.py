@@ -13,6 +13,7 @@ import json
 from dataclasses import dataclass, field
 
 from players import Players
+from players.process import BATCH
 from qnash import wire
 from qnash.config import Config
 
@@ -91,9 +92,11 @@ def _replay(trace: Trace, cfg: Config) -> dict:
         gaps: list[tuple[str, int | None]] = []
         q = team.encode(k)
         d = r.decision
-        # In real time a player may miss a round's deadline altogether: no tx, round incomplete.
+        # A round that is not delivered may lack tx: in real time a player can miss the
+        # deadline altogether; in lockstep a stretch of DoS is closed once its first round's
+        # tx are in, so the later rounds' were never sent. Those that were must match.
         _compare(k, "tx", r.tx, {i: wire.tx(i, k, q[i - 1].tolist()) for i in range(1, n + 1)},
-                 gaps if d != wire.INCOMPLETE else None)
+                 gaps if d not in (wire.INCOMPLETE, wire.JAMMED) else None)
         if d is None:
             gaps.append(("the medium's decision", None))
         else:
@@ -268,9 +271,10 @@ def _bundle(m) -> str:
 
 
 def _tail(k: int, rounds_in) -> None:
-    """A killed run ends in at most two partial rounds; anything later is a gap."""
+    """A run killed or stopped early ends in partial rounds: the medium's last two, and the
+    players' states, sent in batches of up to BATCH rounds; anything later is a gap."""
     for j, r in rounds_in:
-        if j > k + 1 and (r.tx or r.rx or r.state or r.decision is not None):
+        if j > k + 2 + BATCH and (r.tx or r.rx or r.state or r.decision is not None):
             raise NotVerified(f"recorded, but round {k} is incomplete", j)
 
 

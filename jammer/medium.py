@@ -4,72 +4,171 @@ For each round it collects every player's integers, then either forwards to each
 one bundle holding only its neighbours' messages, or drops the round for everyone: when the
 DoS schedule covers k*Delta, or when the round is still incomplete at its deadline (the
 next tick, in real time). Rounds are atomic, so theta stays synchronised in every player.
+
+`Medium` is that rule with no network (messages in, messages out); `run_jammer` puts it on
+Zenoh. A restarted jammer resumes after the last round the coordinator recorded.
 """
 
 from __future__ import annotations
 
 import sys
+from dataclasses import dataclass, field
 
+import numpy as np
 import zenoh
 
 from qnash import wire
-from qnash.bus import open_session, watch_coordinator
-from qnash.runinfo import fetch
+from qnash.bus import check_absent, open_session, watch_coordinator
+from qnash.config import Config
+from qnash.runinfo import fetch, query
+
+
+# at most this many jammed rounds per notice: keeps the trace in round order within what a
+# reader buffers (the players' states of a stretch are recorded after its decisions)
+STRETCH = 1024
 
 
 class JammerError(RuntimeError):
     pass
 
 
+@dataclass
+class Closed:
+    """A round the medium closed: what each player gets, and the bundle for the recorder."""
+    k: int
+    rx: list[bytes]  # per player 1..N
+    bundle: bytes
+
+
+@dataclass
+class Medium:
+    cfg: Config
+    rounds: int
+    run: str
+    realtime: bool
+    k: int = 0  # the open round
+    ticked: int = -1
+    last: Closed | None = None
+    drops: wire.Drops = field(init=False)
+
+    def __post_init__(self):
+        n = self.n = self.cfg.n
+        self.R = self.cfg.algo.R
+        self.jammed = self.cfg.jammed(self.rounds)
+        # the first round >= k that is not jammed: a lockstep medium closes a stretch of DoS
+        # in one notice, once every player has sent its first round (nothing flows in it)
+        free = np.flatnonzero(~self.jammed)
+        self._free = np.append(free, self.rounds)
+        self.neighbours = [[l + 1 for l in self.cfg.graph.neighbours(i)] for i in range(n)]
+        self.tx_keys = [wire.tx_key(self.run, i) for i in range(1, n + 1)]
+        self.tick_key = wire.key(self.run, "medium", "tick")
+        self.drops = wire.Drops(self.run)
+        self.got: dict[int, tuple[list[int], bytes]] = {}  # round k's messages by sender
+
+    def resume(self, last_bundle: bytes | None) -> Closed | None:
+        """Continue after the last round the coordinator recorded; returns it to resend,
+        since some players may not have got it."""
+        if last_bundle is None:
+            return None
+        k, code, _, rx, count = wire.decode_bundle(last_bundle, self.n)
+        self.k, self.last = k + count, Closed(k, rx, last_bundle)
+        return self.last
+
+    def on_message(self, topic: str, data: bytes) -> list[Closed] | None:
+        """The rounds this message closes (in order); None means stop."""
+        try:
+            if topic == self.tick_key:
+                g = wire.decode_tick(data)
+                if g == wire.STOP:
+                    return None
+                if g > self.rounds:  # tick `rounds` is real time's last deadline
+                    raise wire.WireError(f"tick: round {g} > {self.rounds}", wire.OUT_OF_RANGE)
+                if g <= self.ticked:
+                    # a repeated tick: something may have been lost (a process came back)
+                    return [self.last] if self.last else []
+                self.ticked = g
+            else:
+                self._on_tx(topic, data)
+        except wire.WireError as e:
+            self.drops.count(topic, e.reason)
+            return []
+        return self._close()
+
+    def _on_tx(self, topic: str, data: bytes) -> None:
+        i, k, q = wire.decode_tx(data, self.n, self.R)
+        if topic != self.tx_keys[i - 1]:
+            raise wire.WireError(f"sender id {i} does not match {topic}", wire.ID_MISMATCH)
+        if k != self.k:
+            # players cannot be ahead of the medium: a later round is forged or corrupt
+            raise wire.WireError(f"tx: round {k}, open round {self.k}",
+                                 wire.STALE if k < self.k else wire.FUTURE)
+        if k >= self.rounds:  # the run is over: there is no round k
+            raise wire.WireError(f"tx: round {k} >= {self.rounds}", wire.OUT_OF_RANGE)
+        if i in self.got:
+            if self.got[i][1] != data:
+                raise wire.WireError(f"tx: a second, different message from {i}", wire.DUPLICATE)
+            return  # the same message resent after an outage: nothing new
+        self.got[i] = (q, data)
+
+    def _close(self) -> list[Closed]:
+        out = []
+        while self.k < self.rounds:
+            k, got = self.k, self.got
+            complete = len(got) == self.n
+            if not complete and not (self.realtime and self.ticked > k):
+                break
+            count = 1
+            if self.jammed[k] and not self.realtime:
+                count = min(STRETCH, int(self._free[np.searchsorted(self._free, k)]) - k)
+            if self.jammed[k] or not complete:
+                rx = [wire.rx(k, None, count)] * self.n
+                code = wire.JAMMED if self.jammed[k] else wire.INCOMPLETE
+            else:
+                rx = [wire.rx(k, [[l, got[l][0]] for l in nbrs]) for nbrs in self.neighbours]
+                code = wire.DELIVERED
+            tx = [got[i][1] if i in got else None for i in range(1, self.n + 1)]
+            self.last = Closed(k, rx, wire.bundle(k, code, tx, rx, count))
+            out.append(self.last)
+            self.k, self.got = k + count, {}
+        return out
+
+
 def run_jammer(run: str = "default", connect=None, zenoh_config=None, wait_s: float = 30.0) -> int:
     with open_session(connect=connect, user_config=zenoh_config, wait_s=wait_s) as session:
         info = fetch(session, run, wait_s)
-        cfg, rounds, n, R = info.cfg, info.rounds, info.cfg.n, info.cfg.algo.R
-        realtime = info.mode == "realtime"
-        jammed = cfg.jammed(rounds)
-        neighbours = [[l + 1 for l in cfg.graph.neighbours(i)] for i in range(n)]
+        check_absent(session, run, "jammer", "the jammer")
+        medium = Medium(info.cfg, info.rounds, run, info.mode == "realtime")
+        n = medium.n
         rx = [session.declare_publisher(wire.rx_key(run, i + 1)) for i in range(n)]
-        decision = session.declare_publisher(wire.round_key(run))
+        to_coordinator = session.declare_publisher(wire.round_key(run))
+        drops = session.declare_publisher(wire.drops_key(run, "jammer"))
         # every player's integers and the clock, in order, through one subscriber
         inbox = session.declare_subscriber(wire.key(run, "medium", "**"),
                                            zenoh.handlers.FifoChannel(4096))
+        last = query(session, wire.last_key(run), wait_s) or None
+        try:
+            resent = medium.resume(last)
+        except wire.WireError as e:
+            raise JammerError(f"the coordinator's last round is unreadable ({e})") from None
+        if resent:
+            print(f"jammer: resuming run {run!r} at round {medium.k}", file=sys.stderr)
+
+        def publish(closed: list[Closed]) -> None:
+            for c in closed:
+                # the recorder first: it then holds every round any player has got
+                to_coordinator.put(c.bundle)
+                for pub, data in zip(rx, c.rx):
+                    pub.put(data)
+
+        publish([resent] if resent else [])
         _token = session.liveliness().declare_token(wire.key(run, "alive", "jammer"))
         _watch = watch_coordinator(session, run, "jammer")
-        tick_key = wire.key(run, "medium", "tick")
-
-        pending: dict[int, dict[int, list]] = {}
-        k, ticked = 0, -1
         while True:
             s = inbox.recv()
-            topic, data = str(s.key_expr), s.payload.to_bytes()
-            try:
-                if topic == tick_key:
-                    g = wire.decode_tick(data)
-                    if g == wire.STOP:
-                        return 0
-                    ticked = max(ticked, g)
-                else:
-                    i, tk, q = wire.decode_tx(data, n, R)
-                    if topic != wire.tx_key(run, i):
-                        raise wire.WireError(f"sender id {i} does not match {topic}")
-                    if tk >= k:
-                        pending.setdefault(tk, {}).setdefault(i, q)
-            except wire.WireError as e:
-                print(f"jammer: dropped a bad message ({e})", file=sys.stderr)
-                continue
-            while k < rounds:
-                got = pending.get(k, {})
-                complete = len(got) == n
-                if not complete and not (realtime and ticked > k):
-                    break
-                if jammed[k] or not complete:
-                    for pub in rx:
-                        pub.put(wire.rx(k, None))
-                    code = wire.JAMMED if jammed[k] else wire.INCOMPLETE
-                else:
-                    for i, pub in enumerate(rx):
-                        pub.put(wire.rx(k, [[l, got[l]] for l in neighbours[i]]))
-                    code = wire.DELIVERED
-                decision.put(wire.round_(k, code))
-                pending.pop(k, None)
-                k += 1
+            closed = medium.on_message(str(s.key_expr), s.payload.to_bytes())
+            if closed is None:
+                return 0
+            publish(closed)
+            if (d := medium.drops.take()) is not None:
+                drops.put(d)
+                print(f"jammer: dropped a bad message on {s.key_expr}", file=sys.stderr)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -96,9 +97,36 @@ RunOpt = Annotated[str, typer.Option("--run", envvar="QNASH_RUN",
 ConnectOpt = Annotated[Optional[list[str]], typer.Option(
     "--connect", help="Zenoh endpoint of the router, e.g. tcp/10.0.0.1:7447 (repeatable; "
     "default tcp/127.0.0.1:7447).", show_default=False)]
+
+
+def _zenoh_config_file(path: Optional[Path]) -> Optional[Path]:
+    """A --zenoh-config that Zenoh cannot load is a usage error (one line, exit 2), found
+    before any retrying."""
+    if path is None:
+        return None
+    import re
+
+    import zenoh
+
+    try:
+        zenoh.Config.from_file(str(path))
+    except zenoh.ZError as e:
+        msg = re.sub(r" at \S+\.rs:\d+\.?$", "", str(e).strip())  # Zenoh's source location
+        where = re.search(r"--> (\d+):(\d+)", msg)
+        field = re.search(r'msg: "(.*?)(?:, expected one of .*)?", location: Some\(Location '
+                          r'\{ line: (\d+), column: (\d+)', msg)
+        if where and "=" in msg:  # a JSON5 syntax error: "line L, column C: expected ..."
+            msg = f"line {where[1]}, column {where[2]}: {msg.rsplit('=', 1)[1]}"
+        elif field:  # e.g. an unknown key
+            msg = f"line {field[2]}, column {field[3]}: {field[1]}"
+        raise typer.BadParameter(f"{path}: not a Zenoh config ({' '.join(msg.split())})")
+    return path
+
+
 ZenohOpt = Annotated[Optional[Path], typer.Option(
-    "--zenoh-config", help="Your own Zenoh JSON5 config (TLS, authentication, ...); "
-    "--connect/--listen still apply on top.", exists=True, dir_okay=False, show_default=False)]
+    "--zenoh-config", help="Your own Zenoh JSON5 config (TLS, authentication, endpoints, "
+    "...); --connect/--listen still apply on top.", exists=True, dir_okay=False,
+    show_default=False, callback=_zenoh_config_file)]
 WaitOpt = Annotated[float, typer.Option("--wait", min=0, help="Seconds to keep retrying the "
                                         "router and the coordinator at start.")]
 ModeOpt = Annotated[bool, typer.Option("--realtime/--lockstep", help="Tick every Delta "
@@ -107,11 +135,13 @@ ModeOpt = Annotated[bool, typer.Option("--realtime/--lockstep", help="Tick every
 
 def _bus_errors(fn):
     """Bus and run failures are one line and a non-zero exit, not a traceback."""
-    from qnash.bus import BusError
+    from qnash.bus import AlreadyPresent, BusError
     from qnash.runinfo import NoCoordinator
 
     try:
         return fn()
+    except AlreadyPresent as e:  # a second process claiming a role: bad input
+        _fail(f"qnash: {e}", 2)
     except (BusError, NoCoordinator) as e:
         _fail(f"qnash: {e}", 1)
     except RuntimeError as e:  # PlayerError, JammerError, CoordinatorError
@@ -140,14 +170,17 @@ def jammer(connect: ConnectOpt = None, run: RunOpt = "default", zenoh_config: Ze
 
 
 @app.command()
-def router(listen: Annotated[list[str], typer.Option("--listen", help="Endpoint(s) to listen on.")] = ["tcp/127.0.0.1:7447"],
+def router(listen: Annotated[Optional[list[str]], typer.Option(
+               "--listen", help="Endpoint(s) to listen on (default: those of the --zenoh-config "
+               "file, else tcp/127.0.0.1:7447).", show_default=False)] = None,
            zenoh_config: ZenohOpt = None) -> None:
     """A Zenoh router (a Python session in router mode): no zenohd to install."""
     import signal
     import threading
 
-    from qnash.bus import open_session
+    from qnash.bus import DEFAULT_ENDPOINT, open_session
 
+    listen = listen or _listen_of(zenoh_config) or [DEFAULT_ENDPOINT]
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
     signal.signal(signal.SIGINT, lambda *a: stop.set())
@@ -157,6 +190,26 @@ def router(listen: Annotated[list[str], typer.Option("--listen", help="Endpoint(
             print(f"qnash router listening on {', '.join(listen)}", file=sys.stderr, flush=True)
             stop.wait()
     _bus_errors(serve)
+
+
+class OnMissing(str, Enum):
+    wait = "wait"
+    stop = "stop"
+
+
+def _listen_of(zenoh_config: Optional[Path]) -> list[str]:
+    """The listen endpoints a Zenoh config file sets itself ([] if it leaves the default)."""
+    import json as j
+
+    import zenoh
+
+    if zenoh_config is None:
+        return []
+    mine = zenoh.Config.from_file(str(zenoh_config)).get_json("listen/endpoints")
+    if mine == zenoh.Config().get_json("listen/endpoints"):
+        return []
+    eps = j.loads(mine)
+    return list(eps.get("router", []) if isinstance(eps, dict) else eps)
 
 
 @app.command()
@@ -173,7 +226,12 @@ def coordinator(
     rounds: Annotated[Optional[int], typer.Option("--rounds", min=1, envvar="QNASH_ROUNDS",
                                                   help="Rounds to run (default: [run].rounds).")] = None,
     wait: Annotated[float, typer.Option("--wait", min=0, help="Seconds to wait for every "
-                                        "player and the jammer.")] = 60.0,
+                                        "player and the jammer, at start and when one leaves "
+                                        "during the run.")] = 60.0,
+    on_missing: Annotated[OnMissing, typer.Option(
+        "--on-missing", help="When a player or the jammer leaves during the run: 'wait' for it "
+        "to come back (a restarted player rebuilds its state from this recording), or 'stop' "
+        "the run at once with a valid MCAP (exit code 1).")] = OnMissing.wait,
     json: JsonOpt = False,
     progress: Annotated[bool, typer.Option("--progress", help="Progress bar on stderr.")] = False,
 ) -> None:
@@ -191,7 +249,8 @@ def coordinator(
     signal.signal(signal.SIGTERM, _interrupt)  # finish the MCAP on SIGTERM too
     with Progress(f"{mode} {config.name}", k, min_total=1 if progress else 10**18) as bar:
         res = _bus_errors(lambda: run_coordinator(cfg, k, mode, run, listen, connect, zenoh_config,
-                                                  out, wait, progress=bar.update))
+                                                  out, wait, progress=bar.update,
+                                                  on_missing=on_missing.value))
     if json:
         return output.emit_json(res)
     _print_summary(f"{mode} emulation of {config} (trace: {res['mcap']})", res)
@@ -203,14 +262,49 @@ def up(
     out: Annotated[Optional[Path], typer.Option("--out", help="MCAP file to write "
                                                 "(default runs/<config>.mcap).", show_default=False)] = None,
     json: JsonOpt = False,
+    secure: Annotated[bool, typer.Option("--secure", help="Zenoh enforces who may say what: "
+                                         "fresh random passwords for every process (no "
+                                         "credentials, no connection) and an access-control "
+                                         "policy on the router, so player I can publish only "
+                                         "as player I, only the jammer can deliver and only "
+                                         "the coordinator can tick or serve the config. The "
+                                         "files live in a private temporary directory, "
+                                         "removed at the end.")] = False,
+    secure_dir: Annotated[Optional[Path], typer.Option(
+        "--secure-dir", help="With --secure: write the files here instead, and keep them "
+        "(observer.json5 lets `qnash monitor --zenoh-config` watch).", file_okay=False,
+        show_default=False)] = None,
 ) -> None:
     """The whole emulation on this machine: a Zenoh router, the coordinator, the jammer and N
     players, each its own OS process; prints the summary and stops them all."""
+    import shutil
+    import tempfile
+
+    from coordinator.up import free_port
     from coordinator.up import up as run_up
 
     cfg = _load(config)
     out = out or Path("runs") / f"{config.stem}.mcap"
-    rc, res, why = run_up(config, cfg.n, "realtime" if realtime else "lockstep", rounds, out)
+    if secure_dir and not secure:
+        _fail("qnash up: error: --secure-dir needs --secure (see qnash up --help)")
+    files, endpoint, temp = None, None, None
+    if secure:
+        from .secure import write
+
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        where = secure_dir or (temp := Path(tempfile.mkdtemp(prefix="qnash-secure-")))
+        try:
+            files = write(where, "default", cfg.n, connect=[endpoint], listen=[endpoint])
+        except OSError as e:
+            _fail(f"qnash up: --secure: cannot write {where}: {e.strerror or e}", 1)
+        print(f"qnash up: --secure: credentials and access control in {where}"
+              + (" (removed at the end)" if temp else ""), file=sys.stderr, flush=True)
+    try:
+        rc, res, why = run_up(config, cfg.n, "realtime" if realtime else "lockstep", rounds, out,
+                              zenoh_configs=files, endpoint=endpoint)
+    finally:
+        if temp:
+            shutil.rmtree(temp, ignore_errors=True)
     if res is not None:
         if json:
             output.emit_json(res)
@@ -219,6 +313,50 @@ def up(
             print(f"  exit codes  {res['exit_codes']}")
     if rc:
         _fail(f"qnash up: {why}", rc)
+
+
+@app.command("secure")
+def secure_files(
+    dir: Annotated[Path, typer.Argument(help="Directory to write into (created private; keep "
+                                        "it out of the repository and the image).",
+                                        file_okay=False, metavar="DIR", show_default=False)],
+    config: Annotated[Path, typer.Option("--config", help="Run config (TOML): how many "
+                                         "players.", show_default=False)],
+    run: RunOpt = "default",
+    connect: Annotated[Optional[list[str]], typer.Option(
+        "--connect", help="Router endpoint written into the clients' files (repeatable; "
+        "default tcp/127.0.0.1:7447; --connect on their command line overrides it).",
+        show_default=False)] = None,
+    listen: Annotated[Optional[list[str]], typer.Option(
+        "--listen", help="Endpoint written into router.json5 (repeatable; default "
+        "tcp/127.0.0.1:7447; --listen on the command line overrides it).",
+        show_default=False)] = None,
+    router_dir: Annotated[Optional[str], typer.Option(
+        "--router-dir", help="Where the router will see DIR, e.g. /secure inside its "
+        "container (router.json5 names the password file by this path; default: DIR).",
+        show_default=False)] = None,
+    json: JsonOpt = False,
+) -> None:
+    """Write fresh per-run credentials and the access-control policy of `qnash up --secure`
+    for a hand-started or docker compose deployment: router.json5 (and passwords.txt) for
+    the router (or `qnash coordinator --listen`), USER.json5 for coordinator, jammer,
+    player1..N and observer; pass each to its process with --zenoh-config."""
+    from .secure import write
+
+    cfg = _load(config)
+    try:
+        files = write(dir, run, cfg.n, connect=connect, listen=listen, router_dir=router_dir)
+    except OSError as e:
+        _fail(f"qnash secure: cannot write {dir}: {e.strerror or e}", 1)
+    out = {"dir": str(dir), "run": run, "players": cfg.n,
+           "files": {k: str(v) for k, v in files.items()}}
+    if json:
+        return output.emit_json(out)
+    print(f"credentials and access control for run {run!r} ({cfg.n} players) in {dir}:")
+    for role, path in files.items():
+        print(f"  {role:<12} {path}")
+    print(f"e.g. qnash router --zenoh-config {files['router']}\n"
+          f"     qnash player --id 1 --run {run} --zenoh-config {files['player1']}")
 
 
 def _interrupt(signum, frame):

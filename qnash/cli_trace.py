@@ -6,7 +6,6 @@ of a running or replayed run). A bad file or flag is one line and exit code 2.
 
 from __future__ import annotations
 
-import os
 import signal
 import sys
 from pathlib import Path
@@ -27,15 +26,6 @@ McapArg = Annotated[Path, typer.Argument(
 
 def _wait(wait: float | None) -> float:
     return 5.0 if wait is None else wait
-
-
-def _native_stdout_to_stderr() -> None:
-    """Zenoh's (Rust) logger writes to file descriptor 1, which would break `--json`'s one
-    object on stdout: point fd 1 at stderr and keep the real stdout for Python alone."""
-    sys.stdout.flush()
-    ours = os.dup(1)
-    os.dup2(2, 1)
-    sys.stdout = os.fdopen(ours, "w", buffering=1)
 
 
 def _trace(cmd: str, path: Path):
@@ -139,7 +129,6 @@ def replay(
     except ValueError as e:
         _fail(f"qnash replay: {e}")
     signal.signal(signal.SIGTERM, _interrupt)  # a loop ends cleanly on SIGTERM, as on Ctrl-C
-    _native_stdout_to_stderr()
 
     def run():
         with open_session(connect=connect, user_config=zenoh_config, wait_s=_wait(wait)) as session:
@@ -251,7 +240,6 @@ def monitor(
     from qnash.bus import open_session
 
     signal.signal(signal.SIGTERM, _interrupt)
-    _native_stdout_to_stderr()
 
     def watch():
         with open_session(connect=connect, user_config=zenoh_config, wait_s=_wait(wait)) as s:

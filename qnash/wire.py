@@ -11,10 +11,18 @@ FIFO subscriber (ordered per sender, and no Python callback on the hot path):
                                    nothing came (DoS)
   qnash/RUN/player/I/tick          coordinator -> player I: [k]
                                    A tick [k] lets rounds up to k start; [-1] means stop.
-  qnash/RUN/coordinator/round      medium -> coordinator: [k, decision]: 0 delivered,
-                                   1 jammed by the schedule, 2 dropped as incomplete
-  qnash/RUN/coordinator/state/I    player I -> coordinator, after round k:
-                                   [I, k, x_i, theta, successes, max|Q_x|, max|Q_y|, saturations]
+  qnash/RUN/coordinator/round      medium -> coordinator, once per round: [k, decision,
+                                   [tx bytes of players 1..N or None], [rx bytes to 1..N]],
+                                   decision 0 delivered, 1 jammed by the schedule, 2 dropped
+                                   as incomplete; the exact bytes the medium got and sent
+  qnash/RUN/coordinator/state/I    player I -> coordinator, batches of its state after
+                                   rounds k: [I, [[k, x_i, theta, successes, max|Q_x|,
+                                   max|Q_y|, saturations], ...]]
+  qnash/RUN/coordinator/drops/WHO  a process's dropped messages: [[key, reason, count], ...]
+  qnash/RUN/coordinator/history/I  queryable (coordinator): what the medium sent player I so
+                                   far, to rebuild its state on a restart
+  qnash/RUN/coordinator/last       queryable (coordinator): the last round recorded, for a
+                                   restarted medium
   qnash/RUN/alive/ROLE             liveliness tokens: player/I, jammer, coordinator
 
 Player ids on the wire are 1-based, as in configs and the paper.
@@ -29,8 +37,17 @@ DELIVERED, JAMMED, INCOMPLETE = 0, 1, 2
 DECISIONS = {DELIVERED: "delivered", JAMMED: "jammed", INCOMPLETE: "incomplete"}
 
 
+# why a message was dropped (counted per key and reason, in the trace and the summary)
+MALFORMED, OUT_OF_RANGE, ID_MISMATCH = "malformed", "out_of_range", "id_mismatch"
+STALE, FUTURE, DUPLICATE, NON_NEIGHBOUR = "stale", "future", "duplicate", "non_neighbour"
+
+
 class WireError(ValueError):
-    """A malformed bus message."""
+    """A malformed bus message; .reason is one of the drop reasons above."""
+
+    def __init__(self, msg: str, reason: str = MALFORMED):
+        super().__init__(msg)
+        self.reason = reason
 
 
 def key(run: str, *parts) -> str:
@@ -58,13 +75,29 @@ def state_key(run, i):
     return key(run, "coordinator", "state", i)
 
 
+def history_key(run, i):
+    return key(run, "coordinator", "history", i)
+
+
+def last_key(run):
+    return key(run, "coordinator", "last")
+
+
+def drops_key(run, who: str):
+    """who: 'jammer' or 'player3'."""
+    return key(run, "coordinator", "drops", who)
+
+
+KINDS = ("tx", "rx", "tick", "round", "state", "drops")
+
+
 def kind_of(topic: str) -> str:
-    """tx | rx | tick | round | state, from a key of this run ('' for others)."""
+    """tx | rx | tick | round | state | drops, from a key of this run ('' for others)."""
     parts = topic.split("/")
     if len(parts) < 4:
         return ""
-    last = parts[-1] if parts[-1] in ("tx", "rx", "tick", "round", "state") else parts[-2]
-    return last if last in ("tx", "rx", "tick", "round", "state") else ""
+    last = parts[-1] if parts[-1] in KINDS else parts[-2]
+    return last if last in KINDS else ""
 
 
 pack = msgpack.Packer(use_bin_type=True).pack
@@ -92,33 +125,47 @@ def decode_tx(data: bytes, n: int, R: int) -> tuple[int, int, list[int]]:
         raise WireError("tx: expected [id, k, [N integers]]")
     i, k, q = m
     if not 1 <= i <= n:
-        raise WireError(f"tx: id {i} outside 1..{n}")
+        raise WireError(f"tx: id {i} outside 1..{n}", ID_MISMATCH)
     if k < 0:
-        raise WireError(f"tx: round {k} < 0")
-    if len(q) != n or not all(_int(v) and -R <= v <= R for v in q):
-        raise WireError(f"tx: expected {n} integers within [-{R}, {R}]")
+        raise WireError(f"tx: round {k} < 0", STALE)
+    if len(q) != n or not all(_int(v) for v in q):
+        raise WireError(f"tx: expected {n} integers")
+    if not all(-R <= v <= R for v in q):
+        raise WireError(f"tx: integers outside [-{R}, {R}]", OUT_OF_RANGE)
     return i, k, q
 
 
-def rx(k: int, bundle) -> bytes:
-    return pack([k, bundle])
+def rx(k: int, bundle, count: int = 1) -> bytes:
+    """Round k's delivery to one player; with count > 1 (lockstep), the notice that rounds
+    k .. k+count-1 are all over with nothing (a stretch of DoS closed in one message)."""
+    return pack([k, bundle] if count == 1 else [k, None, count])
 
 
 def decode_rx(data: bytes, n: int, R: int) -> tuple[int, list | None]:
+    return decode_rx_range(data, n, R)[:2]
+
+
+def decode_rx_range(data: bytes, n: int, R: int) -> tuple[int, list | None, int]:
+    """(k, bundle or None, count of rounds it closes)."""
     m = unpack(data)
-    if not (isinstance(m, list) and len(m) == 2 and _int(m[0]) and m[0] >= 0):
-        raise WireError("rx: expected [k, bundle or None]")
+    if not (isinstance(m, list) and len(m) in (2, 3) and _int(m[0]) and m[0] >= 0):
+        raise WireError("rx: expected [k, bundle or None] or [k, None, count]")
+    if len(m) == 3:
+        if not (m[1] is None and _int(m[2]) and m[2] >= 1):
+            raise WireError("rx: expected [k, None, count >= 1]")
+        return m[0], None, m[2]
     k, b = m
     if b is None:
-        return k, None
+        return k, None, 1
     if not isinstance(b, list):
         raise WireError("rx: bundle must be a list of [l, [N integers]]")
     for e in b:
         if not (isinstance(e, list) and len(e) == 2 and _int(e[0]) and 1 <= e[0] <= n
-                and isinstance(e[1], list) and len(e[1]) == n
-                and all(_int(v) and -R <= v <= R for v in e[1])):
-            raise WireError(f"rx: bundle entry must be [l in 1..{n}, {n} integers within +-{R}]")
-    return k, b
+                and isinstance(e[1], list) and len(e[1]) == n and all(_int(v) for v in e[1])):
+            raise WireError(f"rx: bundle entry must be [l in 1..{n}, {n} integers]")
+        if not all(-R <= v <= R for v in e[1]):
+            raise WireError(f"rx: integers outside [-{R}, {R}]", OUT_OF_RANGE)
+    return k, b, 1
 
 
 def tick(k: int) -> bytes:
@@ -133,14 +180,40 @@ def decode_tick(data: bytes) -> int:
 
 
 def round_(k: int, decision: int) -> bytes:
+    """The decision alone, as the trace records it on the round channel."""
     return pack([k, decision])
 
 
+def bundle(k: int, decision: int, tx_bytes: list, rx_bytes: list, count: int = 1) -> bytes:
+    """count > 1: rounds k .. k+count-1, all jammed, closed at once (tx: round k's)."""
+    return pack([k, decision, tx_bytes, rx_bytes] + ([count] if count > 1 else []))
+
+
 def decode_round(data: bytes) -> tuple[int, int]:
+    """(k, decision) of a round message: a bundle, or the recorded [k, decision]."""
     m = unpack(data)
-    if not (isinstance(m, list) and len(m) == 2 and _int(m[0]) and m[1] in DECISIONS):
-        raise WireError("round: expected [k, decision]")
+    if not (isinstance(m, list) and len(m) in (2, 4, 5) and _int(m[0]) and m[0] >= 0
+            and _int(m[1]) and m[1] in DECISIONS):
+        raise WireError("round: expected [k, decision, ...]")
     return m[0], m[1]
+
+
+def decode_bundle(data: bytes, n: int) -> tuple[int, int, list, list, int]:
+    """(k, decision, tx bytes or None per player, rx bytes per player, count of rounds)."""
+    m = unpack(data)
+    if isinstance(m, list) and len(m) == 5:
+        if not (_int(m[4]) and m[4] >= 2 and m[1] == JAMMED):
+            raise WireError("round: a stretch of rounds must be jammed, count >= 2")
+        count = m.pop()
+    else:
+        count = 1
+    if not (isinstance(m, list) and len(m) == 4 and _int(m[0]) and m[0] >= 0
+            and _int(m[1]) and m[1] in DECISIONS and isinstance(m[2], list) and len(m[2]) == n
+            and all(t is None or isinstance(t, bytes) for t in m[2])
+            and isinstance(m[3], list) and len(m[3]) == n
+            and all(isinstance(r, bytes) for r in m[3])):
+        raise WireError(f"round: expected [k, decision, [{n} tx bytes or None], [{n} rx bytes]]")
+    return m[0], m[1], m[2], m[3], count
 
 
 STATE_FIELDS = ("id", "k", "x", "theta", "successes", "max_abs_q_x", "max_abs_q_y", "saturations")
@@ -150,9 +223,89 @@ def state(i, k, x, theta, successes, mqx, mqy, sat) -> bytes:
     return pack([i, k, float(x), float(theta), int(successes), int(mqx), int(mqy), int(sat)])
 
 
+def _is_state(m) -> bool:
+    return (isinstance(m, list) and len(m) == len(STATE_FIELDS)
+            and all(_int(m[j]) for j in (0, 1, 4, 5, 6, 7))
+            and all(isinstance(m[j], float) for j in (2, 3)))
+
+
 def decode_state(data: bytes) -> dict:
     m = unpack(data)
-    if not (isinstance(m, list) and len(m) == len(STATE_FIELDS) and all(_int(m[j]) for j in (0, 1, 4, 5, 6, 7))
-            and all(isinstance(m[j], float) for j in (2, 3))):
+    if not _is_state(m):
         raise WireError("state: expected " + str(list(STATE_FIELDS)))
     return dict(zip(STATE_FIELDS, m))
+
+
+def state_entry(k, x, theta, successes, mqx, mqy, sat) -> list:
+    return [k, float(x), float(theta), int(successes), int(mqx), int(mqy), int(sat)]
+
+
+def states(i: int, entries: list[list]) -> bytes:
+    """A batch of player i's state entries (state_entry), in round order."""
+    return pack([i, entries])
+
+
+def decode_states(data: bytes) -> list[dict]:
+    """A batch [I, [[k, x, theta, ...], ...]] or a single state, as state dicts."""
+    m = unpack(data)
+    if _is_state(m):
+        return [dict(zip(STATE_FIELDS, m))]
+    if not (isinstance(m, list) and len(m) == 2 and _int(m[0]) and isinstance(m[1], list)):
+        raise WireError("state: expected [id, [[k, x, theta, ...], ...]]")
+    out = []
+    for e in m[1]:
+        full = [m[0], *e] if isinstance(e, list) else None
+        if not _is_state(full):
+            raise WireError("state: entry must be [k, x, theta, successes, max|Q_x|, "
+                            "max|Q_y|, saturations]")
+        out.append(dict(zip(STATE_FIELDS, full)))
+    return out
+
+
+def drops(entries: list[list]) -> bytes:
+    return pack(entries)
+
+
+def decode_drops(data: bytes) -> list[tuple[str, str, int]]:
+    m = unpack(data)
+    if not (isinstance(m, list) and all(
+            isinstance(e, list) and len(e) == 3 and isinstance(e[0], str)
+            and isinstance(e[1], str) and _int(e[2]) and e[2] > 0 for e in m)):
+        raise WireError("drops: expected [[key, reason, count], ...]")
+    return [tuple(e) for e in m]
+
+
+def history(closed: int, state_k: int, rx_bytes: list) -> bytes:
+    """Reply to player I: rounds 0..closed are recorded, its states up to state_k, and what
+    the medium sent it each round (rx bytes, or None: nothing came)."""
+    return pack([closed, state_k, rx_bytes])
+
+
+def decode_history(data: bytes) -> tuple[int, int, list]:
+    m = unpack(data)
+    if not (isinstance(m, list) and len(m) == 3 and _int(m[0]) and _int(m[1])
+            and isinstance(m[2], list) and len(m[2]) == m[0] + 1
+            and all(r is None or isinstance(r, bytes) for r in m[2])):
+        raise WireError("history: expected [closed, state_k, [rx bytes or None, ...]]")
+    return m[0], m[1], m[2]
+
+
+class Drops:
+    """The messages one process dropped, per key and reason; reported in batches."""
+
+    def __init__(self, run: str):
+        self.prefix = key(run, "")
+        self.total: dict[tuple[str, str], int] = {}
+        self._new: dict[tuple[str, str], int] = {}
+
+    def count(self, topic: str, reason: str) -> None:
+        k = (topic.removeprefix(self.prefix), reason)
+        self.total[k] = self.total.get(k, 0) + 1
+        self._new[k] = self._new.get(k, 0) + 1
+
+    def take(self) -> bytes | None:
+        """The drops since the last take, as a drops message (None if there were none)."""
+        if not self._new:
+            return None
+        out, self._new = [[k, r, c] for (k, r), c in self._new.items()], {}
+        return drops(out)

@@ -104,3 +104,76 @@ def summary_of(path: Path) -> dict:
             if m.name == "qnash.summary":
                 return json.loads(m.metadata["json"])
     raise AssertionError("no qnash.summary in " + str(path))
+
+
+class Cluster:
+    """A run started by hand, one process per role, as on separate hosts: a router, the
+    coordinator, the jammer and players, each a real OS process on loopback. A Zenoh
+    session of the test's own watches the rounds, so a process can be killed at a chosen
+    round and started again."""
+
+    def __init__(self, tmp_path: Path, config, rounds: int, *coordinator_flags):
+        import zenoh
+
+        from coordinator.up import free_port
+        from qnash import wire
+        from qnash.bus import open_session
+
+        self.dir, self.endpoint = tmp_path, f"tcp/127.0.0.1:{free_port()}"
+        self.out = tmp_path / "run.mcap"
+        self.procs: dict[str, subprocess.Popen] = {}
+        bus = ["--connect", self.endpoint]
+        self.argv = {"router": ["router", "--listen", self.endpoint],
+                     "coordinator": ["coordinator", config, *bus, "--rounds", rounds, "--out",
+                                     self.out, "--json", *coordinator_flags],
+                     "jammer": ["jammer", *bus]}
+        n = load(config).n
+        for i in range(1, n + 1):
+            self.argv[f"player{i}"] = ["player", "--id", i, *bus]
+        for name in self.argv:
+            self.start(name)
+        self.round = -1
+        self.session = open_session(connect=[self.endpoint])
+
+        def on_round(s):
+            self.round = max(self.round, wire.decode_round(s.payload.to_bytes())[0])
+
+        self._sub = self.session.declare_subscriber(wire.round_key("default"), on_round)
+        self._zenoh = zenoh
+
+    def start(self, name: str) -> subprocess.Popen:
+        log = open(self.dir / f"{name}.log", "ab")  # appended: a restart keeps the story
+        self.procs[name] = start(*self.argv[name], stderr=log,
+                                 stdout=subprocess.PIPE if name == "coordinator" else log)
+        return self.procs[name]
+
+    def log(self, name: str) -> str:
+        return (self.dir / f"{name}.log").read_text()
+
+    def kill_at(self, name: str, k: int) -> int:
+        """SIGKILL `name` once round k is closed; the round it was killed at."""
+        wait_for(lambda: self.round >= k, 120, f"round {k}")
+        self.procs[name].kill()
+        self.procs[name].wait()
+        return self.round
+
+    def result(self, timeout: float = 300) -> tuple[int, dict | None]:
+        p = self.procs["coordinator"]
+        out, _ = p.communicate(timeout=timeout)
+        return p.returncode, (json.loads(out) if p.returncode == 0 else None)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self.session.close()
+        stop(list(self.procs.values())[::-1])
+
+
+def load(config):
+    from qnash.config import load as load_config
+
+    return load_config(Path(config))
+
+
+def verify(path: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([*QNASH, "replay", str(path), "--verify"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=600)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from coordinator.simulate import simulate as simulate_in_process
+from jammer.medium import STRETCH
 from qnash.config import load
 from qnash.wire import kind_of, tx_key
 from tests.conftest import CONFIGS, ROOT
@@ -31,6 +32,7 @@ def test_lockstep_paper_equals_simulate_and_wire_carries_only_bounded_integers(t
     assert_same_result(r, simulate(CONFIGS / "paper.toml", 20000))
     R = load(CONFIGS / "paper.toml").algo.R
     seen = {"tx": 0, "rx": 0}
+    tx_rounds = set()
 
     def ints(v):
         assert type(v) is int and -R <= v <= R, v
@@ -44,16 +46,25 @@ def test_lockstep_paper_equals_simulate_and_wire_carries_only_bounded_integers(t
             for v in q:
                 ints(v)
             seen["tx"] += 1
+            tx_rounds.add(k)
         elif kind == "rx":
             k, bundle = msgpack.unpackb(data)
             for l, q in bundle or []:
                 for v in q:
                     ints(v)
             seen["rx"] += 1
-    assert seen == {"tx": 5 * 20000, "rx": 5 * 20000}
+    # every round's rx; tx of every delivered round and of the first round of each notice
+    # closing a stretch of DoS (up to STRETCH rounds), the only ones that were sent
+    jammed = load(CONFIGS / "paper.toml").jammed(20000)
+    starts, k = [], 0
+    while k < 20000:
+        starts.append(k)
+        k += 1 if not jammed[k] else next(
+            (j - k for j in range(k, min(20000, k + STRETCH)) if not jammed[j]), min(STRETCH, 20000 - k))
+    assert seen == {"tx": 5 * len(starts), "rx": 5 * 20000}
+    assert tx_rounds == set(starts) and len(starts) < 2 * (~jammed).sum()
     # the trace holds the jammer's decision for every round, and it is the schedule's
     d = decisions(out)
-    jammed = load(CONFIGS / "paper.toml").jammed(20000)
     assert [d[k] == 1 for k in range(20000)] == jammed.tolist()
 
 

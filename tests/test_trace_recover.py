@@ -9,6 +9,7 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 
 from coordinator.up import free_port
+from players.process import BATCH
 from tests.conftest import CONFIGS, cli_json, run_cli
 from tests.emulation import start, stop, wait_for
 from tests.trace_recordings import messages, official_reader_check, round_of
@@ -77,7 +78,8 @@ def test_recover_writes_a_valid_mcap_with_every_round_up_to_the_last_flush(kille
         got = [(c.topic, m.log_time, m.sequence, m.data)
                for _, c, m in r.iter_messages(log_time_order=False)]
     assert got == flushed(killed) and len(got) == res["messages"] == s.statistics.message_count
-    assert official_reader_check(out, 5) >= res["last_round"]
+    # states arrive in batches of up to BATCH rounds, behind the medium's decisions
+    assert official_reader_check(out, 5) >= res["last_round"] - BATCH
     decided = sorted(msgpack.unpackb(d)[0] for t, kind, _, _, d in messages(out) if kind == "round")
     assert decided == list(range(len(decided))) and decided[-1] == res["last_round"] > 100
     assert not res["complete"]

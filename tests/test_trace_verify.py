@@ -9,6 +9,7 @@ from coordinator.recover import rewrite
 from coordinator.trace import topic_kind
 from qnash import wire
 from tests.conftest import cli_json, run_cli
+from tests.emulation import decisions
 from tests.trace_recordings import messages, official_reader_check, recording
 
 
@@ -60,7 +61,11 @@ def test_lockstep_paper_recording_verifies(paper):
     rc, out = verify_json(path)
     assert rc == 0 and out["verified"] and out["complete"]
     n, k = len(res["x_final"]), res["rounds"]
-    assert out["messages"] == {"tx": n * k, "rx": n * k, "state": n * k, "round": k}
+    m = out["messages"]
+    assert {key: m[key] for key in ("rx", "state", "round")} == {"rx": n * k, "state": n * k,
+                                                                  "round": k}
+    # tx of every delivered round, plus the first round of each stretch of DoS
+    assert m["tx"] % n == 0 and n * res["decisions"]["delivered"] < m["tx"] < n * k
 
 
 def test_realtime_recording_verifies(realtime):
@@ -110,11 +115,13 @@ def test_a_corrupt_state_is_named(paper, tmp_path):
 
 
 def test_a_missing_message_is_named(paper, tmp_path):
+    k = min(k for k, code in decisions(paper[0]).items() if k >= 500 and code == 0)
+
     def drop(topic, data):
-        return None if topic_kind(topic) == ("tx", 4) and msgpack.unpackb(data)[1] == 500 else data
+        return None if topic_kind(topic) == ("tx", 4) and msgpack.unpackb(data)[1] == k else data
 
     p = verify(tampered(paper[0], tmp_path / "dropped.mcap", message=drop))
-    assert p.returncode == 1 and "round 500, player 4: no tx of player 4 recorded" in p.stderr
+    assert p.returncode == 1 and f"round {k}, player 4: no tx of player 4 recorded" in p.stderr
 
 
 @pytest.mark.parametrize("name, why", [("qnash.config", "no config"),

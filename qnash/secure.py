@@ -1,0 +1,161 @@
+"""Per-run credentials and the access-control policy that makes Zenoh enforce who says what.
+
+One user per role (`coordinator`, `jammer`, `player1` .. `playerN`) plus `observer` (for
+`qnash monitor`), each with a random password. The router authenticates every session
+(usrpwd: no or wrong credentials, no session) and its access control, default deny, lets
+each user send and declare only its own keys:
+
+  playerI      put  medium/tx/I, coordinator/state/I, coordinator/drops/playerI;
+               token alive/player/I; subscribe player/I/**
+  jammer       put  player/*/rx, coordinator/round, coordinator/drops/jammer;
+               token alive/jammer; subscribe medium/**
+  coordinator  put  medium/tick, player/*/tick, coordinator/wake; token alive/coordinator;
+               queryables (and replies) config, coordinator/**; subscribe **
+  observer     subscribe **
+  everyone     query config, coordinator/history/*, coordinator/last; watch and query
+               the liveliness tokens alive/**
+
+all under qnash/RUN/. The router delivers to a user (egress) only what that user may read.
+`write()` puts the files in a directory: `router.json5` (the policy and the path of the
+password dictionary), `passwords.txt`, and one client config per user, `USER.json5`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+from pathlib import Path
+
+from . import wire
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+ROUTER_FILE, DICTIONARY_FILE = "router.json5", "passwords.txt"
+
+
+def users(n: int) -> list[str]:
+    """Every user of a run with n players."""
+    return ["coordinator", "jammer"] + [f"player{i}" for i in range(1, n + 1)] + ["observer"]
+
+
+def new_credentials(n: int) -> dict[str, str]:
+    """A fresh random password for every user (URL-safe, so no ':' in the dictionary)."""
+    return {u: secrets.token_urlsafe(24) for u in users(n)}
+
+
+def asked(run: str) -> list[str]:
+    """What anyone may ask the coordinator: the config, a player's history, the last round."""
+    return [wire.key(run, "config"), wire.history_key(run, "*"), wire.last_key(run)]
+
+
+def permissions(run: str, n: int) -> dict[str, dict[str, list[str]]]:
+    """What each user may do: the keys it may `put`, the liveliness `token`s it may
+    declare, the queryables it may `serve` (declare, and reply on), and what it may `read`
+    (subscribe to, and be delivered)."""
+    k = lambda *p: wire.key(run, *p)  # noqa: E731
+    perms = {
+        "coordinator": {"put": [k("medium", "tick"), k("player", "*", "tick"),
+                                k("coordinator", "wake")],
+                        "token": [k("alive", "coordinator")],
+                        # one queryable on coordinator/** answers history/I and last
+                        "serve": [k("config"), k("coordinator", "**")],
+                        "read": [k("**")]},
+        "jammer": {"put": [wire.rx_key(run, "*"), wire.round_key(run),
+                           wire.drops_key(run, "jammer")],
+                   "token": [k("alive", "jammer")], "read": [k("medium", "**")]},
+        "observer": {"read": [k("**")]},
+    }
+    for i in range(1, n + 1):
+        perms[f"player{i}"] = {
+            "put": [wire.tx_key(run, i), wire.state_key(run, i), wire.drops_key(run, f"player{i}")],
+            "token": [k("alive", "player", i)], "read": [k("player", i, "**")]}
+    return perms
+
+
+def _rule(id: str, flow: str, messages: list[str], keys: list[str]) -> dict:
+    return {"id": id, "permission": "allow", "flows": [flow], "messages": messages,
+            "key_exprs": keys}
+
+
+def access_control(run: str, n: int) -> dict:
+    """The router's `access_control` section: default deny (both ways), then allow rules.
+    Ingress (what a session sends the router) is what each user may say; egress (what the
+    router sends a session) is what it may hear."""
+    alive = wire.key(run, "alive", "**")
+    everyone = [
+        # ask the coordinator and get its answers
+        _rule("ask", "ingress", ["query"], asked(run)),
+        _rule("answers", "egress", ["reply"], asked(run)),
+        # who is here: liveliness subscribers and queries, and the tokens they return
+        _rule("watch-alive", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], [alive]),
+        _rule("see-alive", "egress", ["liveliness_token"], [alive]),
+        # the router telling a session who subscribes and who answers (matching)
+        _rule("matching", "egress", ["declare_subscriber", "declare_queryable"], [wire.key(run, "**")]),
+    ]
+    rules, subjects, policies = list(everyone), [], []
+    for user, p in permissions(run, n).items():
+        mine = []
+        if p.get("put"):
+            mine.append(_rule(f"{user}-put", "ingress", ["put"], p["put"]))
+        if p.get("token"):
+            mine.append(_rule(f"{user}-token", "ingress", ["liveliness_token"], p["token"]))
+        if p.get("serve"):
+            mine.append(_rule(f"{user}-serve", "ingress", ["declare_queryable", "reply"], p["serve"]))
+            mine.append(_rule(f"{user}-questions", "egress", ["query"], asked(run)))
+        mine.append(_rule(f"{user}-subscribe", "ingress", ["declare_subscriber"], p["read"]))
+        mine.append(_rule(f"{user}-receive", "egress", ["put"], p["read"]))
+        rules += mine
+        subjects.append({"id": user, "usernames": [user]})
+        policies.append({"id": user, "subjects": [user],
+                         "rules": [r["id"] for r in everyone + mine]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
+def router_config(run: str, n: int, dictionary: str, listen: list[str] | None = None) -> dict:
+    """A router that authenticates every session against `dictionary` and enforces
+    access_control(run, n)."""
+    return {"mode": "router", "listen": {"endpoints": list(listen or [DEFAULT_ENDPOINT])},
+            "scouting": {"multicast": {"enabled": False}},
+            "transport": {"auth": {"usrpwd": {"dictionary_file": dictionary}}},
+            "access_control": access_control(run, n)}
+
+
+def client_config(user: str, password: str, connect: list[str] | None = None) -> dict:
+    """A client of the router, logging in as `user`."""
+    return {"mode": "client", "connect": {"endpoints": list(connect or [DEFAULT_ENDPOINT])},
+            "scouting": {"multicast": {"enabled": False}},
+            "transport": {"auth": {"usrpwd": {"user": user, "password": password}}}}
+
+
+def write(dir: Path, run: str, n: int, connect: list[str] | None = None,
+          listen: list[str] | None = None, router_dir: str | None = None) -> dict[str, Path]:
+    """Write fresh credentials and the policy for run `run` with n players into `dir`
+    (created private, files readable by the owner only). `router_dir` is where the router
+    will see `dir` (e.g. a mount point in a container; default: dir itself).
+
+    Returns the path of every file: "passwords", "router", then one per user.
+    """
+    dir = Path(dir)
+    dir.mkdir(parents=True, exist_ok=True)
+    os.chmod(dir, 0o700)
+    creds = new_credentials(n)
+    files = {"passwords": dir / DICTIONARY_FILE, "router": dir / ROUTER_FILE}
+    _write_private(files["passwords"], "".join(f"{u}:{pw}\n" for u, pw in creds.items()))
+    seen = (Path(router_dir) if router_dir else dir.resolve()) / DICTIONARY_FILE
+    _write_private(files["router"], _json(router_config(run, n, str(seen), listen)))
+    for user, pw in creds.items():
+        files[user] = dir / f"{user}.json5"
+        _write_private(files[user], _json(client_config(user, pw, connect)))
+    return files
+
+
+def _json(cfg: dict) -> str:
+    return json.dumps(cfg, indent=2) + "\n"
+
+
+def _write_private(path: Path, text: str) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.chmod(path, 0o600)  # also when the file was already there
