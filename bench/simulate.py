@@ -6,11 +6,15 @@
 from __future__ import annotations
 
 import argparse
-import platform
 import os
+import platform
+import sys
+from pathlib import Path
 
-from coordinator.simulate import simulate
-from qnash.config import parse
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))  # run as a script from anywhere, as bench/emulation.py
+from coordinator.simulate import simulate  # noqa: E402
+from qnash.config import parse  # noqa: E402
 
 
 def ring_config(n: int, rounds: int) -> str:
@@ -47,7 +51,7 @@ def main() -> None:
         k = a.rounds if n <= 20 else a.rounds // 4
         r = simulate(parse(ring_config(n, k)))
         print(f"{n:>4} {k:>8} {r['rounds_per_s']:>10.0f} {1e6 / r['rounds_per_s']:>9.1f}")
-    print("target: >= 20000 rounds/s at N = 5")
+    print("target: >= 50000 rounds/s at N = 5")
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ the clock repeats its last tick, which makes everyone resend what may have been 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import threading
 import time
@@ -117,11 +118,18 @@ class _Coordinator:
 
     def _ticker(self):
         """Real time: tick k at start + k*Delta; tick `rounds` closes the last deadline."""
+        # A deadline clock: when allowed (root, CAP_SYS_NICE) it runs before ordinary work
+        # and wakes on time from one sleep; otherwise it spins through the last 0.5 ms.
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+            spin = 0.0
+        except (PermissionError, AttributeError, OSError):
+            spin = 0.0005
         start = time.perf_counter() + 0.05
         for k in range(self.rounds + 1):
             target = start + k * self.cfg.Delta
             while (now := time.perf_counter()) < target:
-                time.sleep(min(target - now, 0.002) if target - now > 0.0005 else 0)
+                time.sleep(target - now if target - now > spin else 0)
             self._publish_tick(k)
             self.lateness.append(time.perf_counter() - target)
             if self._stop.is_set():
@@ -316,6 +324,9 @@ class _Coordinator:
         t0 = time.perf_counter()
         realtime = self.mode == "realtime"
         if realtime:
+            # the ticker must get the GIL back from the recorder at once, not after the
+            # default 5 ms switch interval: that would be its lateness
+            sys.setswitchinterval(1e-4)
             self._spawn(self._ticker)
         else:
             granted = min(self.rounds - 1, window - 1)

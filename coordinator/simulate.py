@@ -23,10 +23,12 @@ def simulate(cfg: Config, rounds: int | None = None, jammed: np.ndarray | None =
     rounds = cfg.rounds if rounds is None else rounds
     jammed = cfg.jammed(rounds) if jammed is None else jammed
     team = Players(cfg.game, cfg.graph, cfg.algo, range(cfg.n))
+    jammed = np.asarray(jammed, dtype=bool).tolist()  # Python bools: cheaper to index and test
+    encode, step = team.encode, team.step
     t0 = time.perf_counter()
     for k in range(rounds):
-        q = team.encode(k)
-        team.step(k, None if jammed[k] else q)
+        q = encode(k)
+        step(k, None if jammed[k] else q)
         if progress is not None and (k + 1) % every == 0:
             progress(k + 1)
     wall = time.perf_counter() - t0

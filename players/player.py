@@ -37,6 +37,26 @@ class Algorithm:
 
 
 class Players:
+    """Players `ids` of the game, one per row.
+
+    A round is a fixed sequence of ufunc calls into buffers allocated here, outputs passed
+    positionally: at ~10^5 rounds/s, allocations, fancy indexing, broadcasting and keyword
+    parsing would cost more than the arithmetic. The layout lets one call serve every row
+    and several terms of Algorithm 1 at once:
+      _E = [zhat] * (D+1) + [Z[:, d] for each slot d] + [Xhat]: every decoder, updated by
+          one gather, multiply and add (the copies of zhat get identical bits); Xhat[p, j]
+          decodes entry j of the message Z[p, slot(j)] decodes, so it is Z[p, slot(j), j],
+          i.e. x_hat_j, bit for bit. Then zhat - decoder, for all D + 1 terms of (6a), is one
+          same-shape subtract.
+      _diff = [y_hat_ij - y_hat_lj for each slot] + [y_hat_ij - x_hat_j], weighted by
+          [a_il ...] + [a_ij] in one multiply, then summed in order, slot by slot: eq. (6a)'s
+          sum over neighbours, then its leader term, as it always was. (Chained adds of whole
+          slots rather than np.add.accumulate over axis 0, whose inner loop is that axis.)
+    theta and the success count are the same in every row (they change only when all rows
+    step), so they are Python scalars: the same float64 products. Operands are ordered as
+    in the equations, except where the swap is faster: IEEE products are commutative.
+    """
+
     def __init__(self, game: Game, graph: Graph, algo: Algorithm, ids):
         n, self.algo = graph.n, algo
         self.n = n
@@ -44,47 +64,93 @@ class Players:
         P = len(self.ids)
         rows = np.arange(P)
         self.q_R = make_quantizer(algo.quantizer, algo.R)
+        # 0-d arrays: cheaper ufunc operands than Python floats
+        self._h, self._delta = np.array(float(algo.h)), np.array(float(algo.delta))
+        self._gamma1 = float(algo.gamma1)
 
         # Neighbour slots in increasing id order, padded to the graph's max degree with the
         # player's own id (weight 0): a padded decoder then tracks zhat and adds exactly 0.
         D = graph.max_degree
-        self._nbr = np.empty((P, D), dtype=np.int64)
-        self._w = np.zeros((P, D, 1))
-        pin_slot = np.zeros((P, n), dtype=np.int64)
-        self._pin_w = np.zeros((P, n))  # a_ij where j is a neighbour: the leader term of (6)
+        nbr = np.empty((P, D), dtype=np.int64)
+        self._weights = np.zeros((D + 1, P, n))  # a_il per slot, then a_ij (leader term)
+        pin_slot = np.zeros((P, n), dtype=np.int64)  # slot of neighbour j; 0 (weight 0) if none
         for p, i in enumerate(self.ids):
             nb = graph.neighbours(int(i))
-            self._nbr[p] = nb + [int(i)] * (D - len(nb))
-            self._w[p, : len(nb), 0] = graph.A[i, nb]
+            nbr[p] = nb + [int(i)] * (D - len(nb))
+            self._weights[: len(nb), p, :] = graph.A[i, nb][:, None]
             for s, j in enumerate(nb):
                 pin_slot[p, j] = s
-                self._pin_w[p, j] = graph.A[i, j]
-        self._pin_idx = (rows[:, None], pin_slot, np.arange(n)[None, :])
-        self._own = (rows, self.ids)
-        self._ymask = np.ones((P, n))
-        self._ymask[self._own] = 0.0
-        self._xmask = 1.0 - self._ymask
+                self._weights[D, p, j] = graph.A[i, j]
+        # sender of the message each entry of _E decodes, as a flat index into the inbox
+        sender = np.concatenate([np.broadcast_to(self.ids[None, :, None], (D + 1, P, n)),
+                                 np.broadcast_to(nbr.T[:, :, None], (D, P, n)),
+                                 np.take_along_axis(nbr, pin_slot, axis=1)[None]])
+        self._src = sender * n + np.arange(n)
+        self._own = rows * n + self.ids  # flat index of s[p, i] = x_i
+        self._rows = np.repeat(rows, n).reshape(P, n)
+        ymask = np.ones((P, n))
+        ymask.flat[self._own] = 0.0
+        self._ymask = ymask
+        self._mask = np.stack([ymask, 1.0 - ymask])  # y entries: eq. (6); x entries: eq. (5)
         self._M = game.M[self.ids]
         self._b = game.b[self.ids]
 
         self.k = 0
         self.s = np.zeros((P, n))  # y_ij(0) = 0
-        self.s[self._own] = game.x0[self.ids]
-        self.zhat = np.zeros((P, n))  # x_hat(0) = y_hat(0) = 0
-        self.Z = np.zeros((P, D, n))
-        self.theta = np.full(P, float(algo.theta0))
-        self.successes = np.zeros(P, dtype=np.int64)
-        self.saturations = np.zeros(P, dtype=np.int64)
-        self.max_abs_q_x = np.zeros(P, dtype=np.int64)
-        self.max_abs_q_y = np.zeros(P, dtype=np.int64)
+        self.s.flat[self._own] = game.x0[self.ids]
+        self._E = np.zeros((2 * D + 2, P, n))  # x_hat(0) = y_hat(0) = 0
+        self.zhat = self._E[0]
+        self.Z = self._E[D + 1 : 2 * D + 1].transpose(1, 0, 2)  # (P, D, N): slot d's decoder
+        self._theta = float(algo.theta0)
+        self._successes = 0
+        self._enc = self.q_R.encoder((P, n))  # |b|, |Q| and the saturation counts, per entry
+        self._maxq = np.zeros((P, n))  # max |Q| so far, per entry
         self._q = np.zeros((P, n), dtype=np.int64)
+        # a batch of all players, in id order, is its own inbox: step(k, encode(k)) needs no copy
+        self._whole = P == n and bool((self.ids == np.arange(n)).all())
+
+        # scratch, overwritten every round; views made once
+        self._th = np.empty(())  # theta(k-1) as a 0-d array, then theta(k-1) * step
+        self._bq = np.empty((P, n))  # (s - zhat) / theta
+        self._qf = np.empty((P, n))  # Q as floats
+        self._qf_flat = self._qf.ravel()
+        self._msg = np.empty_like(self._E)  # the Q each decoder reads, then theta Q
+        self._diff = np.empty((D + 1, P, n))
+        self._cons = np.empty((P, n))
+        self._Ms = np.empty((P, n))
+        self._Psum = np.empty((P, n))
+        self._grad = np.empty(P)
+        self._u = np.empty((2, P, n))
+        self._views = (self._E[: D + 1], self._E[D + 1 :], self._Psum[:, n - 1], self._u[0],
+                       self._u[1])
+        self._terms = tuple(self._diff[1:])
 
     @property
     def x(self) -> np.ndarray:
-        return self.s[self._own]
+        return self.s.take(self._own)
+
+    @property
+    def theta(self) -> np.ndarray:
+        return np.full(len(self.ids), self._theta)
+
+    @property
+    def successes(self) -> np.ndarray:
+        return np.full(len(self.ids), self._successes, dtype=np.int64)
+
+    @property
+    def saturations(self) -> np.ndarray:
+        return self._enc.sat.sum(axis=1).astype(np.int64)
+
+    @property
+    def max_abs_q_x(self) -> np.ndarray:
+        return self._maxq.take(self._own).astype(np.int64)
+
+    @property
+    def max_abs_q_y(self) -> np.ndarray:
+        return (self._maxq * self._ymask).max(axis=1).astype(np.int64)
 
     def encode(self, k: int) -> np.ndarray:
-        """The integers each held player transmits at round k, shape (P, N).
+        """The integers each held player transmits at round k, shape (P, N), read-only.
 
         Q(k) = Q_R((s(k) - zhat(k-1)) / theta(k-1))  (eqs. (7b), (8b)); round 0 carries zeros.
         """
@@ -93,13 +159,19 @@ class Players:
         if k == 0:
             self._q = np.zeros_like(self._q)
             return self._q
-        b = (self.s - self.zhat) / self.theta[:, None]
-        q = self.q_R.index(b)
-        self.saturations += self.q_R.saturated(b).sum(axis=1)
-        a = np.abs(q)
-        np.maximum(self.max_abs_q_x, a[self._own], out=self.max_abs_q_x)
-        np.maximum(self.max_abs_q_y, (a * self._ymask.astype(np.int64)).max(axis=1), out=self.max_abs_q_y)
-        self._q = q
+        b, z, qf = self._bq, self._enc.z, self._qf
+        self._th[()] = self._theta
+        np.subtract(self.s, self.zhat, b)
+        np.divide(b, self._th, b)
+        self._enc(b)
+        # fmax skips a NaN |Q| as the integer max skipped abs(int64 min) < 0
+        np.fmax(self._maxq, z, out=self._maxq)
+        np.copysign(z, b, qf)
+        q = self._q = qf.astype(np.int64)
+        # step() reads qf, not q, for the held rows: a caller must not alter what was sent, and
+        # qf must be float(q), which it is not yet where Q_R's input was NaN (q = int64 min)
+        q.setflags(write=False)
+        np.copyto(qf, q)
         return q
 
     def step(self, k: int, received) -> None:
@@ -114,22 +186,37 @@ class Players:
         self.k = k + 1
         if received is None:
             return  # k in H_q: theta holds (gamma2 = 1), decoders hold, u = 0, sigma = 0
-        inbox = self._inbox(received)
+        if self._whole and received is self._q:
+            inbox = self._qf_flat
+        else:
+            inbox = self._inbox(received).ravel()
+        zhats, decoders, Psum_n, u0, u1 = self._views
+        E, s, u, diff, cons = self._E, self.s, self._u, self._diff, self._cons
         if k >= 1:
             # Decoders: zhat(k) = zhat(k-1) + theta(k-1) Q(k)   (eqs. (7a), (8a))
-            ts = self.theta * self.q_R.step
-            self.zhat += ts[:, None] * self._q
-            self.Z += ts[:, None, None] * inbox[self._nbr]
-            self.theta *= self.algo.gamma1  # eq. (9), k not in H_q
-        self.successes += 1
-        a = self.algo
+            msg = inbox.take(self._src, 0, self._msg, "clip")
+            self._th[()] = self._theta * self.q_R.step
+            np.multiply(msg, self._th, msg)
+            np.add(E, msg, E)
+            self._theta *= self._gamma1  # eq. (9), k not in H_q
+        self._successes += 1
         # u_i = -delta df_i/dx_i(x_i, y_-i)  (eq. (5)); P_i is affine: b_i + sum_j M_ij s_j.
-        grad = self._b + np.add.accumulate(self._M * self.s, axis=1)[:, -1]
+        np.multiply(self._M, s, self._Ms)
+        np.add.accumulate(self._Ms, 1, None, self._Psum)
+        grad = np.add(self._b, Psum_n, self._grad)
+        np.multiply(self._delta, grad, grad)  # delta P_i
         # sum_l a_il (y_hat_ij - y_hat_lj) + a_ij (y_hat_ij - x_hat_j)   (eq. (6a))
-        diff = self.zhat[:, None, :] - self.Z
-        cons = np.add.accumulate(self._w * diff, axis=1)[:, -1]
-        pin = self._pin_w * (self.zhat - self.Z[self._pin_idx])
-        self.s = self.s - (a.h * (cons + pin)) * self._ymask - (a.delta * grad)[:, None] * self._xmask
+        np.subtract(zhats, decoders, diff)
+        np.multiply(self._weights, diff, diff)
+        np.add(diff[0], self._terms[0], cons)
+        for term in self._terms[1:]:
+            np.add(cons, term, cons)
+        # s(k+1) = s - h (6a) on the y entries - delta P_i on the x entry (masks: 1 or 0)
+        np.multiply(self._h, cons, u0)
+        grad.take(self._rows, 0, u1, "clip")  # delta P_i along row i
+        np.multiply(u, self._mask, u)
+        np.subtract(s, u0, s)
+        np.subtract(s, u1, s)
 
     def _inbox(self, received) -> np.ndarray:
         if isinstance(received, Mapping):
@@ -139,4 +226,4 @@ class Players:
         else:
             inbox = np.array(received, dtype=np.int64, copy=True)
         inbox[self.ids] = self._q
-        return inbox
+        return inbox.astype(float)  # as the products with theta would convert it

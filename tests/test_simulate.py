@@ -85,3 +85,47 @@ def test_one_player_per_object_is_bit_identical_to_the_batch(write_config, graph
         assert p.s[0].tobytes() == team.s[i].tobytes()
         assert p.theta[0] == team.theta[i]
     assert jammed.any() and not jammed.all()
+
+
+def test_batch_fed_its_own_message_or_a_copy_is_bit_identical(write_config):
+    """step(k, encode(k)) takes a shortcut (the float copy encode kept, hence a read-only
+    message); a copy of the message takes the general way: same bits."""
+    cfg = load(write_config({'kind = "none"': 'kind = "periodic"\nperiod_s = 0.37\non_s = 0.2',
+                             "R = 262143": "R = 1"}))
+    n, rounds = cfg.n, 1000
+    jammed = cfg.jammed(rounds)
+    fast, slow = (Players(cfg.game, cfg.graph, cfg.algo, range(n)) for _ in range(2))
+    for k in range(rounds):
+        q = fast.encode(k)
+        assert (q == slow.encode(k)).all()
+        if k:
+            assert not q.flags.writeable
+        fast.step(k, None if jammed[k] else q)
+        slow.step(k, None if jammed[k] else np.array(q))
+    for attr in ("s", "zhat", "Z", "x", "theta", "successes", "saturations", "max_abs_q_x",
+                 "max_abs_q_y"):
+        a, b = getattr(fast, attr), getattr(slow, attr)
+        assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), attr
+    assert fast.saturations.sum() > 0
+
+
+@pytest.mark.parametrize("change", [{"delta = 0.001": "delta = 5.0"},  # diverges: inf, NaN
+                                    {"gamma1 = 0.9992": "gamma1 = 0.01"}])  # theta -> 0: b = inf
+def test_bit_identical_when_the_run_blows_up(write_config, change):
+    """Non-finite values too: a NaN Q_R input goes out as int64 min, and decodes as such."""
+    cfg = load(write_config(change))
+    n, rounds = cfg.n, 400
+    team = Players(cfg.game, cfg.graph, cfg.algo, range(n))
+    solo = [Players(cfg.game, cfg.graph, cfg.algo, [i]) for i in range(n)]
+    with np.errstate(all="ignore"):
+        for k in range(rounds):
+            q = team.encode(k)
+            msgs = np.vstack([p.encode(k) for p in solo])
+            assert (msgs == q).all()
+            team.step(k, q)
+            for i, p in enumerate(solo):
+                p.step(k, {l: msgs[l] for l in cfg.graph.neighbours(i)})
+    for i, p in enumerate(solo):
+        assert p.s[0].tobytes() == team.s[i].tobytes()
+        assert p.Z[0].tobytes() == team.Z[i].tobytes()
+    assert not np.isfinite(team.s).all() or team.theta[0] == 0.0
