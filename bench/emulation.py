@@ -41,7 +41,8 @@ def cpu_line(r: dict) -> str:
     players = [v for name, v in c.items() if name.startswith("player")]
     parts = [f"{role} {c[role] / k * 1e6:.0f}" for role in ("router", "coordinator", "jammer")]
     parts.append(f"player {sum(players) / len(players) / k * 1e6:.0f} (x{len(players)})")
-    return "    CPU us/round: " + ", ".join(parts)
+    rss = max(v for name, v in r["peak_rss_mb"].items() if name.startswith("player"))
+    return "    CPU us/round: " + ", ".join(parts) + f"; player peak RSS {rss:.0f} MB"
 
 
 def main() -> None:
@@ -74,7 +75,8 @@ def main() -> None:
             print(f"{name:<32} {r['rounds']:>7} {r['wall_s']:>7.1f} {r['rounds_per_s']:>9.0f} "
                   f"{1e3 / r['rounds_per_s']:>9.3f} {ratio:>9.1f}x")
             print(cpu_line(r))
-        print("target: round time <= 2x the round trip; paper.toml (150,000 rounds) < 100 s")
+        print("target: round time <= 2x the round trip; paper.toml (150,000 rounds) < 100 s; "
+              "player RSS <= 80 MB")
         fast = Path(d) / "delta1ms.toml"
         fast.write_text(re.sub(r"(?m)^Delta = 0\.01", "Delta = 0.001",
                                (ROOT / "configs/paper-nodos.toml").read_text()))

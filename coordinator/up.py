@@ -43,6 +43,7 @@ class Up:
                 self.argv[name] += ["--zenoh-config", str(path)]
         self.procs: dict[str, subprocess.Popen] = {}
         self.cpu_s: dict[str, float] = {}  # user + system CPU seconds of each exited process
+        self.rss_mb: dict[str, float] = {}  # and its peak resident memory
 
     def start(self) -> None:
         for name in self.argv:
@@ -67,6 +68,7 @@ class Up:
             if pid:
                 p.returncode = os.waitstatus_to_exitcode(status)
                 self.cpu_s[name] = ru.ru_utime + ru.ru_stime
+                self.rss_mb[name] = ru.ru_maxrss / 1024
         return p.returncode
 
     def wait(self) -> str | None:
@@ -134,6 +136,7 @@ def up(config: Path, n: int, mode: str, rounds: int | None, out: Path, run: str 
     res = json.loads(coord_out.decode().strip().splitlines()[-1])
     res["exit_codes"] = codes
     res["cpu_s"] = {name: round(c, 3) for name, c in u.cpu_s.items()}
+    res["peak_rss_mb"] = {name: round(m, 1) for name, m in u.rss_mb.items()}
     bad = [k for k, c in codes.items() if k != "router" and c != 0]
     return (1 if bad else 0), res, (f"{', '.join(bad)} did not exit cleanly" if bad else "")
 
