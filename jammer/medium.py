@@ -78,11 +78,9 @@ class Medium:
         """The rounds this message closes (in order); None means stop."""
         try:
             if topic == self.tick_key:
-                g = wire.decode_tick(data)
+                g = wire.decode_tick(data, self.rounds)
                 if g == wire.STOP:
                     return None
-                if g > self.rounds:  # tick `rounds` is real time's last deadline
-                    raise wire.WireError(f"tick: round {g} > {self.rounds}", wire.OUT_OF_RANGE)
                 if g <= self.ticked:
                     # a repeated tick: something may have been lost (a process came back)
                     return [self.last] if self.last else []

@@ -67,11 +67,9 @@ class PlayerNode:
         out: list[tuple[str, bytes]] = []
         try:
             if topic == self.tick_key:
-                g = wire.decode_tick(data)
+                g = wire.decode_tick(data, self.rounds)
                 if g == wire.STOP:
                     return None
-                if g > self.rounds:  # tick `rounds` is real time's last deadline
-                    raise wire.WireError(f"tick: round {g} > {self.rounds}", wire.OUT_OF_RANGE)
                 if g <= self.granted and self.sent is not None:
                     # a repeated tick: the medium may have lost our message or our states
                     out.append(("tx", self.sent))
@@ -136,8 +134,8 @@ class PlayerNode:
                                     or self.k >= self.rounds or now - self._batch_t >= BATCH_S):
             return []
         out = []
-        for j in range(0, len(self._states), 1024):
-            self._last_batch = wire.states(self.i, self._states[j:j + 1024])
+        for j in range(0, len(self._states), BATCH):  # small messages: zenoh's batches
+            self._last_batch = wire.states(self.i, self._states[j:j + BATCH])
             out.append(("state", self._last_batch))
         self._states, self._batch_t = [], now
         return out

@@ -172,10 +172,13 @@ def tick(k: int) -> bytes:
     return pack([k])
 
 
-def decode_tick(data: bytes) -> int:
+def decode_tick(data: bytes, rounds: int | None = None) -> int:
+    """k, or STOP; with `rounds`, a tick beyond `rounds` (real time's last deadline) is bad."""
     m = unpack(data)
     if not (isinstance(m, list) and len(m) == 1 and _int(m[0]) and m[0] >= STOP):
         raise WireError("tick: expected [k]")
+    if rounds is not None and m[0] > rounds:
+        raise WireError(f"tick: round {m[0]} > {rounds}", OUT_OF_RANGE)
     return m[0]
 
 
