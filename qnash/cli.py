@@ -276,7 +276,8 @@ def up(
         show_default=False)] = None,
 ) -> None:
     """The whole emulation on this machine: a Zenoh router, the coordinator, the jammer and N
-    players, each its own OS process; prints the summary and stops them all."""
+    players, each its own OS process. Prints the router's endpoint and every pid on stderr,
+    restarts the router if it dies, prints the summary and stops them all."""
     import shutil
     import tempfile
 
