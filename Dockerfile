@@ -18,8 +18,8 @@ WORKDIR /app
 # Dependencies in their own layer, so editing the code does not reinstall them.
 # `wheel[s]` copies wheels/ if present and is simply skipped if not.
 COPY pyproject.toml wheel[s] /app/wheels/
-RUN python3 -c 'import tomllib; print("\n".join(tomllib.load(open("/app/wheels/pyproject.toml", "rb"))["project"]["dependencies"]))' > /tmp/requirements.txt \
- && pip install -q ${PIP_ARGS} -r /tmp/requirements.txt
+RUN python3 -c 'import tomllib; print("\n".join(tomllib.load(open("/app/wheels/pyproject.toml", "rb"))["project"]["dependencies"]))' > /app/wheels/requirements.txt \
+ && pip install -q ${PIP_ARGS} -r /app/wheels/requirements.txt
 
 COPY . /app
 RUN pip install -q ${PIP_ARGS} . && rm -rf build *.egg-info && qnash --help > /dev/null

@@ -3,9 +3,9 @@
 # Generate fresh credentials first, OUTSIDE the repository (the repository is the image's
 # build context), then overlay this file:
 #
-#   qnash secure /tmp/qnash-secure --config configs/paper.toml \
+#   qnash secure ~/qnash-secure --config configs/paper.toml \
 #       --connect tcp/coordinator:7447 --listen tcp/0.0.0.0:7447 --router-dir /secure
-#   QNASH_SECURE_DIR=/tmp/qnash-secure \
+#   QNASH_SECURE_DIR=~/qnash-secure \
 #       docker compose -f docker-compose.yml -f docker-compose.secure.yml up
 #
 # --config must have as many players as there are player services (5), and --run (default
