@@ -67,8 +67,7 @@ class _Coordinator:
         self.rec, self.log, self.n, self.on_missing = rec, log, cfg.n, on_missing
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
-        n, R = cfg.n, cfg.algo.R
-        self.R = R
+        n, self.R = cfg.n, cfg.algo.R
         reply = RunInfo(cfg, rounds, mode).reply()
         self._config = session.declare_queryable(
             wire.key(run, "config"), lambda q: q.reply(wire.key(run, "config"), reply))
@@ -88,6 +87,7 @@ class _Coordinator:
         self._token = session.liveliness().declare_token(wire.key(run, "alive", "coordinator"))
         self.prefix = wire.key(run, "")
         self.state_keys = {wire.state_key(run, i): i for i in range(1, n + 1)}
+        self.history_keys = {wire.history_key(run, i): i for i in range(1, n + 1)}
         self.tx_keys = [wire.tx_key(run, i) for i in range(1, n + 1)]
         self.rx_keys = [wire.rx_key(run, i) for i in range(1, n + 1)]
         self.round_key = wire.round_key(run)
@@ -204,16 +204,12 @@ class _Coordinator:
         for i in range(self.n):
             if tx[i] is not None:
                 self.rec.record(self.tx_keys[i], "tx", tx[i])
-        if count > 1:  # the trace keeps one rx and one decision per round
-            rx = [wire.rx(j, None) for j in range(k, end)]
-            for j in range(count):
-                for key in self.rx_keys:
-                    self.rec.record(key, "rx", rx[j])
-                self.rec.record(self.round_key, "round", wire.round_(k + j, code))
-        else:
-            for i in range(self.n):
-                self.rec.record(self.rx_keys[i], "rx", rx[i])
-            self.rec.record(self.round_key, "round", wire.round_(k, code))
+        # the trace keeps one rx per player and one decision per round, also in a stretch
+        per_round = [rx] if count == 1 else [[wire.rx(j, None)] * self.n for j in range(k, end)]
+        for j, rx_j in enumerate(per_round, start=k):
+            for key, r in zip(self.rx_keys, rx_j):
+                self.rec.record(key, "rx", r)
+            self.rec.record(self.round_key, "round", wire.round_(j, code))
         self.recent[end - 1] = data
         self.decisions[k:end] = code
         self.closed = max(self.closed, end - 1)
@@ -249,8 +245,7 @@ class _Coordinator:
         C = self.contiguous
         if key == wire.last_key(self.run_name):
             data = self.recent[C] if C >= 0 else b""
-        elif key.startswith(wire.history_key(self.run_name, "")) and key.rsplit("/", 1)[1].isdigit() \
-                and 1 <= (i := int(key.rsplit("/", 1)[1])) <= self.n:
+        elif (i := self.history_keys.get(key)) is not None:
             seen = self.state_seen[i - 1, :C + 1]
             state_k = int(np.argmin(seen)) - 1 if not seen.all() else C
             rx: list[bytes | None] = [None] * (C + 1)  # read back from the recording itself

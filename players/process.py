@@ -37,7 +37,7 @@ class PlayerNode:
     def __init__(self, cfg: Config, rounds: int, i: int, run: str):
         self.i, self.n, self.R, self.rounds = i, cfg.n, cfg.algo.R, rounds
         self.me = Players(cfg.game, cfg.graph, cfg.algo, [i - 1])
-        self.neighbours = {l + 1 for l in cfg.graph.neighbours(i - 1)}
+        self.neighbours = sorted(l + 1 for l in cfg.graph.neighbours(i - 1))
         self.tick_key, self.rx_key = wire.key(run, "player", i, "tick"), wire.rx_key(run, i)
         self.drops = wire.Drops(run)
         self.granted = -1
@@ -104,12 +104,10 @@ class PlayerNode:
             # message for round k first), so forged or corrupt
             raise wire.WireError(f"rx: round {rk} at round {k}",
                                  wire.STALE if rk < k else wire.FUTURE)
-        if bundle is not None:
-            senders = [l for l, _ in bundle]
-            if len(set(senders)) != len(senders) or set(senders) - self.neighbours:
-                raise wire.WireError("rx: a sender twice or not a neighbour", wire.NON_NEIGHBOUR)
-            if set(senders) != self.neighbours:
-                raise wire.WireError("rx: the bundle lacks neighbours", wire.NON_NEIGHBOUR)
+        if bundle is not None and sorted(l for l, _ in bundle) != self.neighbours:
+            # a stranger, a sender twice or one missing: a partial round would desync theta
+            raise wire.WireError("rx: the senders are not exactly the neighbours",
+                                 wire.NON_NEIGHBOUR)
         if k >= self.rounds:  # the run is over: there is no round k
             raise wire.WireError(f"rx: round {k} >= {self.rounds}", wire.OUT_OF_RANGE)
         if count > 1 and k + count > self.rounds:
