@@ -6,15 +6,15 @@
 #   qnash secure ~/qnash-secure --config configs/paper.toml \
 #       --connect tcp/coordinator:7447 --listen tcp/0.0.0.0:7447 --router-dir /secure
 #   QNASH_SECURE_DIR=~/qnash-secure \
-#       docker compose -f docker-compose.yml -f docker-compose.secure.yml up
+#       docker compose -f docker-compose.yml -f docker-compose.secure.yml up --exit-code-from coordinator
 #
 # --config must have as many players as there are player services (5), and --run (default
 # `default`) must match the services' run. Each container gets only its own file, read-only:
 # the coordinator router.json5 and passwords.txt, every other service USER.json5 with its
 # password. The files are mode 0600, so the containers must run as root (as here) or as
 # their owner. Not run by the test suite (tests/test_secure.py checks this file's shape and
-# runs the same files on one host without containers).
-version: "3.7"
+# runs the same files on one host without containers). No `version:` key, as in
+# docker-compose.yml.
 
 services:
   coordinator:

@@ -3,14 +3,22 @@
 # separate host. Runs to completion: the coordinator writes runs/<name>.mcap, prints the
 # summary JSON and exits; the others exit when it says stop.
 #
-#   docker compose up          # configs/paper.toml with its own number of rounds
-#   QNASH_CONFIG=configs/paper-nodos.toml QNASH_ROUNDS=2000 docker compose up
+#   docker compose up --exit-code-from coordinator   # configs/paper.toml, its own rounds
+#   QNASH_CONFIG=configs/paper-nodos.toml QNASH_ROUNDS=2000 docker compose up --exit-code-from coordinator
+#
+# --exit-code-from coordinator: exit with the coordinator's code (plain `up` exits 0 even when
+# the run failed). While it runs, `qnash monitor --connect tcp/localhost:7447` on the host
+# watches it (the coordinator's router port is published on the host's loopback).
 #
 # Variables: QNASH_CONFIG (path inside the image, i.e. relative to the repo), QNASH_ROUNDS
 # (unset = the config's rounds), QNASH_RUNS_DIR (host folder for the MCAP, default ./runs),
-# QNASH_MCAP_NAME (MCAP file name without .mcap), BASE_IMAGE and PIP_ARGS (build args; see
-# Dockerfile and .ci/docker.sh for an offline build).
-version: "3.7"   # 3.7 for `init`; read by docker-compose 1.29 and `docker compose` v2
+# QNASH_MCAP_NAME (MCAP file name without .mcap), QNASH_HOST_PORT (the host's loopback port
+# for the router, default 7447), BASE_IMAGE and PIP_ARGS (build args; see Dockerfile and
+# .ci/docker.sh for an offline build).
+#
+# No `version:` key: it is obsolete in compose v2 (which warns about it), and docker-compose
+# 1.29 (Debian 12, used by .ci/docker.sh) reads a file without it as the Compose
+# Specification, `init` included.
 
 x-qnash: &qnash
   image: localhost/qnash:latest   # localhost/: never looked up on Docker Hub
@@ -36,6 +44,11 @@ services:
       - QNASH_ROUNDS   # passed only if set where compose runs
     volumes:
       - ${QNASH_RUNS_DIR:-./runs}:/runs
+    # The router's port on the host's loopback only, for `qnash monitor --connect
+    # tcp/localhost:7447`: the bus is unauthenticated here (see docker-compose.secure.yml), so
+    # anyone who could reach it from the network could publish as any player.
+    ports:
+      - "127.0.0.1:${QNASH_HOST_PORT:-7447}:7447"
 
   jammer:
     <<: *client

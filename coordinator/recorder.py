@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
@@ -37,11 +36,19 @@ SCHEMAS = {
 }
 
 
+class RecorderError(RuntimeError):
+    """The recording cannot be written (disk full, I/O error): one line naming the file."""
+
+
 class Recorder:
     def __init__(self, path: Path, cfg: Config, rounds: int, mode: str, run: str,
                  flush_s: float = 1.0):
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(path, "wb")
+        self.path, self.broken = path, False
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._f = open(path, "wb")
+        except OSError as e:
+            raise RecorderError(f"cannot write the recording {path}: {e.strerror or e}") from None
         self._w = Writer(self._f, compression=CompressionType.ZSTD)
         self._w.start(profile="qnash", library="qnash")
         self._schema = {
@@ -59,6 +66,11 @@ class Recorder:
                                            "kind": str(cfg.dos.get("kind", "none"))})
         self.counts: dict[str, int] = {}
 
+    def _failed(self, e: OSError) -> RecorderError:
+        """A write failed: stop writing (what was flushed stays readable: `qnash recover`)."""
+        self.broken = True
+        return RecorderError(f"cannot write the recording {self.path}: {e.strerror or e}")
+
     def _channel(self, topic: str, kind: str) -> int:
         ch = self._channels.get(topic)
         if ch is None:
@@ -73,32 +85,41 @@ class Recorder:
         """kind: tick | tx | rx | round | drops (msgpack wire bytes) | state (JSON)."""
         t = time.time_ns() if t_ns is None else t_ns
         self._seq += 1
-        self._w.add_message(self._channel(topic, kind), log_time=t, data=data, publish_time=t,
-                            sequence=self._seq)
-        self.counts[kind] = self.counts.get(kind, 0) + 1
-        now = time.monotonic()
-        if now - self._last_flush >= self._flush_s:
-            self._w.flush()
-            self._last_flush = now
+        try:
+            self._w.add_message(self._channel(topic, kind), log_time=t, data=data,
+                                publish_time=t, sequence=self._seq)
+            self.counts[kind] = self.counts.get(kind, 0) + 1
+            now = time.monotonic()
+            if now - self._last_flush >= self._flush_s:
+                self._w.flush()
+                self._f.flush()
+                self._last_flush = now
+        except OSError as e:
+            raise self._failed(e) from None
 
-    def recorded(self, topic: str) -> Iterator[bytes]:
-        """Every message recorded so far on `topic`, in order, read back from the file."""
-        from mcap.records import Message
-
-        from .trace import read_records
-
-        self._w.flush()
-        self._f.flush()
-        channel = self._channels.get(topic)
-        with open(self._f.name, "rb") as f:
-            for r in read_records(f):
-                if isinstance(r, Message) and r.channel_id == channel:
-                    yield r.data
+    @property
+    def sequence(self) -> int:
+        """The sequence number of the last message recorded."""
+        return self._seq
 
     def metadata(self, name: str, data: dict[str, str]) -> None:
-        self._w.add_metadata(name, data)
+        try:
+            self._w.add_metadata(name, data)
+        except OSError as e:
+            raise self._failed(e) from None
 
     def close(self) -> None:
-        if not self._f.closed:
-            self._w.finish()
+        if self._f.closed:
+            return
+        try:
+            if not self.broken:
+                self._w.finish()
             self._f.close()
+        except OSError as e:
+            self.broken = True
+            try:
+                self._f.close()
+            except OSError:
+                pass
+            raise RecorderError(f"cannot finish the recording {self.path}: "
+                                f"{e.strerror or e}") from None

@@ -65,6 +65,15 @@ class Series:
         full = seen.all(axis=1) & (self.decisions >= 0)
         self.K = int(np.argmin(full)) if not full.all() else rounds  # rounds held
         K = self.K
+        self.stops = None  # why the figures stop before the run's end, in one line
+        if K < rounds:
+            why = ("the medium's decision" if self.decisions[K] < 0 else "the state of player(s) "
+                   + ", ".join(str(i + 1) for i in np.flatnonzero(~seen[K])))
+            cause = (f"{trace.path.name} lacks {why} for round {K}"
+                     + (" (the run was cut short)" if trace.summary is None else
+                        " (the run reported its recording incomplete)"
+                        if trace.summary.get("lost") else ""))
+            self.stops = f"the figures stop at round {K} of {rounds}: {cause}"
         self.x, self.theta = x[: K + 1], theta[: K + 1]
         self.decisions, self.Q = self.decisions[:K], self.Q[:K]
         self.t = np.arange(K + 1) * self.Delta
@@ -89,7 +98,8 @@ def report(trace: Trace, out: Path) -> dict:
                delimiter=",", header="k,t_s,quantized,unquantized", comments="", fmt="%.17g")
     numbers = _numbers(trace, s)
     paths["report"].write_text(_markdown(trace, s, numbers))
-    return {"rounds": s.K, **numbers, "files": {k: str(v) for k, v in paths.items()}}
+    return {"rounds": s.K, "of": trace.rounds, "stops": s.stops, **numbers,
+            "files": {k: str(v) for k, v in paths.items()}}
 
 
 def _stride(K: int) -> int:
@@ -183,7 +193,7 @@ def _markdown(trace: Trace, s: Series, v: dict) -> str:
     d = v["decisions"]
     dos = table.get("dos", {})
     rows = [
-        ("recording", f"`{trace.path.name}` ({'complete' if summ else 'cut short: no summary'})"),
+        ("recording", f"`{trace.path.name}` ({'cut short: no summary' if not summ else 'incomplete' if s.stops else 'complete'})"),
         ("run, mode", f"{trace.run}, {trace.mode}"),
         ("players N, graph", f"{cfg.n}, {table.get('graph', {}).get('kind')}"),
         ("DoS", f"{dos.get('kind', 'none')}" + (f" (seed {dos['seed']})" if "seed" in dos else "")),
@@ -191,7 +201,7 @@ def _markdown(trace: Trace, s: Series, v: dict) -> str:
          f"{cfg.algo.h}, {cfg.algo.delta}, {cfg.algo.gamma1}, {cfg.algo.theta0}"),
         ("R, quantizer", f"{cfg.algo.R}, {cfg.algo.quantizer}"),
         ("Delta (s)", cfg.Delta),
-        ("rounds held / run", f"{s.K} / {trace.rounds}"),
+        ("rounds held / run", f"{s.K} / {trace.rounds}" + (f" ({s.stops})" if s.stops else "")),
         ("delivered / jammed / late", f"{d['delivered']} / {d['jammed']} / {d['incomplete']}"
          f" ({d['jammed'] / max(s.K, 1):.1%} DoS)"),
         ("x_final", _fmt(v["x_final"])), ("x*", _fmt(v["x_star"])),

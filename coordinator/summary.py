@@ -23,7 +23,7 @@ def summary(cfg: Config, rounds: int, x, theta: float, successes: int, max_q_x, 
         "successful_rounds": successes,
         "x_final": [float(v) for v in x],
         "x_star": [float(v) for v in x_star],
-        "error_final": float(np.linalg.norm(x - x_star)),
+        "error_final": math.hypot(*(x - x_star)),  # no overflow where x is finite
         "theta_final": float(theta),
         "max_abs_q_x": int(np.max(max_q_x)),
         "max_abs_q_y": int(np.max(max_q_y)),
@@ -33,3 +33,15 @@ def summary(cfg: Config, rounds: int, x, theta: float, successes: int, max_q_x, 
         "wall_s": wall_s,
         "rounds_per_s": rounds / wall_s if wall_s > 0 else None,
     }
+
+
+def describe_lost(lost: dict) -> str:
+    """One line: what a recording lacks, from the summary's `lost`."""
+    parts = []
+    for who, kinds in lost.items():
+        for kind, g in kinds.items():
+            first = ", ".join(map(str, g["first_rounds"]))
+            what = "rounds (decision, tx, rx)" if kind == "round" else f"{kind}s"
+            parts.append(f"{g['count']} {what} of {who.replace('player', 'player ')} "
+                         f"(first: {first})")
+    return "; ".join(parts)

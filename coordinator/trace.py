@@ -4,25 +4,36 @@ One reader for complete files and for files whose writer was killed (no footer):
 are read in file order, which is the order they were recorded in, up to the last complete
 chunk. Topics are the Zenoh keys; what a message is (tick, tx, rx, round, state) and whose
 it is (player I) is read off its key.
+
+Each record is read whole, within the length it declares, before anything of it is used, and
+a chunk's records only once its CRC checks: a damaged record is found and named by its byte
+offset, and `qnash recover` skips it and goes on at the next record that reads.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import math
+import mmap
 import os
+import re
 import struct
 import tomllib
+import zlib
 from collections.abc import Iterator
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
-import zstandard
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
-from mcap.records import Channel, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import EndOfFile
+from mcap.opcode import Opcode
+from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkIndex, DataEnd,
+                          Footer, Header, Message, MessageIndex, Metadata, MetadataIndex, Schema,
+                          Statistics, SummaryOffset)
+from mcap.stream_reader import breakup_chunk, get_chunk_data_stream
+from mcap.summary import Summary
 
 from qnash import wire
 from qnash.config import Config, ConfigError, parse
@@ -30,6 +41,8 @@ from qnash.config import Config, ConfigError, parse
 MAGIC = b"\x89MCAP0\r\n"
 KINDS = ("tick", "tx", "rx", "round", "state")
 CONFIG, DOS, SUMMARY = "qnash.config", "qnash.dos", "qnash.summary"
+REPAIR = "qnash.repair"  # states asked for again at the end are recorded from this sequence on
+MAX_CONFIG = 1 << 20  # bytes of TOML: a config is a few kB; a larger one is not parsed
 
 
 class TraceError(ValueError):
@@ -57,15 +70,276 @@ def topic_kind(topic: str) -> tuple[str, int | None]:
     return "", None
 
 
-def read_records(f, strict: bool = False) -> Iterator:
-    """Every record in file order. A torn tail (a killed writer) ends the iteration; in a
-    file that was finished (strict) a record that does not read is damage: TraceError."""
+# -- records, each read whole within the length it declares
+
+RECORDS = {Opcode.ATTACHMENT: Attachment, Opcode.ATTACHMENT_INDEX: AttachmentIndex,
+           Opcode.CHANNEL: Channel, Opcode.CHUNK: Chunk, Opcode.CHUNK_INDEX: ChunkIndex,
+           Opcode.DATA_END: DataEnd, Opcode.FOOTER: Footer, Opcode.HEADER: Header,
+           Opcode.MESSAGE: Message, Opcode.MESSAGE_INDEX: MessageIndex, Opcode.METADATA: Metadata,
+           Opcode.METADATA_INDEX: MetadataIndex, Opcode.SCHEMA: Schema,
+           Opcode.STATISTICS: Statistics, Opcode.SUMMARY_OFFSET: SummaryOffset}
+MAX_RECORD = 1 << 32  # the mcap reader's own limit: a longer record is a damaged length
+# Where a record may start when reading resyncs after damage: an opcode and a length < 2^40.
+HEAD = re.compile(rb"[\x01-\x0f].{5}\x00\x00\x00", re.DOTALL)
+FOOTER_SIZE = 9 + 20
+
+
+class Damage(NamedTuple):
+    """Bytes [start, end) of a file that did not read, and why; reading went on at end."""
+    start: int
+    end: int
+    why: str
+    # skipped: bytes [start, end) were skipped; length: a record's length was wrong, but its
+    # fields and what follows read (nothing skipped); crc: all read, but the data section's
+    # CRC says that some byte changed
+    kind: str = "skipped"
+
+
+class _Bad(Exception):
+    """The record at an offset does not read."""
+
+
+class _Torn(_Bad):
+    """The record at an offset runs past the end of the file."""
+
+
+class _Exact(ReadDataStream):
+    """A record's fields, each read whole: a field longer than what is left is damage."""
+
+    def read(self, length: int) -> bytes:
+        data = super().read(length)
+        if len(data) != length:
+            raise EndOfFile()
+        return data
+
+
+def record(buf, pos: int, limit: int, records: bool = True):
+    """(record, the records inside it if it is a chunk, its end, where its fields end) of the
+    record at pos, read from buf[pos:limit] only: _Torn if it runs past limit, else _Bad if it
+    does not read (a chunk: its compression, its CRC, or, unless not `records`, a record
+    inside it)."""
+    if limit - pos < 9:
+        raise _Torn(f"{limit - pos} bytes left, a record header needs 9")
+    opcode, length = struct.unpack_from("<BQ", buf, pos)
+    if opcode not in RECORDS:
+        raise _Bad(f"no record has opcode 0x{opcode:02x}")
+    kind = Opcode(opcode).name.lower().replace("_", " ")
+    end = pos + 9 + length
+    if end > limit:
+        cls = _Torn if length < MAX_RECORD else _Bad
+        raise cls(f"a {kind} record of {length} bytes, {limit - pos - 9} left in the file")
+    s = _Exact(io.BytesIO(buf[pos + 9:end]))
     try:
-        yield from StreamReader(f, validate_crcs=True).records
-    except (McapError, struct.error, zstandard.ZstdError, ValueError, EOFError) as e:
+        r = Message.read(s, length) if opcode == Opcode.MESSAGE else RECORDS[opcode].read(s)
+        inner = None
+        if opcode == Opcode.CHUNK:
+            if r.uncompressed_size > MAX_RECORD:
+                raise ValueError(f"uncompressed size {r.uncompressed_size}")
+            if records:
+                inner = breakup_chunk(r, validate_crc=True)
+            else:
+                get_chunk_data_stream(r, validate_crc=True)
+    except Exception as e:  # noqa: BLE001 (whatever damaged bytes make a parser raise)
+        raise _Bad(f"{kind} record: {type(e).__name__}: {e}".rstrip(": ")) from None
+    return r, inner, end, pos + 9 + s.count
+
+
+def _plausible(buf, pos: int, limit: int) -> bool:
+    """Whether a record header (or the end of the file) is at pos."""
+    if pos == limit:
+        return True
+    if limit - pos < 9:
+        return False
+    opcode, length = struct.unpack_from("<BQ", buf, pos)
+    return opcode in RECORDS and length < MAX_RECORD
+
+
+def _resync(buf, start: int, limit: int, known=(), after: int | None = None) -> int | None:
+    """The first offset >= start at which reading can go on after damage: a chunk whose CRC
+    checks, a record at an offset the summary names (known), the DataEnd record, or, from
+    `after` on (past the end the damaged record declares), any record that reads to exactly
+    its length and is followed by a record header. None: nothing reads after start."""
+    known = sorted(k for k in set(known) if start <= k < limit)
+    q, i = start, 0
+    while True:
+        m = HEAD.search(buf, q, limit)
+        at = m.start() if m else limit
+        while i < len(known) and known[i] <= at:
+            try:
+                record(buf, known[i], limit)
+                return known[i]
+            except _Bad:
+                i += 1
+        if m is None:
+            return None
+        try:
+            r, _, end, used = record(buf, at, limit)
+        except _Bad:
+            pass
+        else:
+            if (isinstance(r, (Chunk, DataEnd))
+                    or (after is not None and at >= after and used == end
+                        and _plausible(buf, end, limit))):
+                return at
+        q = at + 1
+
+
+def _view(f):
+    """The whole file as a read-only buffer (mapped, not read), and how to let it go."""
+    try:
+        size = os.fstat(f.fileno()).st_size
+        if size:
+            m = mmap.mmap(f.fileno(), size, access=mmap.ACCESS_READ)
+            return m, m.close
+    except (AttributeError, OSError, ValueError, io.UnsupportedOperation):
+        pass
+    f.seek(0)
+    return f.read(), lambda: None
+
+
+def _crc(buf, start: int, end: int, crc: int = 0) -> int:
+    for a in range(start, end, 1 << 22):
+        crc = zlib.crc32(buf[a:min(end, a + (1 << 22))], crc)
+    return crc
+
+
+def read_records(f, strict: bool = False, skipped: list | None = None, known=()) -> Iterator:
+    """Every record of the data section in file order, to its DataEnd (or Footer) record.
+
+    Each record is read whole, a chunk's records yielded only once its CRC checks; at the
+    DataEnd record, the data section's CRC is checked. A record that runs past the end of the
+    file is the torn tail a killed writer leaves: it ends the iteration quietly, unless strict
+    (a finished file, where nothing may be torn) or a chunk that reads comes later (then its
+    length was damaged). Any other record that does not read is damage: TraceError naming
+    its byte, or, given a list `skipped`, a Damage noted there and reading goes on at the next
+    record that reads (a chunk whose CRC checks, or an offset in `known`)."""
+    name = getattr(f, "name", "the file")
+    buf, release = _view(f)
+    try:
+        limit = len(buf)
+        if buf[:len(MAGIC)] != MAGIC:
+            raise TraceError(f"{name}: not an MCAP file")
+        prev = pos = natural = len(MAGIC)  # natural: where the last record's fields ended
+        while pos < limit:
+            try:
+                r, inner, end, used = record(buf, pos, limit)
+            except _Bad as e:
+                # A length too long for its record hides the records it overlaps: look again
+                # from where that record's fields ended (first of all, right there).
+                start = natural if natural < pos else pos + 1
+                fits = struct.unpack_from("<Q", buf, pos + 1)[0] if limit - pos >= 9 else None
+                after = pos + 9 + fits if fits is not None and pos + 9 + fits <= limit else None
+                nxt = _resync(buf, start, limit, (*known, natural) if natural < pos else known,
+                              after)
+                if nxt is None and not strict and (
+                        isinstance(e, _Torn) or not buf[pos:limit].strip(b"\0")):
+                    return  # what a killed writer left (or a crash: zeros past the last write)
+                if nxt == natural < pos:
+                    why = (f"the record at byte {prev} declares {pos - prev - 9} bytes, its fields "
+                           f"take {natural - prev - 9}")
+                    d, what = Damage(prev, natural, why, "length"), f"damaged at byte {prev}"
+                else:
+                    d = Damage(min(pos, natural), limit if nxt is None else nxt, str(e))
+                    what = f"damaged at byte {pos}"
+                if skipped is None:
+                    raise TraceError(f"{name}: {what} ({d.why})") from None
+                skipped.append(d)
+                if nxt is None:
+                    return
+                prev = pos = natural = nxt
+                continue
+            yield from (inner if inner is not None else (r,))
+            if isinstance(r, DataEnd):
+                if r.data_section_crc and not skipped and _crc(buf, 0, pos) != r.data_section_crc:
+                    why = ("the data section's CRC does not match: a record outside the chunks "
+                           "(metadata, an index, the header) changed")
+                    if skipped is None:
+                        raise TraceError(f"{name}: damaged ({why})")
+                    skipped.append(Damage(0, pos, why, "crc"))
+                return
+            if isinstance(r, Footer):
+                return
+            prev, natural, pos = pos, used, end
         if strict:
-            raise TraceError(f"{getattr(f, 'name', 'the file')}: damaged at byte {f.tell()} "
-                             f"({type(e).__name__}: {e})") from None
+            why = "the file ends before its data section does"
+            if skipped is None:
+                raise TraceError(f"{name}: damaged at byte {pos} ({why})")
+            skipped.append(Damage(pos, limit, why))
+    finally:
+        release()
+
+
+def read_summary(f) -> tuple[Summary, int, int] | None:
+    """(the summary section, where the data section ends, its CRC) of a finished file, checked
+    against the footer's CRC; None if the file has no summary. TraceError if it is damaged."""
+    name = getattr(f, "name", "the file")
+    buf, release = _view(f)
+    try:
+        size = len(buf)
+        at = size - len(MAGIC) - FOOTER_SIZE
+        if at < len(MAGIC) or buf[at + FOOTER_SIZE:] != MAGIC:
+            return None
+        try:
+            footer, _, _, _ = record(buf, at, size - len(MAGIC))
+            if not isinstance(footer, Footer):
+                raise _Bad(f"a {type(footer).__name__} record where the footer should be")
+            start = footer.summary_start
+            if start == 0:
+                return None
+            if not len(MAGIC) + 13 <= start <= at:
+                raise _Bad(f"the summary section would start at byte {start}")
+            if footer.summary_crc and _crc(buf, start, at + 25) != footer.summary_crc:
+                raise _Bad("the summary section's CRC does not match")
+        except _Bad as e:
+            raise TraceError(f"{name}: damaged at byte {at} (the footer: {e})") from None
+        s, pos = Summary(), start
+        try:
+            while pos < at:
+                r, _, pos, _ = record(buf, pos, at)
+                if isinstance(r, Statistics):
+                    s.statistics = r
+                elif isinstance(r, Schema):
+                    s.schemas[r.id] = r
+                elif isinstance(r, Channel):
+                    s.channels[r.id] = r
+                elif isinstance(r, ChunkIndex):
+                    s.chunk_indexes.append(r)
+                elif isinstance(r, MetadataIndex):
+                    s.metadata_indexes.append(r)
+                elif isinstance(r, AttachmentIndex):
+                    s.attachment_indexes.append(r)
+            end, _, _, _ = record(buf, start - 13, start)
+            if not isinstance(end, DataEnd):
+                raise _Bad("no DataEnd record before the summary section")
+        except _Bad as e:
+            raise TraceError(f"{name}: damaged at byte {pos} (the summary section: {e})") from None
+        return s, start - 13, end.data_section_crc
+    finally:
+        release()
+
+
+def held(f, chunk_indexes, start: int, end: int) -> tuple[int, int | None]:
+    """(chunks, messages) that a summary's chunk indexes put in bytes [start, end) of f, the
+    messages counted in each chunk's message index records (None if one does not read)."""
+    buf, release = _view(f)
+    try:
+        chunks, messages = 0, 0
+        for c in chunk_indexes:
+            if not start <= c.chunk_start_offset < end:
+                continue
+            chunks += 1
+            for at in c.message_index_offsets.values():
+                try:
+                    r = record(buf, at, len(buf))[0]
+                except _Bad:
+                    r = None
+                if not isinstance(r, MessageIndex) or messages is None:
+                    messages = None
+                    continue
+                messages += len(r.records)
+        return chunks, messages
+    finally:
+        release()
 
 
 def magic(path: Path) -> bytes:
@@ -93,22 +367,39 @@ class Trace:
         self.schemas: dict[int, Schema] = {}
         self.counts: dict[int, int] = {}  # messages per channel id
         self.start_ns = self.end_ns = None
+        self.damage: list[Damage] = []  # what did not read, found on opening
+        self.known: tuple[int, ...] = ()  # where the summary says records start
+        self.chunks: tuple[tuple[int, int], ...] = ()  # (offset, length) of each chunk, by the summary
+        self.data_end = self.data_crc = None
         # complete: the writer finished (footer); else it was killed and the tail is torn
         self.complete = tail == MAGIC and self._read_summary()
         if not self.complete:
             self._scan()
 
     def _read_summary(self) -> bool:
-        """A finished file indexes itself: its summary section, without reading the chunks."""
-        try:
-            with open(self.path, "rb") as f:
-                r = make_reader(f)
-                s = r.get_summary()
-                if s is None or s.statistics is None:
-                    return False
-                self.metadata = {m.name: dict(m.metadata) for m in r.iter_metadata()}
-        except (McapError, struct.error, ValueError, EOFError):
-            return False
+        """A finished file indexes itself: its summary section, without reading the chunks.
+        False if it has none (read it as a killed writer's); TraceError if it is damaged."""
+        with open(self.path, "rb") as f:
+            got = read_summary(f)
+            if got is None or got[0].statistics is None:
+                return False
+            s, self.data_end, self.data_crc = got
+            buf, release = _view(f)
+            try:
+                for ix in s.metadata_indexes:
+                    try:
+                        m, _, end, _ = record(buf, ix.offset, self.data_end)
+                        if not isinstance(m, Metadata) or m.name != ix.name:
+                            raise _Bad(f"no {ix.name} metadata record there")
+                    except _Bad as e:
+                        raise TraceError(f"{self.path}: damaged at byte {ix.offset} (the summary's "
+                                         f"index of {ix.name} metadata: {e})") from None
+                    self.metadata[m.name] = dict(m.metadata)
+            finally:
+                release()
+        self.chunks = tuple((c.chunk_start_offset, c.chunk_length) for c in s.chunk_indexes)
+        self.known = tuple([c.chunk_start_offset for c in s.chunk_indexes]
+                           + [m.offset for m in s.metadata_indexes] + [self.data_end])
         self.channels, self.schemas = dict(s.channels), dict(s.schemas)
         self.counts = dict(s.statistics.channel_message_counts)
         if s.statistics.message_count:
@@ -117,9 +408,9 @@ class Trace:
         return True
 
     def _scan(self) -> None:
-        """Everything a killed writer left, record by record."""
+        """Everything a killed writer left, record by record (and what did not read)."""
         with open(self.path, "rb") as f:
-            for r in read_records(f):
+            for r in read_records(f, skipped=self.damage):
                 if isinstance(r, Message):
                     self.counts[r.channel_id] = self.counts.get(r.channel_id, 0) + 1
                     t = r.log_time
@@ -132,6 +423,34 @@ class Trace:
                 elif isinstance(r, Metadata):
                     self.metadata[r.name] = dict(r.metadata)
 
+    def check(self) -> None:
+        """TraceError unless the recording reads back as it was written, without parsing its
+        messages: for a finished file, its data section's CRC if the writer kept one, else
+        each chunk's (where the summary says they are); for a killed writer's, what did not
+        read on opening. (Metadata records have no CRC of their own.)"""
+        if self.damage:
+            d = self.damage[0]
+            raise TraceError(f"{self.path}: damaged at byte {d.start} ({d.why})")
+        if not self.complete:
+            return
+        with open(self.path, "rb") as f:
+            buf, release = _view(f)
+            try:
+                if self.data_crc and _crc(buf, 0, self.data_end) == self.data_crc:
+                    return
+                for at, length in self.chunks:
+                    try:
+                        c, _, end, _ = record(buf, at, self.data_end, records=False)
+                        if not isinstance(c, Chunk) or end - at != length:
+                            raise _Bad(f"not the chunk of {length} bytes the summary has there")
+                    except _Bad as e:
+                        raise TraceError(f"{self.path}: damaged at byte {at} ({e})") from None
+            finally:
+                release()
+            if self.data_crc:
+                for _ in read_records(f, strict=True, known=self.known):
+                    pass  # raises at the first record that does not read, or at the CRC
+
     # -- what the coordinator wrote as metadata
     def _meta(self, name: str, key: str) -> str:
         m = self.metadata.get(name)
@@ -143,7 +462,11 @@ class Trace:
 
     @property
     def config_text(self) -> str:
-        return self._meta(CONFIG, "toml")
+        text = self._meta(CONFIG, "toml")
+        if len(text) > MAX_CONFIG:
+            raise TraceError(f"{self.path}: {CONFIG} holds {len(text) / 1e6:.1f} MB of TOML, more "
+                             f"than any config (at most {MAX_CONFIG >> 20} MiB): altered?")
+        return text
 
     @property
     def config(self) -> Config:
@@ -193,9 +516,12 @@ class Trace:
         if m is None:
             return None
         try:
-            return json.loads(m["json"])
+            s = json.loads(m["json"])
         except (KeyError, ValueError) as e:
             raise TraceError(f"{self.path}: {SUMMARY} is not JSON ({e})") from None
+        if not isinstance(s, dict):
+            raise TraceError(f"{self.path}: {SUMMARY} is not a JSON object")
+        return s
 
     @property
     def duration_s(self) -> float:
@@ -207,7 +533,7 @@ class Trace:
         kinds = None if kinds is None else set(kinds)
         chans: dict[int, tuple[str, str, int | None]] = {}
         with open(self.path, "rb") as f:
-            for r in read_records(f, strict=self.complete):
+            for r in read_records(f, strict=self.complete, known=self.known):
                 if isinstance(r, Message):
                     c = chans.get(r.channel_id)
                     if c is None:
@@ -242,22 +568,25 @@ class Trace:
 
 def info(trace: Trace) -> dict:
     """What is inside a recording: config, rounds, DoS share, players, channels, outcome."""
+    trace.check()
     cfg, table = trace.config, trace.config_table
     s = trace.summary or {}  # a finished run's summary saves reading the messages
-    if "decisions" in s:
+    if _counts(s.get("decisions")):
         decisions = s["decisions"]
     else:
         d = trace.decisions()
         decisions = {name: int((d == code).sum()) for code, name in wire.DECISIONS.items()}
     recorded = sum(decisions.values())
     jammed = cfg.jammed(trace.rounds)
-    if {"x_final", "theta_final", "error_final"} <= s.keys():
+    if _numbers(s.get("x_final"), cfg.n) and all(
+            s.get(k) is None or _numbers(s.get(k)) for k in ("theta_final", "error_final")):
         x_final, theta, error = s["x_final"], s["theta_final"], s["error_final"]
     else:
         x_final, theta, error = _final(trace, cfg)
     return {
         "file": str(trace.path), "bytes": trace.path.stat().st_size,
         "complete": trace.complete, "finished": trace.summary is not None,
+        "lacking": lacking(trace, cfg.n),
         "run": trace.run, "mode": trace.mode,
         "config": {"players": cfg.n, "game": table.get("game", {}).get("kind"),
                    "graph": table.get("graph", {}).get("kind"),
@@ -275,6 +604,48 @@ def info(trace: Trace) -> dict:
         "theta_final": theta, "error_final": error,
         "duration_s": trace.duration_s,
     }
+
+
+def _counts(d) -> bool:
+    """Whether a summary's decisions are a count of each kind, as the coordinator writes."""
+    return (isinstance(d, dict) and d.keys() == set(wire.DECISIONS.values())
+            and all(type(v) is int and v >= 0 for v in d.values()))
+
+
+def _numbers(v, n: int | None = None) -> bool:
+    """Whether v is a number (n None) or a list of n numbers, as the coordinator writes."""
+    if n is None:
+        return type(v) in (int, float)
+    return isinstance(v, list) and len(v) == n and all(type(x) in (int, float) for x in v)
+
+
+def lacking(trace: Trace, n: int) -> str | None:
+    """What a finished recording lacks, in one line (None: nothing): what the run's summary
+    says it lost, else what the message counts show (every round has one decision, and one
+    rx and one state per player)."""
+    from .summary import describe_lost
+
+    s = trace.summary
+    if s is None:
+        return None  # cut short: said otherwise
+    if s.get("lost"):
+        try:
+            return describe_lost(s["lost"])
+        except (AttributeError, KeyError, TypeError) as e:
+            raise TraceError(f"{trace.path}: {SUMMARY}'s lost is not what the coordinator writes "
+                             f"({type(e).__name__}: {e})") from None
+    rounds = trace.rounds
+    per: dict[tuple[str, int | None], int] = {}
+    for cid, c in trace.channels.items():
+        kind, i = topic_kind(c.topic)
+        if kind in ("round", "rx", "state"):
+            per[kind, i] = per.get((kind, i), 0) + trace.counts.get(cid, 0)
+    short = [(kind, None, per.get((kind, None), 0)) for kind in ("round",)]
+    short += [(kind, i, per.get((kind, i), 0)) for kind in ("rx", "state")
+              for i in range(1, n + 1)]
+    parts = [f"{rounds - c} {kind}{'s' if kind != 'rx' else ''}"
+             + (f" of player {i}" if i else "") for kind, i, c in short if c < rounds]
+    return "; ".join(parts) + " missing" if parts else None
 
 
 def _final(trace: Trace, cfg: Config):

@@ -8,32 +8,70 @@ before it returns, also on Ctrl-C or when one of them fails.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
+_libc = ctypes.CDLL(None, use_errno=True)
+PR_SET_PDEATHSIG = 1
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+
+class UpError(RuntimeError):
+    pass
+
+
+def free_port(prefer: int = 0) -> int:
+    """`prefer` if it is free on loopback, else any free port."""
+    for port in ((prefer, 0) if prefer else (0,)):
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return s.getsockname()[1]
+    raise OSError("no free port on 127.0.0.1")
+
+
+def _die_with(parent: int):
+    """In the child, before exec: SIGTERM when `up` dies, however it dies (SIGKILL, the
+    OOM killer, a CI timeout), so nothing of a run outlives it."""
+    def arm():
+        _libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        if os.getppid() != parent:  # it died before the line above
+            os._exit(1)
+    return arm
 
 
 class Up:
     def __init__(self, config: Path, n: int, mode: str, rounds: int | None, out: Path, run: str,
                  extra: list[str] = (), zenoh_configs: dict[str, Path] | None = None,
-                 endpoint: str | None = None):
-        self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+                 endpoint: str | None = None, fds: dict[str, list[int]] | None = None):
+        # 7447 when free, so that `qnash monitor` finds the run with no flags
+        self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port(7447)}"
+        self.run = run
         q = [sys.executable, "-m", "qnash"]
         bus = ["--connect", self.endpoint, "--run", run]
-        self.argv = {"router": q + ["router", "--listen", self.endpoint]}
+        # the summary comes back in a file of our own: stdout belongs to the terminal (a
+        # progress bar, a logger or a library may redirect it), and a pipe nobody reads
+        # while the child runs can fill and block it
+        # (an unlinked temporary file, inherited: nothing is left on disk however `up` ends)
+        self._summary = tempfile.TemporaryFile()
+        self.summary_file = Path(f"/proc/self/fd/{self._summary.fileno()}")
+        # the router says where the run is (a run file, while it serves; `up` already
+        # printed the endpoint, so it does not)
+        self._chosen = endpoint is not None  # else 7447 may be taken by the time we bind
+        self.router_argv = q + ["router", "--quiet", "--announce", run, "--listen"]
+        self.argv = {"router": [*self.router_argv, self.endpoint]}
         self.argv["coordinator"] = (q + ["coordinator", str(config), *bus, "--out", str(out),
-                                         f"--{mode}", "--json", "--progress"]
+                                         f"--{mode}", "--progress", "--force",
+                                         "--summary-file", str(self.summary_file)]
                                     + (["--rounds", str(rounds)] if rounds else []) + list(extra))
         self.argv["jammer"] = q + ["jammer", *bus]
         for i in range(1, n + 1):
@@ -41,21 +79,61 @@ class Up:
         for name, path in (zenoh_configs or {}).items():  # e.g. qnash.secure's, per role
             if name in self.argv:
                 self.argv[name] += ["--zenoh-config", str(path)]
+        # file descriptors a process inherits: its summary file, qnash.secure.in_memory's
+        self.fds = {name: list(v) for name, v in (fds or {}).items()}
+        self.fds.setdefault("coordinator", []).append(self._summary.fileno())
         self.procs: dict[str, subprocess.Popen] = {}
         self.cpu_s: dict[str, float] = {}  # user + system CPU seconds of each exited process
         self.rss_mb: dict[str, float] = {}  # and its peak resident memory
 
     def start(self) -> None:
+        self._start_router()
         for name in self.argv:
-            self._start(name)
+            if name != "router":
+                self._start(name)
         pids = ", ".join(f"{name} {p.pid}" for name, p in self.procs.items())
         print(f"qnash up: router on {self.endpoint}; pids: {pids}", file=sys.stderr, flush=True)
 
-    def _start(self, name: str) -> None:
+    def _start_router(self, tries: int = 3) -> None:
+        """The router first, and the others only once it listens: a port found free can be
+        taken by another run before our router binds it (then a free one is tried)."""
+        import select
+
+        for attempt in range(tries):
+            r, w = os.pipe()
+            self.argv["router"] = [*self.router_argv, self.endpoint, "--ready-fd", str(w)]
+            self._start("router", extra_fds=[w])
+            os.close(w)
+            with os.fdopen(r, "rb") as f:  # "ready", or EOF when it exited
+                ready = bool(select.select([f], [], [], 30.0)[0]) and f.readline() == b"ready\n"
+            if ready:
+                return
+            p = self.procs["router"]
+            if p.poll() is None:
+                p.kill()
+            code = p.wait()
+            if self._chosen or attempt == tries - 1:
+                raise UpError(f"the router could not listen on {self.endpoint} (exit code {code})")
+            old, self.endpoint = self.endpoint, f"tcp/127.0.0.1:{free_port()}"
+            for argv in self.argv.values():
+                argv[:] = [self.endpoint if a == old else a for a in argv]
+
+    def _start(self, name: str, extra_fds=()) -> None:
         # own session: a Ctrl-C reaches `up` alone, which then stops everyone in order
         self.procs[name] = subprocess.Popen(
             self.argv[name], start_new_session=True, stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE if name == "coordinator" else subprocess.DEVNULL)
+            stdout=subprocess.DEVNULL, preexec_fn=_die_with(os.getpid()),
+            pass_fds=[*self.fds.get(name, ()), *extra_fds])
+
+    def summary(self) -> dict | None:
+        try:
+            self._summary.seek(0)
+            return json.loads(self._summary.read())
+        except (OSError, ValueError):
+            return None
+
+    def cleanup(self) -> None:
+        self._summary.close()
 
     def poll(self, name: str) -> int | None:
         """Popen.poll, but reaping with wait4 to keep the process's CPU time."""
@@ -77,7 +155,7 @@ class Up:
             if (code := self.poll("router")) is not None:
                 # the router holds no state: a new one on the same endpoint, and every
                 # session reconnects to it (what was in flight is resent or dropped whole)
-                self._start("router")
+                self._start_router(tries=1)
                 print(f"qnash up: the router exited (code {code}); restarted it, pid "
                       f"{self.procs['router'].pid}", file=sys.stderr, flush=True)
             for name in self.procs:
@@ -113,30 +191,38 @@ class Up:
 
 def up(config: Path, n: int, mode: str, rounds: int | None, out: Path, run: str = "default",
        extra: list[str] = (), zenoh_configs: dict[str, Path] | None = None,
-       endpoint: str | None = None) -> tuple[int, dict | None, str]:
+       endpoint: str | None = None, fds: dict[str, list[int]] | None = None
+       ) -> tuple[int, dict | None, str]:
     """Returns (exit code, summary or None, a one-line reason when it failed)."""
-    u = Up(config, n, mode, rounds, out, run, extra, zenoh_configs, endpoint)
+    u = Up(config, n, mode, rounds, out, run, extra, zenoh_configs, endpoint, fds)
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     failed = None
     try:
         u.start()
         failed = u.wait()
-        coord_out = u.procs["coordinator"].stdout.read() if failed is None else b""
+        res = u.summary()
     except KeyboardInterrupt:
         u.stop()
         return 130, None, "interrupted; every process stopped"
+    except UpError as e:
+        return 1, None, f"{e}; every process stopped"
     finally:
         u.stop()
+        u.cleanup()
         signal.signal(signal.SIGTERM, previous)
     codes = u.exit_codes()
     if failed:
         return 1, None, f"{failed} exited with code {codes[failed]}; every process stopped"
-    if codes["coordinator"] != 0:
-        return codes["coordinator"], None, f"the coordinator exited with code {codes['coordinator']}"
-    res = json.loads(coord_out.decode().strip().splitlines()[-1])
+    if res is None:
+        return codes["coordinator"] or 1, None, (f"the coordinator exited with code "
+                                                 f"{codes['coordinator']} and no summary")
     res["exit_codes"] = codes
     res["cpu_s"] = {name: round(c, 3) for name, c in u.cpu_s.items()}
     res["peak_rss_mb"] = {name: round(m, 1) for name, m in u.rss_mb.items()}
+    if "lost" in res:
+        from .summary import describe_lost
+
+        return 1, res, f"the recording {res['mcap']} is incomplete: {describe_lost(res['lost'])}"
     bad = [k for k, c in codes.items() if k != "router" and c != 0]
     return (1 if bad else 0), res, (f"{', '.join(bad)} did not exit cleanly" if bad else "")
 

@@ -12,13 +12,14 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 
+from jammer.medium import STRETCH
 from players import Players
 from players.process import BATCH
 from qnash import wire
 from qnash.config import Config
 
-from .summary import bits_per_round, summary
-from .trace import CONFIG, DOS, Msg, Trace, TraceError
+from .summary import bits_per_round, describe_lost, summary
+from .trace import CONFIG, DOS, REPAIR, Msg, Trace, TraceError
 
 # How many rounds a message may trail its round in the file (lockstep grants 256 ahead).
 LAG = 4096
@@ -58,6 +59,12 @@ def verify(trace: Trace) -> dict:
     except TraceError as e:
         raise NotVerified(f"the recording is damaged: {e}") from None
     except NotVerified as e:
+        lost = (trace.summary or {}).get("lost")
+        if lost:  # the run said so itself: not an alteration
+            err = NotVerified(f"{e} (the run reported its recording incomplete: "
+                              f"{describe_lost(lost)})")
+            err.k, err.player, err.field = e.k, e.player, e.field
+            raise err from None
         if e.k is not None and trace.summary is not None and not _reproduces(trace, cfg):
             err = NotVerified(f"config altered: the recorded config and decisions do not "
                               f"reproduce the recorded summary (first difference: {e})")
@@ -166,12 +173,38 @@ def _config(trace: Trace) -> Config:
     return cfg
 
 
+def _repaired(trace: Trace, n: int, R: int) -> tuple[int | None, dict[int, dict[int, bytes]]]:
+    """States the coordinator asked for again at the end of the run, recorded out of round
+    order from the sequence number in its qnash.repair metadata: (that number, {k: {i:
+    data}}), read first so that each joins its round."""
+    m = trace.metadata.get(REPAIR)
+    if m is None:
+        return None, {}
+    try:
+        first = int(m["sequence"])
+    except (KeyError, ValueError):
+        raise NotVerified(f"{REPAIR} metadata has no sequence number") from None
+    late: dict[int, dict[int, bytes]] = {}
+    for msg in trace.messages(("state",)):
+        if msg.sequence >= first:
+            k, i = _round_of(msg, n, R)
+            if i in late.setdefault(k, {}):
+                raise NotVerified("state recorded twice", k, i, "state")
+            late[k][i] = msg.data
+    return first, late
+
+
 def _rounds(trace: Trace, cfg: Config):
     """(k, _Round) for k = 0, 1, ...: messages grouped by round, in about round order."""
     n, R = cfg.n, cfg.algo.R
+    first, late = _repaired(trace, n, R)
     buf: dict[int, _Round] = {}
+    for k, by in late.items():
+        buf.setdefault(k, _Round()).state.update(by)
     top, nxt = -1, 0
     for m in trace.messages(("tx", "rx", "state", "round")):
+        if first is not None and m.kind == "state" and m.sequence >= first:
+            continue  # read first, already in its round
         k, i = _round_of(m, n, R)
         if k < nxt:
             raise NotVerified(f"{m.kind} recorded more than {LAG} rounds late", k, i)
@@ -270,11 +303,23 @@ def _bundle(m) -> str:
     return "jammed (None)" if m[1] is None else f"round {m[0]}, {len(m[1])} entries"
 
 
+# How far a killed run's recording may reach past its first incomplete round. The medium
+# sends each decision to the recorder before the players get its rx, so nothing recorded is
+# later than the last decision. Its last notice, for rounds s..e, needed every player's tx
+# of round s, sent after the player's states up to round s - BATCH (it holds back fewer than
+# BATCH: it sends them at BATCH). In lockstep one notice closes a stretch of DoS of up to
+# STRETCH rounds, so e - (s - BATCH + 1) <= STRETCH + BATCH - 2. The grant window adds
+# nothing (it bounds where a notice may start, not what trails it), nor does BATCH_S (it
+# only sends states sooner).
+TAIL = STRETCH + BATCH
+
+
 def _tail(k: int, rounds_in) -> None:
-    """A run killed or stopped early ends in partial rounds: the medium's last two, and the
-    players' states, sent in batches of up to BATCH rounds; anything later is a gap."""
+    """A run killed or stopped early ends in partial rounds: up to the medium's last notice
+    (a stretch of DoS of up to STRETCH rounds, in lockstep), with the players' states up to
+    BATCH rounds behind it; anything later than TAIL rounds past k is a gap."""
     for j, r in rounds_in:
-        if j > k + 2 + BATCH and (r.tx or r.rx or r.state or r.decision is not None):
+        if j > k + TAIL and (r.tx or r.rx or r.state or r.decision is not None):
             raise NotVerified(f"recorded, but round {k} is incomplete", j)
 
 

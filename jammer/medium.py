@@ -12,7 +12,8 @@ Zenoh. A restarted jammer resumes after the last round the coordinator recorded.
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass, field
+from collections import deque
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import zenoh
@@ -20,12 +21,17 @@ import zenoh
 from qnash import wire
 from qnash.bus import check_absent, open_session, watch_coordinator
 from qnash.config import Config
+from qnash.output import Lines
 from qnash.runinfo import fetch, query
 
 
 # at most this many jammed rounds per notice: keeps the trace in round order within what a
 # reader buffers (the players' states of a stretch are recorded after its decisions)
 STRETCH = 1024
+# the last rounds kept for the recorder, which may ask for them again (its link lapsed): in
+# lockstep the clock grants at most a window past what it recorded, so the medium is never
+# further ahead than the window plus a stretch; in real time this is 40 s at Delta = 10 ms
+RETAIN = 4096
 
 
 class JammerError(RuntimeError):
@@ -38,6 +44,8 @@ class Closed:
     k: int
     rx: list[bytes]  # per player 1..N
     bundle: bytes
+    count: int = 1  # rounds k .. k+count-1 (a stretch of DoS)
+    again: bool = False  # sent before: for the players that may have missed it, not the recorder
 
 
 @dataclass
@@ -64,6 +72,8 @@ class Medium:
         self.tick_key = wire.key(self.run, "medium", "tick")
         self.drops = wire.Drops(self.run)
         self.got: dict[int, tuple[list[int], bytes]] = {}  # round k's messages by sender
+        self.resend_key = wire.medium_resend_key(self.run)
+        self.kept: deque[Closed] = deque()  # the last RETAIN rounds, for the recorder
 
     def resume(self, last_bundle: bytes | None) -> Closed | None:
         """Continue after the last round the coordinator recorded; returns it to resend,
@@ -71,8 +81,18 @@ class Medium:
         if last_bundle is None:
             return None
         k, code, _, rx, count = wire.decode_bundle(last_bundle, self.n)
-        self.k, self.last = k + count, Closed(k, rx, last_bundle)
-        return self.last
+        self.k, self.last = k + count, Closed(k, rx, last_bundle, count)
+        return replace(self.last, again=True)
+
+    def again(self, data: bytes) -> list[bytes]:
+        """The recorder's request for rounds it lacks: the round messages of those kept."""
+        try:
+            ranges = wire.decode_resend(data, self.rounds)
+        except wire.WireError as e:
+            self.drops.count(self.resend_key, e.reason)
+            return []
+        return [c.bundle for c in self.kept
+                if any(c.k <= b and a < c.k + c.count for a, b in ranges)]
 
     def on_message(self, topic: str, data: bytes) -> list[Closed] | None:
         """The rounds this message closes (in order); None means stop."""
@@ -83,7 +103,7 @@ class Medium:
                     return None
                 if g <= self.ticked:
                     # a repeated tick: something may have been lost (a process came back)
-                    return [self.last] if self.last else []
+                    return [replace(self.last, again=True)] if self.last else []
                 self.ticked = g
             else:
                 self._on_tx(topic, data)
@@ -97,9 +117,11 @@ class Medium:
         if topic != self.tx_keys[i - 1]:
             raise wire.WireError(f"sender id {i} does not match {topic}", wire.ID_MISMATCH)
         if k != self.k:
-            # players cannot be ahead of the medium: a later round is forged or corrupt
+            # players cannot be ahead of the medium: a later round is forged or corrupt; an
+            # earlier one in real time missed its deadline (expected: late, not bad)
             raise wire.WireError(f"tx: round {k}, open round {self.k}",
-                                 wire.STALE if k < self.k else wire.FUTURE)
+                                 wire.FUTURE if k > self.k else
+                                 wire.LATE if self.realtime else wire.STALE)
         if k >= self.rounds:  # the run is over: there is no round k
             raise wire.WireError(f"tx: round {k} >= {self.rounds}", wire.OUT_OF_RANGE)
         if i in self.got:
@@ -125,8 +147,11 @@ class Medium:
                 rx = [wire.rx(k, [[l, got[l][0]] for l in nbrs]) for nbrs in self.neighbours]
                 code = wire.DELIVERED
             tx = [got[i][1] if i in got else None for i in range(1, self.n + 1)]
-            self.last = Closed(k, rx, wire.bundle(k, code, tx, rx, count))
+            self.last = Closed(k, rx, wire.bundle(k, code, tx, rx, count), count)
             out.append(self.last)
+            self.kept.append(self.last)
+            while self.kept[0].k + self.kept[0].count <= self.k + count - RETAIN:
+                self.kept.popleft()
             self.k, self.got = k + count, {}
         return out
 
@@ -138,8 +163,14 @@ def run_jammer(run: str = "default", connect=None, zenoh_config=None, wait_s: fl
         medium = Medium(info.cfg, info.rounds, run, info.mode == "realtime")
         n = medium.n
         rx = [session.declare_publisher(wire.rx_key(run, i + 1)) for i in range(n)]
-        to_coordinator = session.declare_publisher(wire.round_key(run))
-        drops = session.declare_publisher(wire.drops_key(run, "jammer"))
+        # the recording path loses nothing (BLOCK: a full queue makes the put wait). The
+        # rounds keep the deliveries' priority, so the recorder hears of a round before any
+        # player can (a restart rebuilds from it); the drops go on a lower one.
+        to_coordinator = session.declare_publisher(
+            wire.round_key(run), congestion_control=zenoh.CongestionControl.BLOCK)
+        drops = session.declare_publisher(wire.drops_key(run, "jammer"),
+                                          congestion_control=zenoh.CongestionControl.BLOCK,
+                                          priority=zenoh.Priority.DATA_LOW)
         # every player's integers and the clock, in order, through one subscriber
         inbox = session.declare_subscriber(wire.key(run, "medium", "**"),
                                            zenoh.handlers.FifoChannel(4096))
@@ -153,20 +184,28 @@ def run_jammer(run: str = "default", connect=None, zenoh_config=None, wait_s: fl
 
         def publish(closed: list[Closed]) -> None:
             for c in closed:
-                # the recorder first: it then holds every round any player has got
-                to_coordinator.put(c.bundle)
+                # the recorder first: it then holds every round any player has got (a round
+                # sent again is the players'; the recorder asks for what it lacks itself)
+                if not c.again:
+                    to_coordinator.put(c.bundle)
                 for pub, data in zip(rx, c.rx):
                     pub.put(data)
 
         publish([resent] if resent else [])
         _token = session.liveliness().declare_token(wire.key(run, "alive", "jammer"))
+        say = Lines("jammer")
         _watch = watch_coordinator(session, run, "jammer")
         while True:
             s = inbox.recv()
+            if str(s.key_expr) == medium.resend_key:
+                for b in medium.again(s.payload.to_bytes()):
+                    to_coordinator.put(b)  # the recorder's alone: the players had theirs
+                continue
             closed = medium.on_message(str(s.key_expr), s.payload.to_bytes())
             if closed is None:
                 return 0
             publish(closed)
             if (d := medium.drops.take()) is not None:
                 drops.put(d)
-                print(f"jammer: dropped a bad message on {s.key_expr}", file=sys.stderr)
+                if medium.drops.bad:
+                    say(f"jammer: dropped a bad message on {s.key_expr}")

@@ -11,6 +11,8 @@ from .game import Game
 from .graph import Graph
 from .player import Algorithm
 
+SVD_MAX_N = 10  # up to this N, the norms by SVDs of the N^2 x N^2 operators (~0.05 s), as ever
+
 
 @dataclass
 class Design:
@@ -43,11 +45,7 @@ def design(game: Game, graph: Graph, algo: Algorithm) -> Design:
     N, A, h, delta, g1 = game.n, graph.A, algo.h, algo.delta, algo.gamma1
     deg = A.sum(axis=1)
     h_bound = float(1.0 / (deg[:, None] + A).max())
-    A0 = np.diag(A.reshape(-1))
-    S = np.kron(graph.laplacian, np.eye(N)) + A0
-    H = np.eye(N * N) - h * S
-    G = np.eye(N * N) + h * S
-    H_norm, S_norm, G_norm = (float(np.linalg.norm(m, 2)) for m in (H, S, G))
+    H_norm, S_norm, G_norm = _norms(graph, h)
     A0_norm = float(np.abs(A).max())
     mu, l = game.mu, game.l
     Hbar = np.array([
@@ -60,7 +58,8 @@ def design(game: Game, graph: Graph, algo: Algorithm) -> Design:
     Cx0 = float(np.abs(game.x0).max())
     Cxs = float(np.abs(game.x_star).max())
     Cbar = max(gamma * C_gamma, 1.0)
-    term1 = Cbar / algo.theta0 * math.sqrt(N**2 * Cx0**2 + N * (Cxs + Cx0) ** 2)
+    r0 = math.sqrt(N**2 * Cx0**2 + N * (Cxs + Cx0) ** 2)
+    term1 = Cbar / algo.theta0 * r0 if r0 else 0.0  # x(0) = x* = 0: not inf * 0 = NaN
     term2 = (C_gamma * h * N * (S_norm + A0_norm) / (2 * g1**2 * (1 - gamma))
              if gamma < 1 else math.inf)
     C = max(term1, term2)
@@ -90,6 +89,23 @@ def design(game: Game, graph: Graph, algo: Algorithm) -> Design:
 
     return Design(N, h_bound, H_norm, mu, l, Hbar.tolist(), rho, g1, (rho, 1.0), gamma, C_gamma,
                   C, hx, hy, Rmin(hx), Rmin(hy), algo.R, w)
+
+
+def _norms(graph: Graph, h: float) -> tuple[float, float, float]:
+    """||H||, ||S||, ||G||: S = L (x) I + A0 (A0 = diag(a_ij) at entry (i, j) of the stacked y),
+    H = I - h S, G = I + h S."""
+    N, A = graph.n, graph.A
+    if N <= SVD_MAX_N:
+        S = np.kron(graph.laplacian, np.eye(N)) + np.diag(A.reshape(-1))
+        H = np.eye(N * N) - h * S
+        G = np.eye(N * N) + h * S
+        return tuple(float(np.linalg.norm(m, 2)) for m in (H, S, G))
+    # Up to a permutation S is block diagonal, block j = L + diag(a_1j, ..., a_Nj) acting on
+    # column j; it is symmetric and H, G have its eigenvectors: N eigenproblems of size N
+    # (N = 50: 0.03 s; the SVDs of size N^2 take 200 s). The same norms to ~1e-15.
+    lam = np.concatenate([np.linalg.eigvalsh(graph.laplacian + np.diag(A[:, j]))
+                          for j in range(N)])
+    return tuple(float(np.abs(v).max()) for v in (1 - h * lam, lam, 1 + h * lam))
 
 
 def _C_gamma(A: np.ndarray, gamma: float, kmax: int = 5000) -> float:

@@ -149,6 +149,16 @@ class Players:
     def max_abs_q_y(self) -> np.ndarray:
         return (self._maxq * self._ymask).max(axis=1).astype(np.int64)
 
+    def nonfinite(self) -> int | None:
+        """The id of the first held player whose state (x_i, y_ij) is not finite, else None:
+        the run diverged, for good (inf and NaN never turn finite again). The decoders stay
+        finite while the state does (each round adds theta Q to them, |Q| <= R). ~3 us: the
+        simulator asks every 1024 rounds, a player process may ask every round."""
+        ok = np.isfinite(self.s)
+        if ok.all():
+            return None
+        return int(self.ids[np.flatnonzero(~ok.all(axis=1))[0]])
+
     def encode(self, k: int) -> np.ndarray:
         """The integers each held player transmits at round k, shape (P, N), read-only.
 

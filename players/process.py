@@ -18,7 +18,8 @@ import zenoh
 
 from qnash import wire
 from qnash.bus import check_absent, open_session, watch_coordinator
-from qnash.config import Config
+from qnash.config import Config, Diverged
+from qnash.output import Lines
 from qnash.runinfo import fetch, query
 
 from .player import Players
@@ -34,7 +35,9 @@ class PlayerNode:
     """Player i's side of the bus. on_message() takes what arrived, returns what to send:
     a list of (kind, bytes) with kind 'tx' | 'state' | 'drops', or None to stop."""
 
-    def __init__(self, cfg: Config, rounds: int, i: int, run: str):
+    def __init__(self, cfg: Config, rounds: int, i: int, run: str, realtime: bool = False):
+        self.cfg, self.run, self.realtime = cfg, run, realtime
+        self.behind = False  # real time: the medium has closed rounds we have not seen
         self.i, self.n, self.R, self.rounds = i, cfg.n, cfg.algo.R, rounds
         self.me = Players(cfg.game, cfg.graph, cfg.algo, [i - 1])
         self.neighbours = sorted(l + 1 for l in cfg.graph.neighbours(i - 1))
@@ -43,16 +46,18 @@ class PlayerNode:
         self.granted = -1
         self.sent: bytes | None = None  # round k's message, once sent
         self._states: list[list] = []
-        self._last_batch: bytes | None = None
         self._batch_t = time.monotonic()
 
     @property
     def k(self) -> int:
         return self.me.k
 
-    def rebuild(self, rx_bytes: list[bytes | None], report_after: int) -> list[tuple[str, bytes]]:
+    def rebuild(self, rx_bytes: list[bytes | None], report_after: int,
+                wanted=None) -> list[tuple[str, bytes]]:
         """Replay rounds 0..len-1 from what the medium sent (None: nothing came); states
-        after round `report_after` are reported again (the coordinator lacks them)."""
+        after round `report_after` (or, given `wanted(k)`, those it wants) are reported again
+        (the coordinator lacks them)."""
+        wanted = wanted or (lambda k: k > report_after)
         for k, data in enumerate(rx_bytes):
             bundle = None
             if data is not None:
@@ -60,7 +65,33 @@ class PlayerNode:
                 if rk != k:
                     raise wire.WireError(f"history: round {rk} recorded as round {k}")
             self.me.encode(k)
-            self._step(k, bundle, report=k > report_after)
+            self._step(k, bundle, report=wanted(k))
+        return self._flush(force=True)
+
+    def recompute(self, rx_bytes: list[bytes | None],
+                  ranges: list[tuple[int, int]]) -> list[tuple[str, bytes]]:
+        """The states of rounds a..b the coordinator asks for again, recomputed by a fresh
+        replay of the history (this node's own state is not touched)."""
+        last = max(b for _, b in ranges)
+        if len(rx_bytes) <= last:
+            raise wire.WireError(f"history: rounds 0..{len(rx_bytes) - 1}, asked for {last}")
+        fresh = PlayerNode(self.cfg, self.rounds, self.i, self.run)
+        return fresh.rebuild(rx_bytes[:last + 1], -1,
+                             wanted=lambda k: any(a <= k <= b for a, b in ranges))
+
+    def catch_up(self, rx_bytes: list[bytes | None]) -> list[tuple[str, bytes]]:
+        """Rounds k .. len-1 closed without us (real time: we were hung or cut off), stepped
+        on what the medium sent us then, from the coordinator's recording of it."""
+        self.behind = False
+        for k in range(self.k, len(rx_bytes)):
+            bundle = None
+            if rx_bytes[k] is not None:
+                rk, bundle = wire.decode_rx(rx_bytes[k], self.n, self.R)
+                if rk != k:
+                    raise wire.WireError(f"history: round {rk} recorded as round {k}")
+            if self.sent is None:
+                self.me.encode(k)  # round k's message was never made: it still counts
+            self._step(k, bundle, report=True)
         return self._flush(force=True)
 
     def on_message(self, topic: str, data: bytes) -> list[tuple[str, bytes]] | None:
@@ -71,10 +102,9 @@ class PlayerNode:
                 if g == wire.STOP:
                     return None
                 if g <= self.granted and self.sent is not None:
-                    # a repeated tick: the medium may have lost our message or our states
+                    # a repeated tick: the medium may have lost our message (states the
+                    # recorder lacks it asks for itself, at the end)
                     out.append(("tx", self.sent))
-                    if self._last_batch:
-                        out.append(("state", self._last_batch))
                 self.granted = max(self.granted, g)
             elif topic == self.rx_key:
                 self._on_rx(data)
@@ -100,8 +130,12 @@ class PlayerNode:
         rk, bundle, count = wire.decode_rx_range(data, self.n, self.R)
         k = self.k
         if rk != k:
-            # earlier: a resend after an outage; later: impossible (the medium needs our
-            # message for round k first), so forged or corrupt
+            # earlier: a resend after an outage; later: in lockstep impossible (the medium
+            # needs our message for round k first), so forged or corrupt; in real time we
+            # fell behind (hung, or our link was down): catch up from the history
+            if self.realtime:  # behind, or what was in the queue when we caught up
+                self.behind = self.behind or rk > k
+                raise wire.WireError(f"rx: round {rk} at round {k}", wire.LATE)
             raise wire.WireError(f"rx: round {rk} at round {k}",
                                  wire.STALE if rk < k else wire.FUTURE)
         if bundle is not None and sorted(l for l, _ in bundle) != self.neighbours:
@@ -120,6 +154,8 @@ class PlayerNode:
     def _step(self, k: int, bundle, report: bool) -> None:
         me = self.me
         me.step(k, None if bundle is None else {l - 1: q for l, q in bundle})
+        if me.nonfinite() is not None:  # diverged: stop in one line, before it goes on the wire
+            raise Diverged.at(k, self.i - 1, me.s[0])
         self.sent = None
         if report:
             self._states.append(wire.state_entry(k, me.x[0], me.theta[0], me.successes[0],
@@ -133,23 +169,32 @@ class PlayerNode:
             return []
         out = []
         for j in range(0, len(self._states), BATCH):  # small messages: zenoh's batches
-            self._last_batch = wire.states(self.i, self._states[j:j + BATCH])
-            out.append(("state", self._last_batch))
+            out.append(("state", wire.states(self.i, self._states[j:j + BATCH])))
         self._states, self._batch_t = [], now
         return out
 
 
 def run_player(i: int, run: str = "default", connect=None, zenoh_config=None,
                wait_s: float = 30.0) -> int:
+    import numpy as np
+
+    np.seterr(all="ignore")  # a diverging state is said in one line (Diverged), not as warnings
     with open_session(connect=connect, user_config=zenoh_config, wait_s=wait_s) as session:
         info = fetch(session, run, wait_s)
         if not 1 <= i <= info.cfg.n:
             raise PlayerError(f"--id {i}: run {run!r} has players 1..{info.cfg.n}")
         check_absent(session, run, f"player/{i}", f"player {i}")
-        node = PlayerNode(info.cfg, info.rounds, i, run)
+        node = PlayerNode(info.cfg, info.rounds, i, run, realtime=info.mode == "realtime")
+        # the recording path loses nothing: a full queue makes the put wait (BLOCK) instead of
+        # dropping, on its own priority so that a wait never holds up the round's integers
+        record = {"congestion_control": zenoh.CongestionControl.BLOCK,
+                  "priority": zenoh.Priority.DATA_LOW}
         pubs = {"tx": session.declare_publisher(wire.tx_key(run, i)),
-                "state": session.declare_publisher(wire.state_key(run, i)),
-                "drops": session.declare_publisher(wire.drops_key(run, f"player{i}"))}
+                "state": session.declare_publisher(wire.state_key(run, i), **record),
+                "drops": session.declare_publisher(wire.drops_key(run, f"player{i}"), **record)}
+        resend_key = wire.resend_key(run, i)
+        caught = -1e9  # when we last caught up (real time, behind)
+        cut, cut_once = _state_cut(i)
         # ticks and the medium's deliveries, in order, through one subscriber; declared
         # before the history is asked for, so no round falls between the two
         inbox = session.declare_subscriber(wire.key(run, "player", i, "*"),
@@ -166,13 +211,77 @@ def run_player(i: int, run: str = "default", connect=None, zenoh_config=None,
         for kind, b in out:
             pubs[kind].put(b)
         _token = session.liveliness().declare_token(wire.key(run, "alive", "player", i))
+        say = Lines(f"player {i}")
         _watch = watch_coordinator(session, run, f"player {i}")
         while True:
             s = inbox.recv()
-            out = node.on_message(str(s.key_expr), s.payload.to_bytes())
+            resending = str(s.key_expr) == resend_key
+            if resending:
+                out = _resend(session, node, s.payload.to_bytes(), wait_s)
+            else:
+                out = node.on_message(str(s.key_expr), s.payload.to_bytes())
             if out is None:
                 return 0
+            if node.behind and time.monotonic() - caught >= 0.5:
+                out += _catch_up(session, node, wait_s)
+                caught = time.monotonic()
             for kind, b in out:
+                if kind == "state" and cut and not (resending and cut_once) and not (b := cut(b)):
+                    continue
                 pubs[kind].put(b)
-                if kind == "drops":
-                    print(f"player {i}: dropped a bad message on {s.key_expr}", file=sys.stderr)
+                if kind == "drops" and node.drops.bad:
+                    say(f"player {i}: dropped a bad message on {s.key_expr}")
+
+
+def _state_cut(i: int):
+    """Fault injection for tests of the recorder: QNASH_FAULT_STATE_CUT="I:A-B" makes player
+    I never deliver its states of rounds A..B (resends included), as if its link to the
+    recorder were cut for them; "I:A-B:once" cuts only the first sending. (None, False) when
+    not set for this player."""
+    import os
+
+    who, _, span = os.environ.get("QNASH_FAULT_STATE_CUT", "").partition(":")
+    if who != str(i):
+        return None, False
+    span, _, once = span.partition(":")
+    a, b = map(int, span.split("-"))
+
+    def cut(batch: bytes) -> bytes | None:
+        sid, entries = wire.unpack(batch)
+        kept = [e for e in entries if not a <= e[0] <= b]
+        return wire.states(sid, kept) if kept else None
+    return cut, once == "once"
+
+
+def _catch_up(session, node: PlayerNode, wait_s: float) -> list[tuple[str, bytes]]:
+    k = node.k
+    try:
+        _, _, rx_bytes = wire.decode_history(
+            query(session, wire.history_key(node.run, node.i), max(wait_s, 60.0), timeout=30.0))
+        out = node.catch_up(rx_bytes)
+    except wire.WireError as e:
+        print(f"player {node.i}: cannot catch up ({e})", file=sys.stderr)
+        return []
+    if node.k > k:
+        print(f"player {node.i}: fell behind at round {k}; caught up to round {node.k} from "
+              "the coordinator's history", file=sys.stderr)
+    return out + node.poll()
+
+
+def _resend(session, node: PlayerNode, data: bytes, wait_s: float) -> list[tuple[str, bytes]]:
+    """The coordinator lacks some of our states: recompute them from the history it
+    recorded (the same rx bytes we stepped on) and send them again."""
+    try:
+        ranges = wire.decode_resend(data, node.rounds)
+        # answered from the recording on the coordinator's main loop: give it time
+        closed, _, rx_bytes = wire.decode_history(
+            query(session, wire.history_key(node.run, node.i), max(wait_s, 60.0), timeout=30.0))
+        out = node.recompute(rx_bytes, ranges)
+    except wire.WireError as e:
+        node.drops.count(wire.resend_key(node.run, node.i), e.reason)
+        print(f"player {node.i}: cannot resend states ({e})", file=sys.stderr)
+        return node.poll()
+    n = sum(b - a + 1 for a, b in ranges)
+    print(f"player {node.i}: sent {n} state(s) again from round {ranges[0][0]}, recomputed from "
+          "the coordinator's history", file=sys.stderr)
+    return out

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from enum import Enum
 from pathlib import Path
@@ -10,7 +11,7 @@ from typing import Annotated, Optional
 import typer
 
 from . import output
-from .config import Config, ConfigError, load
+from .config import MAX_ROUNDS, Config, ConfigError, load
 
 app = typer.Typer(
     add_completion=False,
@@ -24,7 +25,7 @@ app = typer.Typer(
 ConfigArg = Annotated[Path, typer.Argument(help="Run config (TOML), e.g. configs/paper.toml.",
                                            show_default=False)]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print exactly one JSON object on stdout.")]
-RoundsOpt = Annotated[Optional[int], typer.Option("--rounds", min=1,
+RoundsOpt = Annotated[Optional[int], typer.Option("--rounds", min=1, max=MAX_ROUNDS,
                                                   help="Rounds to run (default: [run].rounds).")]
 
 
@@ -109,7 +110,9 @@ def _zenoh_config_file(path: Optional[Path]) -> Optional[Path]:
     import zenoh
 
     try:
-        zenoh.Config.from_file(str(path))
+        from qnash.bus import load_config
+
+        load_config(path)
     except zenoh.ZError as e:
         msg = re.sub(r" at \S+\.rs:\d+\.?$", "", str(e).strip())  # Zenoh's source location
         where = re.search(r"--> (\d+):(\d+)", msg)
@@ -133,14 +136,41 @@ ModeOpt = Annotated[bool, typer.Option("--realtime/--lockstep", help="Tick every
                                        "wall-clock seconds, or run rounds back to back (default).")]
 
 
+ForceOpt = Annotated[bool, typer.Option("--force", help="Overwrite an existing --out file "
+                                        "(without it, an existing file is refused).")]
+
+
+def _check_out(cmd: str, out: Path, config: Path, force: bool) -> None:
+    """The recording's path, checked before anything runs: not the config, not a directory
+    or device, not an existing file unless --force, and in a folder we can write."""
+    if out.exists() or out.is_symlink():
+        if out.resolve() == config.resolve():
+            _fail(f"qnash {cmd}: --out {out} is the config itself; give the recording another name")
+        if out.is_dir():
+            _fail(f"qnash {cmd}: --out {out} is a directory; give a file name, e.g. {out}/run.mcap")
+        if not out.is_file():
+            _fail(f"qnash {cmd}: --out {out} is not a regular file")
+        if not force:
+            _fail(f"qnash {cmd}: --out {out} exists; pass --force to overwrite it, or another --out")
+        if not os.access(out, os.W_OK):
+            _fail(f"qnash {cmd}: --out {out}: not writable")
+        return
+    try:  # the one true test (root passes os.access checks that /proc then refuses)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.open("xb").close()
+        out.unlink()
+    except OSError as e:
+        _fail(f"qnash {cmd}: --out {out}: cannot write it ({e.strerror or e})")
+
+
 def _bus_errors(fn):
     """Bus and run failures are one line and a non-zero exit, not a traceback."""
-    from qnash.bus import AlreadyPresent, BusError
+    from qnash.bus import AlreadyPresent, BusError, Refused
     from qnash.runinfo import NoCoordinator
 
     try:
         return fn()
-    except AlreadyPresent as e:  # a second process claiming a role: bad input
+    except (AlreadyPresent, Refused) as e:  # a role taken, credentials refused: bad input
         _fail(f"qnash: {e}", 2)
     except (BusError, NoCoordinator) as e:
         _fail(f"qnash: {e}", 1)
@@ -173,22 +203,43 @@ def jammer(connect: ConnectOpt = None, run: RunOpt = "default", zenoh_config: Ze
 def router(listen: Annotated[Optional[list[str]], typer.Option(
                "--listen", help="Endpoint(s) to listen on (default: those of the --zenoh-config "
                "file, else tcp/127.0.0.1:7447).", show_default=False)] = None,
-           zenoh_config: ZenohOpt = None) -> None:
+           zenoh_config: ZenohOpt = None,
+           announce: Annotated[Optional[str], typer.Option(
+               "--announce", hidden=True, metavar="RUN",
+               help="Write this machine's run file for RUN while it serves (qnash up's "
+               "router: how `qnash monitor` finds it).")] = None,
+           quiet: Annotated[bool, typer.Option("--quiet", hidden=True)] = False,
+           ready_fd: Annotated[Optional[int], typer.Option("--ready-fd", hidden=True)] = None,
+           ) -> None:
     """A Zenoh router (a Python session in router mode): no zenohd to install."""
     import signal
     import threading
 
-    from qnash.bus import DEFAULT_ENDPOINT, open_session
+    from qnash.bus import DEFAULT_ENDPOINT, open_session, warn_if_open
 
     listen = listen or _listen_of(zenoh_config) or [DEFAULT_ENDPOINT]
+    warn_if_open(listen, zenoh_config)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
     signal.signal(signal.SIGINT, lambda *a: stop.set())
 
     def serve():
+        from qnash import runfile
+
         with open_session(listen=listen, user_config=zenoh_config, wait_s=0):
-            print(f"qnash router listening on {', '.join(listen)}", file=sys.stderr, flush=True)
-            stop.wait()
+            if not quiet:
+                print(f"qnash router listening on {', '.join(listen)}", file=sys.stderr,
+                      flush=True)
+            if announce:
+                runfile.write(announce, listen[0])
+            if ready_fd is not None:  # qnash up starts the others once we listen
+                os.write(ready_fd, b"ready\n")
+                os.close(ready_fd)
+            try:
+                stop.wait()
+            finally:
+                if announce:
+                    runfile.remove(announce, listen[0])
     _bus_errors(serve)
 
 
@@ -205,7 +256,9 @@ def _listen_of(zenoh_config: Optional[Path]) -> list[str]:
 
     if zenoh_config is None:
         return []
-    mine = zenoh.Config.from_file(str(zenoh_config)).get_json("listen/endpoints")
+    from qnash.bus import load_config
+
+    mine = load_config(zenoh_config).get_json("listen/endpoints")
     if mine == zenoh.Config().get_json("listen/endpoints"):
         return []
     eps = j.loads(mine)
@@ -223,7 +276,8 @@ def coordinator(
     out: Annotated[Optional[Path], typer.Option("--out", help="MCAP file to write "
                                                 "(default runs/RUN.mcap).", show_default=False)] = None,
     realtime: ModeOpt = False,
-    rounds: Annotated[Optional[int], typer.Option("--rounds", min=1, envvar="QNASH_ROUNDS",
+    rounds: Annotated[Optional[int], typer.Option("--rounds", min=1, max=MAX_ROUNDS,
+                                                  envvar="QNASH_ROUNDS",
                                                   help="Rounds to run (default: [run].rounds).")] = None,
     wait: Annotated[float, typer.Option("--wait", min=0, help="Seconds to wait for every "
                                         "player and the jammer, at start and when one leaves "
@@ -234,26 +288,43 @@ def coordinator(
         "the run at once with a valid MCAP (exit code 1).")] = OnMissing.wait,
     json: JsonOpt = False,
     progress: Annotated[bool, typer.Option("--progress", help="Progress bar on stderr.")] = False,
+    force: ForceOpt = False,
+    summary_file: Annotated[Optional[Path], typer.Option(
+        "--summary-file", help="Also write the summary JSON to this file at the end (whole "
+        "or not at all; `qnash up` reads it from here).", dir_okay=False,
+        show_default=False)] = None,
 ) -> None:
     """The clock and the recorder: serve CONFIG, wait for all players and the jammer, tick,
-    record every message and state into MCAP, then tell everyone to stop."""
+    record every message and state into MCAP, then tell everyone to stop. Exit code 1 when
+    the recording lacks anything after asking again (the summary's `lost` says what)."""
     import signal
 
     from coordinator.process import run_coordinator
+    from coordinator.summary import describe_lost
+    from qnash.bus import native_stdout_to_stderr, warn_if_open
 
     from .progress import Progress
 
     cfg = _load(config)
     k = rounds or cfg.rounds
     mode = "realtime" if realtime else "lockstep"
+    out = out or Path("runs") / f"{run}.mcap"
+    _check_out("coordinator", out, config, force)
+    native_stdout_to_stderr()  # before the progress bar: Zenoh's own log must not reach stdout
+    warn_if_open(listen or _listen_of(zenoh_config), zenoh_config)
     signal.signal(signal.SIGTERM, _interrupt)  # finish the MCAP on SIGTERM too
     with Progress(f"{mode} {config.name}", k, min_total=1 if progress else 10**18) as bar:
         res = _bus_errors(lambda: run_coordinator(cfg, k, mode, run, listen, connect, zenoh_config,
                                                   out, wait, progress=bar.update,
-                                                  on_missing=on_missing.value))
+                                                  on_missing=on_missing.value,
+                                                  summary_file=summary_file))
     if json:
-        return output.emit_json(res)
-    _print_summary(f"{mode} emulation of {config} (trace: {res['mcap']})", res)
+        output.emit_json(res)
+    else:
+        _print_summary(f"{mode} emulation of {config} (trace: {res['mcap']})", res)
+    if "lost" in res:
+        _fail(f"qnash coordinator: the recording {res['mcap']} is incomplete: "
+              f"{describe_lost(res['lost'])}", 1)
 
 
 @app.command()
@@ -274,10 +345,14 @@ def up(
         "--secure-dir", help="With --secure: write the files here instead, and keep them "
         "(observer.json5 lets `qnash monitor --zenoh-config` watch).", file_okay=False,
         show_default=False)] = None,
+    force: ForceOpt = False,
 ) -> None:
     """The whole emulation on this machine: a Zenoh router, the coordinator, the jammer and N
-    players, each its own OS process. Prints the router's endpoint and every pid on stderr,
-    restarts the router if it dies, prints the summary and stops them all."""
+    players, each its own OS process. The router listens on tcp/127.0.0.1:7447 when that is
+    free (else a free port), so `qnash monitor` finds the run with no flags. Prints the
+    router's endpoint and every pid on stderr, restarts the router if it dies, prints the
+    summary and stops them all; they also stop when `up` itself is killed. Exit code 1 when
+    a process failed or the recording lacks anything (the summary's `lost` says what)."""
     import shutil
     import tempfile
 
@@ -286,26 +361,30 @@ def up(
 
     cfg = _load(config)
     out = out or Path("runs") / f"{config.stem}.mcap"
+    _check_out("up", out, config, force)
     if secure_dir and not secure:
         _fail("qnash up: error: --secure-dir needs --secure (see qnash up --help)")
-    files, endpoint, temp = None, None, None
+    files, fds, endpoint = None, None, None
     if secure:
-        from .secure import write
+        from .secure import in_memory, write
 
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        where = secure_dir or (temp := Path(tempfile.mkdtemp(prefix="qnash-secure-")))
+        endpoint = f"tcp/127.0.0.1:{free_port(7447)}"
+        where = secure_dir or Path(tempfile.mkdtemp(prefix="qnash-secure-"))
         try:
             files = write(where, "default", cfg.n, connect=[endpoint], listen=[endpoint])
+            if not secure_dir:  # in memory only: nothing of it survives the run, however it ends
+                files, fds = in_memory(files)
         except OSError as e:
             _fail(f"qnash up: --secure: cannot write {where}: {e.strerror or e}", 1)
-        print(f"qnash up: --secure: credentials and access control in {where}"
-              + (" (removed at the end)" if temp else ""), file=sys.stderr, flush=True)
-    try:
-        rc, res, why = run_up(config, cfg.n, "realtime" if realtime else "lockstep", rounds, out,
-                              zenoh_configs=files, endpoint=endpoint)
-    finally:
-        if temp:
-            shutil.rmtree(temp, ignore_errors=True)
+        finally:
+            if not secure_dir:
+                shutil.rmtree(where, ignore_errors=True)
+        print("qnash up: --secure: credentials and access control "
+              + (f"in {where}" if secure_dir else "held in memory only (their temporary "
+                                                  "files are removed before the run starts)"),
+              file=sys.stderr, flush=True)
+    rc, res, why = run_up(config, cfg.n, "realtime" if realtime else "lockstep", rounds, out,
+                          zenoh_configs=files, endpoint=endpoint, fds=fds)
     if res is not None:
         if json:
             output.emit_json(res)
@@ -372,7 +451,8 @@ def _print_summary(title: str, res: dict) -> None:
         ("max |Q| for y", res["max_abs_q_y"]), ("saturations", res["saturations"]),
         ("bits per round", res["bits_per_round"]), ("wall (s)", res["wall_s"]),
         ("rounds/s", res["rounds_per_s"]),
-    ] + [(k, res[k]) for k in ("decisions", "tick_lateness_ms", "late_rounds") if k in res])
+    ] + [(k, res[k]) for k in ("decisions", "tick_lateness_ms", "late_rounds", "late_share",
+                               "repaired", "lost") if k in res], res.get("warnings", []))
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -28,6 +28,24 @@ def _wait(wait: float | None) -> float:
     return 5.0 if wait is None else wait
 
 
+def _find_run(cmd: str, run: str, connect, zenoh_config, fn):
+    """fn(connect): with no --connect or --zenoh-config, at the router of this machine's
+    `qnash up` of that run (its run file), else the default endpoint; a run not found is one
+    line with a hint."""
+    from qnash import runfile
+    from qnash.bus import DEFAULT_ENDPOINT, BusError
+
+    if connect or zenoh_config:
+        return _bus_errors(lambda: fn(connect))
+    found = runfile.find(run)
+    try:
+        return fn([found or DEFAULT_ENDPOINT])
+    except BusError:
+        _fail(f"qnash {cmd}: no run {run!r} found on this machine (no `qnash up` of it, and no "
+              f"router at {DEFAULT_ENDPOINT}); start one with `qnash up CONFIG`, or give "
+              "--connect ENDPOINT", 1)
+
+
 def _trace(cmd: str, path: Path):
     from coordinator.trace import Trace, TraceError
 
@@ -35,16 +53,28 @@ def _trace(cmd: str, path: Path):
         return Trace(path)
     except TraceError as e:
         _fail(f"qnash {cmd}: {e}")
+    except MemoryError:
+        _too_large(cmd, path)
 
 
-def _or_fail(cmd: str, fn):
+def _too_large(cmd: str, path) -> None:
+    _fail(f"qnash {cmd}: " + (f"{path}: " if path is not None else "") + "asks for more memory "
+          "than this machine has (a damaged or altered recording, or one too large to read here)")
+
+
+def _or_fail(cmd: str, fn, file=None):
     """A recording that lacks what the command needs is bad input: one line, exit 2."""
     from coordinator.trace import TraceError
+    from qnash.config import ConfigError
 
     try:
         return fn()
     except TraceError as e:
         _fail(f"qnash {cmd}: {e}")
+    except ConfigError as e:  # e.g. a recorded round count beyond what any config may ask
+        _fail(f"qnash {cmd}: {file}: {e}")
+    except MemoryError:
+        _too_large(cmd, file)
 
 
 @app.command()
@@ -53,11 +83,12 @@ def info(file: McapArg, json: JsonOpt = False) -> None:
     counts, the final error and the duration."""
     from coordinator.trace import info as read
 
-    d = _or_fail("info", lambda: read(_trace("info", file)))
+    d = _or_fail("info", lambda: read(_trace("info", file)), file)
     if json:
         return output.emit_json(d)
     c, dec = d["config"], d["decisions"]
-    state = "complete" if d["finished"] else "cut short: no summary"
+    state = ("cut short: no summary" if not d["finished"] else
+             f"incomplete: {d['lacking']}" if d["lacking"] else "complete")
     if not d["complete"]:
         state += ", no footer (run `qnash recover`)"
     output.emit_table(f"{file} ({state})", [
@@ -130,7 +161,7 @@ def replay(
         _fail(f"qnash replay: {e}")
     signal.signal(signal.SIGTERM, _interrupt)  # a loop ends cleanly on SIGTERM, as on Ctrl-C
 
-    def run():
+    def run(connect):
         with open_session(connect=connect, user_config=zenoh_config, wait_s=_wait(wait)) as session:
             served = serve_config(session, trace)
             print(f"qnash replay: {file} at rate {rate:g}" + (", looping" if loop else ""),
@@ -140,7 +171,7 @@ def replay(
             finally:
                 if served is not None:
                     served.undeclare()
-    res = _or_fail("replay", lambda: _bus_errors(run))
+    res = _or_fail("replay", lambda: _find_run("replay", trace.run, connect, zenoh_config, run))
     if json:
         return output.emit_json(res)
     print(f"replayed {res['messages']} messages in {res['wall_s']:.3g} s "
@@ -148,15 +179,20 @@ def replay(
 
 
 def _verify(trace, file: Path, json: bool) -> None:
+    from coordinator.trace import TraceError
     from coordinator.verify import NotVerified, verify
+    from qnash.config import ConfigError
 
     try:
         res = verify(trace)
-    except NotVerified as e:
+    except (NotVerified, TraceError, ConfigError) as e:
         if json:
-            output.emit_json({"verified": False, "reason": str(e), "round": e.k,
-                              "player": e.player, "field": e.field})
+            output.emit_json({"verified": False, "reason": str(e), "round": getattr(e, "k", None),
+                              "player": getattr(e, "player", None),
+                              "field": getattr(e, "field", None)})
         _fail(f"qnash replay: {file}: not verified: {e}", 1)
+    except MemoryError:
+        _too_large("replay", file)
     if json:
         return output.emit_json({"verified": True, **res})
     m = res["messages"]
@@ -185,7 +221,7 @@ def report(
 
     trace = _trace("report", file)
     try:
-        res = _or_fail("report", lambda: write(trace, out))
+        res = _or_fail("report", lambda: write(trace, out), file)
     except OSError as e:
         _fail(f"qnash report: --out {out}: {e.strerror}")
     if json:
@@ -194,6 +230,8 @@ def report(
           f"(unquantized {res['error_final_unquantized']:.6g})")
     for name, p in res["files"].items():
         print(f"  {name:<8}  {p}")
+    if res["stops"]:
+        print(f"  warning: {res['stops']}")
 
 
 @app.command()
@@ -213,12 +251,19 @@ def recover(
         _fail(f"qnash recover: {e}")
     except OSError as e:
         _fail(f"qnash recover: -o {o}: {e.strerror}")
+    except MemoryError:
+        _too_large("recover", file)
     if json:
-        return output.emit_json(res)
-    last = res["last_round"]
-    print(f"recovered {res['messages']} messages on {res['channels']} channels"
-          + (f", rounds 0..{last}" if last is not None else "")
-          + (" (the source was already complete)" if res["complete"] else "") + f" -> {o}")
+        output.emit_json(res)
+    else:
+        last = res["last_round"]
+        print(f"recovered {res['messages']} messages on {res['channels']} channels"
+              + (f", rounds 0..{last}" if last is not None else "")
+              + (" (the source was already complete)" if res["complete"] else "") + f" -> {o}")
+    if res["lost"]:  # damaged parts skipped: what is in OUT is all there is
+        _fail(f"qnash recover: {res['lost']}", 1)
+    if res["note"]:
+        print(f"qnash recover: {res['note']}", file=sys.stderr)
 
 
 @app.command()
@@ -241,11 +286,11 @@ def monitor(
 
     signal.signal(signal.SIGTERM, _interrupt)
 
-    def watch():
+    def watch(connect):
         with open_session(connect=connect, user_config=zenoh_config, wait_s=_wait(wait)) as s:
             with Watch(s, View(run)) as w:
                 return w.once(for_s, timeout) if once or json else w.live()
-    snap = _bus_errors(watch)
+    snap = _find_run("monitor", run, connect, zenoh_config, watch)
     if snap is None:
         _fail(f"qnash monitor: nothing from run {run!r} within {timeout:g} s", 1)
     if json:

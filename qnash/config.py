@@ -17,6 +17,38 @@ class ConfigError(ValueError):
     """A bad config: str() is one line naming the key and the problem."""
 
 
+class Diverged(ConfigError):
+    """A valid config whose run's state is not finite any more: one line naming the round and
+    the player. A config error too (exit code 2): the run is a pure function of the config
+    (and --rounds), so the same config diverges again, wherever it runs."""
+
+    @classmethod
+    def at(cls, k: int, i: int, s) -> "Diverged":
+        """After round k, player i (0-based, as Players.nonfinite() names it) holds the state
+        s (its row: x_i at i, y_ij elsewhere), not all finite."""
+        j = next(j for j, v in enumerate(s) if not math.isfinite(v))
+        name = f"x_{i + 1}" if j == i else f"y_{i + 1},{j + 1}"
+        return cls(f"round {k}: the state of player {i + 1} is not finite ({name} = {s[j]}): "
+                   f"the iteration diverges (see qnash design: ||H||, rho(Hbar))")
+
+
+# The bounds of README "Config format". Every number is finite and within them, so that the
+# schedule, the design and the run's arithmetic stay finite (only a diverging iteration can
+# overflow, and that is caught: Diverged), and what a run allocates stays small.
+MAX_PLAYERS = 100  # N processes in an emulation; the simulator holds (2D + 2) N^2 floats, D < N
+MAX_ROUNDS = 10**7  # the coordinator keeps (1 + N) bytes a round; simulate: ~4 min at N = 5
+MAX_INTERVALS = 10**6  # DoS intervals of a schedule: transitions, periods or listed intervals
+MAX_TIME_S = 1e10  # any instant or length in s; rounds * Delta is at most 10^7 * 10^3 s too
+DELTA_S = (1e-6, 1e3)  # [run].Delta
+MAX_GAME = 1e6  # |rho_i|, |xd_i|, |p0|, |q0|, |M_ij|, |b_i|, |x0_i|
+MIN_MU = 1e-6  # lambda_min(sym M), far above its rounding error (~1e-16 ||M|| < 1e-7)
+MAX_GAIN = 1e6  # h, delta; graph weights within [1/MAX_GAIN, MAX_GAIN]
+THETA0 = (1e-9, 1e9)  # theta(0): theta Q stays below 1e9 * 2^31 a round
+GAMMA1_MIN = 1e-6  # gamma1 in [1e-6, 1)
+MAX_R = 2**31 - 1  # q_R's levels are exact floats and int64s, +-R fits every wire integer
+MAX_SEED = 2**63 - 1  # numpy's default_rng takes any integer >= 0; TOML's are int64
+
+
 @dataclass(frozen=True)
 class Config:
     game: Game
@@ -33,7 +65,10 @@ class Config:
         return self.game.n
 
     def jammed(self, rounds: int | None = None) -> np.ndarray:
-        return self.schedule.jammed(self.rounds if rounds is None else rounds, self.Delta)
+        rounds = self.rounds if rounds is None else rounds
+        if rounds > MAX_ROUNDS:  # --rounds, which bypasses [run].rounds
+            raise ConfigError(f"{rounds} rounds: at most {MAX_ROUNDS}, as for [run].rounds")
+        return self.schedule.jammed(rounds, self.Delta)
 
 
 SECTIONS = {
@@ -70,8 +105,8 @@ def parse(text: str, where: str = "config") -> Config:
     n = game.n
     graph = _graph(t["graph"], n)
     algo = _algorithm(t["algorithm"])
-    Delta = t["run"].number("Delta", positive=True)
-    rounds = t["run"].integer("rounds", minimum=1)
+    Delta = t["run"].number("Delta", minimum=DELTA_S[0], maximum=DELTA_S[1])
+    rounds = t["run"].integer("rounds", minimum=1, maximum=MAX_ROUNDS)
     schedule = _schedule(t["dos"], rounds * Delta)
     return Config(game, graph, algo, schedule, Delta, rounds, dict(t["dos"].data), text)
 
@@ -97,22 +132,18 @@ class _Table:
             raise self.err(key, "missing")
         return default
 
-    def number(self, key, default=..., positive=False, minimum=None) -> float:
-        v = self.get(key, default)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise self.err(key, f"expected a number, got {v!r}")
-        if positive and v <= 0:
-            raise self.err(key, f"must be > 0, got {v!r}")
-        if minimum is not None and v < minimum:
-            raise self.err(key, f"must be >= {minimum}, got {v!r}")
-        return float(v)
+    def number(self, key, default=..., positive=False, minimum=None, maximum=None,
+               magnitude=None) -> float:
+        return _number(self, key, self.get(key, default), positive, minimum, maximum, magnitude)
 
-    def integer(self, key, default=..., minimum=None) -> int:
+    def integer(self, key, default=..., minimum=None, maximum=None) -> int:
         v = self.get(key, default)
         if isinstance(v, bool) or not isinstance(v, int):
             raise self.err(key, f"expected an integer, got {v!r}")
         if minimum is not None and v < minimum:
             raise self.err(key, f"must be >= {minimum}, got {v!r}")
+        if maximum is not None and v > maximum:
+            raise self.err(key, f"must be <= {maximum}, got {v!r}")
         return v
 
     def string(self, key, choices, default=...) -> str:
@@ -121,47 +152,79 @@ class _Table:
             raise self.err(key, f"expected one of {', '.join(map(repr, choices))}, got {v!r}")
         return v
 
-    def vector(self, key, n=None, default=...) -> np.ndarray:
+    def vector(self, key, n=None, default=..., **bounds) -> np.ndarray:
+        """A list of numbers, each as number() checks it (bounds: its keywords)."""
         v = self.get(key, default)
         if not isinstance(v, list) or not v or not all(
-            isinstance(e, (int, float)) and not isinstance(e, bool) and math.isfinite(e) for e in v
+            isinstance(e, (int, float)) and not isinstance(e, bool) for e in v
         ):
-            raise self.err(key, f"expected a non-empty list of numbers, got {v!r}")
+            raise self.err(key, f"expected a non-empty list of numbers, got {_short(v)}")
         if n is not None and len(v) != n:
             raise self.err(key, f"expected {n} numbers (one per player), got {len(v)}")
-        return np.array(v, dtype=float)
+        return np.array([_number(self, f"{key}[{j}]", e, **bounds) for j, e in enumerate(v)])
+
+
+def _number(t: _Table, key, v, positive=False, minimum=None, maximum=None, magnitude=None) -> float:
+    """v as a float, else a ConfigError naming key: finite, > 0 if positive, within
+    [minimum, maximum], |v| <= magnitude."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise t.err(key, f"expected a number, got {_short(v)}")
+    if not math.isfinite(v):
+        raise t.err(key, f"expected a finite number, got {v!r}")
+    if positive and v <= 0:
+        raise t.err(key, f"must be > 0, got {v!r}")
+    if minimum is not None and v < minimum:
+        raise t.err(key, f"must be >= {minimum:g}, got {v!r}")
+    if maximum is not None and v > maximum:
+        raise t.err(key, f"must be <= {maximum:g}, got {v!r}")
+    if magnitude is not None and abs(v) > magnitude:
+        raise t.err(key, f"must be within +-{magnitude:g}, got {v!r}")
+    return float(v)
+
+
+def _short(v) -> str:
+    """repr(v), cut to one readable line."""
+    r = repr(v)
+    return r if len(r) <= 80 else r[:77] + "..."
 
 
 def _game(t: _Table) -> Game:
     kind = t.string("kind", ("hvac", "quadratic"))
+    big = {"magnitude": MAX_GAME}
     if kind == "hvac":
-        rho = t.vector("rho")
-        n = len(rho)
-        if (rho <= 0).any():
-            raise t.err("rho", "every rho_i must be > 0")
-        xd = t.vector("xd", n)
-        game = Game.hvac(rho, xd, t.number("p0"), t.number("q0", 0.0), t.vector("x0", n, [0.0] * n))
+        rho = t.vector("rho", positive=True, **big)
+        n = _players(t, "rho", len(rho))
+        xd = t.vector("xd", n, **big)
+        game = Game.hvac(rho, xd, t.number("p0", **big), t.number("q0", 0.0, **big),
+                         t.vector("x0", n, [0.0] * n, **big))
     else:
         M = t.get("M")
         if not isinstance(M, list) or not M or not all(isinstance(r, list) for r in M):
             raise t.err("M", "expected a square matrix (list of rows)")
-        rows = [_row(t, r) for r in M]
-        n = len(rows)
-        if any(len(r) != n for r in rows):
+        n = _players(t, "M", len(M))
+        if any(len(r) != n for r in M):
             raise t.err("M", f"expected a square {n}x{n} matrix")
-        game = Game.quadratic(np.array(rows), t.vector("b", n), t.vector("x0", n, [0.0] * n))
+        rows = [_row(t, i, r) for i, r in enumerate(M)]
+        game = Game.quadratic(np.array(rows), t.vector("b", n, **big),
+                              t.vector("x0", n, [0.0] * n, **big))
     if game.n < 2:
         raise t.err("kind", "a game needs at least 2 players")
-    if game.mu <= 0:
+    if not game.mu >= MIN_MU:  # then |x*| <= |b| / mu is far inside float64, mu's sign is sure
         raise t.err("kind", f"the game is not strongly monotone (Assumption 2): "
-                    f"lambda_min(sym M) = {game.mu:.4g} <= 0")
+                    f"lambda_min(sym M) = {game.mu:.4g} < {MIN_MU:g}")
     return game
 
 
-def _row(t, r):
+def _players(t: _Table, key: str, n: int) -> int:
+    if n > MAX_PLAYERS:
+        raise t.err(key, f"{n} players: at most {MAX_PLAYERS}")
+    return n
+
+
+def _row(t, i, r):
     if not all(isinstance(e, (int, float)) and not isinstance(e, bool) for e in r):
-        raise t.err("M", f"expected numbers, got {r!r}")
-    return [float(e) for e in r]
+        raise t.err("M", f"expected numbers, got {_short(r)}")
+    return [_number(t, f"M[{i}][{j}]", e, magnitude=MAX_GAME) for j, e in enumerate(r)]
 
 
 def _graph(t: _Table, n: int) -> Graph:
@@ -179,7 +242,7 @@ def _graph(t: _Table, n: int) -> Graph:
         for e in edges:
             if (not isinstance(e, list) or len(e) != 2
                     or not all(isinstance(v, int) and not isinstance(v, bool) for v in e)):
-                raise t.err("edges", f"expected [i, j] pairs of integers, got {e!r}")
+                raise t.err("edges", f"expected [i, j] pairs of integers, got {_short(e)}")
             i, j = e
             if not (1 <= i <= n and 1 <= j <= n):
                 raise t.err("edges", f"{e!r}: players are numbered 1..{n}")
@@ -188,9 +251,7 @@ def _graph(t: _Table, n: int) -> Graph:
             pairs.append((i - 1, j - 1))
         w = None
         if "weights" in t.data:
-            w = t.vector("weights", len(pairs))
-            if (w <= 0).any():
-                raise t.err("weights", "every weight must be > 0")
+            w = t.vector("weights", len(pairs), minimum=1 / MAX_GAIN, maximum=MAX_GAIN)
         g = Graph.from_edges(n, pairs, w)
     if not g.is_connected():
         raise t.err("kind", f"the graph ({kind}) is disconnected; the paper requires a connected graph")
@@ -199,11 +260,11 @@ def _graph(t: _Table, n: int) -> Graph:
 
 def _algorithm(t: _Table) -> Algorithm:
     a = Algorithm(
-        h=t.number("h", positive=True),
-        delta=t.number("delta", positive=True),
-        gamma1=t.number("gamma1", positive=True),
-        theta0=t.number("theta0", positive=True),
-        R=t.integer("R", minimum=1),
+        h=t.number("h", positive=True, maximum=MAX_GAIN),
+        delta=t.number("delta", positive=True, maximum=MAX_GAIN),
+        gamma1=t.number("gamma1", minimum=GAMMA1_MIN),
+        theta0=t.number("theta0", minimum=THETA0[0], maximum=THETA0[1]),
+        R=t.integer("R", minimum=1, maximum=MAX_R),
         quantizer=t.string("quantizer", ("uniform", "half"), "uniform"),
     )
     if a.gamma1 >= 1:
@@ -228,18 +289,27 @@ def _schedule(t: _Table, run_horizon: float) -> Schedule:
             and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in e) for e in iv
         ):
             raise t.err("intervals", "expected a list of [h_q, tau_q] pairs (start and length, s)")
-        if any(a < 0 or b < 0 for a, b in iv):
-            raise t.err("intervals", "starts and lengths must be >= 0")
-        return Schedule.from_intervals(iv)
-    horizon = t.number("horizon_s", run_horizon, positive=True)
+        if len(iv) > MAX_INTERVALS:
+            raise t.err("intervals", f"{len(iv)} intervals: at most {MAX_INTERVALS}")
+        return Schedule.from_intervals([[_number(t, f"intervals[{q}][{j}]", v, minimum=0,
+                                                 maximum=MAX_TIME_S) for j, v in enumerate(e)]
+                                        for q, e in enumerate(iv)])
+    secs = {"maximum": MAX_TIME_S}
+    horizon = t.number("horizon_s", run_horizon, positive=True, **secs)
     if kind == "periodic":
-        period = t.number("period_s", positive=True)
-        on = t.number("on_s", minimum=0)
+        period = t.number("period_s", positive=True, **secs)
+        offset = t.number("offset_s", 0.0, minimum=0, **secs)
+        span = horizon - offset
+        if span / period > MAX_INTERVALS:
+            raise t.err("period_s", f"{period!r} s makes {span / period:.3g} DoS intervals in "
+                        f"[offset_s, horizon_s) = [{offset:g}, {horizon:g}) s; at most "
+                        f"{MAX_INTERVALS}: period_s >= {span / MAX_INTERVALS:.3g}")
+        on = t.number("on_s", minimum=0, **secs)
         if on > period:
             raise t.err("on_s", f"the DoS length {on} exceeds the period {period}")
-        return Schedule.periodic(period, on, t.number("offset_s", 0.0, minimum=0), horizon)
-    n = t.integer("transitions", minimum=1)
-    d = t.number("duration_s", minimum=0)
+        return Schedule.periodic(period, on, offset, horizon)
+    n = t.integer("transitions", minimum=1, maximum=MAX_INTERVALS)
+    d = t.number("duration_s", minimum=0, **secs)
     if d >= horizon:
         raise t.err("duration_s", f"must be < horizon_s = {horizon}, got {d}")
-    return Schedule.random(n, d, horizon, t.integer("seed"))
+    return Schedule.random(n, d, horizon, t.integer("seed", minimum=0, maximum=MAX_SEED))

@@ -7,19 +7,19 @@ import math
 import sys
 
 
-def _clean(v):
+def clean(v):
     """JSON has no infinity: an unbounded figure is null."""
     if isinstance(v, float) and not math.isfinite(v):
         return None
     if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
+        return {k: clean(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return [_clean(x) for x in v]
+        return [clean(x) for x in v]
     return v
 
 
 def emit_json(obj: dict) -> None:
-    sys.stdout.write(json.dumps(_clean(obj), allow_nan=False) + "\n")
+    sys.stdout.write(json.dumps(clean(obj), allow_nan=False) + "\n")
 
 
 def emit_table(title: str, rows: list[tuple[str, object]], notes: list[str] = ()) -> None:
@@ -37,3 +37,25 @@ def _fmt(v) -> str:
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_fmt(x) for x in v) + "]"
     return str(v)
+
+
+class Lines:
+    """Lines about bad input on stderr: at most one per `every` s, then how many were left
+    unsaid, so that a flood cannot bury the terminal (the counts are in the summary)."""
+
+    def __init__(self, who: str, every: float = 0.2, write=None):
+        import time
+
+        self.who, self.every, self._clock = who, every, time.monotonic
+        self._write = write or (lambda line: print(line, file=sys.stderr, flush=True))
+        self._said, self._unsaid = -1e9, 0
+
+    def __call__(self, line: str) -> None:
+        now = self._clock()
+        if now - self._said < self.every:
+            self._unsaid += 1
+            return
+        if self._unsaid:
+            self._write(f"{self.who}: ({self._unsaid} more lines about dropped messages)")
+        self._said, self._unsaid = now, 0
+        self._write(line)

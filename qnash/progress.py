@@ -12,7 +12,10 @@ class Progress:
         self._p = rich.progress.Progress(
             rich.progress.TextColumn(f"{what}"), rich.progress.BarColumn(),
             rich.progress.MofNCompleteColumn(), rich.progress.TimeRemainingColumn(),
-            console=Console(stderr=True), transient=True, disable=not self.enabled)
+            console=Console(stderr=True), transient=True, disable=not self.enabled,
+            # stdout is not ours to wrap: it carries --json's one object, and a process that
+            # swaps it while the bar is up (qnash.bus) would get it swapped back at the end
+            redirect_stdout=False)
         self._task = self._p.add_task(what, total=total)
 
     def __enter__(self):

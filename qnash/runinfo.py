@@ -42,11 +42,11 @@ def fetch(session: zenoh.Session, run: str, wait_s: float) -> RunInfo:
     raise NoCoordinator(f"no coordinator of run {run!r} answered within {wait_s:g} s")
 
 
-def query(session: zenoh.Session, key: str, wait_s: float) -> bytes:
+def query(session: zenoh.Session, key: str, wait_s: float, timeout: float = 5.0) -> bytes:
     """The first answer of the queryable at `key`, retrying until it answers."""
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline:
-        for reply in session.get(key, timeout=min(5.0, wait_s)):
+        for reply in session.get(key, timeout=min(timeout, wait_s)):
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()
         time.sleep(0.2)

@@ -9,11 +9,12 @@ each user send and declare only its own keys:
                token alive/player/I; subscribe player/I/**
   jammer       put  player/*/rx, coordinator/round, coordinator/drops/jammer;
                token alive/jammer; subscribe medium/**
-  coordinator  put  medium/tick, player/*/tick, coordinator/wake; token alive/coordinator;
+  coordinator  put  medium/tick, medium/resend, player/*/tick, player/*/resend, coordinator/wake; token alive/coordinator;
                queryables (and replies) config, coordinator/**; subscribe **
   observer     subscribe **
-  everyone     query config, coordinator/history/*, coordinator/last; watch and query
-               the liveliness tokens alive/**
+  everyone     query config (playerI also its own coordinator/history/I, the jammer
+               coordinator/last: nobody reads another's history); watch and query the
+               liveliness tokens alive/**
 
 all under qnash/RUN/. The router delivers to a user (egress) only what that user may read.
 `write()` puts the files in a directory: `router.json5` (the policy and the path of the
@@ -44,8 +45,16 @@ def new_credentials(n: int) -> dict[str, str]:
 
 
 def asked(run: str) -> list[str]:
-    """What anyone may ask the coordinator: the config, a player's history, the last round."""
+    """What the coordinator may be asked: the config, a player's history, the last round."""
     return [wire.key(run, "config"), wire.history_key(run, "*"), wire.last_key(run)]
+
+
+def asks(run: str, user: str) -> list[str]:
+    """What `user` may ask: the config; a player its own history (what the medium sent it,
+    to rebuild from), the jammer the last round; nobody another player's history."""
+    own = ([wire.history_key(run, user.removeprefix("player"))] if user.startswith("player")
+           else [wire.last_key(run)] if user == "jammer" else [])
+    return [wire.key(run, "config"), *own]
 
 
 def permissions(run: str, n: int) -> dict[str, dict[str, list[str]]]:
@@ -54,8 +63,8 @@ def permissions(run: str, n: int) -> dict[str, dict[str, list[str]]]:
     (subscribe to, and be delivered)."""
     k = lambda *p: wire.key(run, *p)  # noqa: E731
     perms = {
-        "coordinator": {"put": [k("medium", "tick"), k("player", "*", "tick"),
-                                k("coordinator", "wake")],
+        "coordinator": {"put": [k("medium", "tick"), k("medium", "resend"), k("player", "*", "tick"),
+                                k("player", "*", "resend"), k("coordinator", "wake")],
                         "token": [k("alive", "coordinator")],
                         # one queryable on coordinator/** answers history/I and last
                         "serve": [k("config"), k("coordinator", "**")],
@@ -83,9 +92,6 @@ def access_control(run: str, n: int) -> dict:
     router sends a session) is what it may hear."""
     alive = wire.key(run, "alive", "**")
     everyone = [
-        # ask the coordinator and get its answers
-        _rule("ask", "ingress", ["query"], asked(run)),
-        _rule("answers", "egress", ["reply"], asked(run)),
         # who is here: liveliness subscribers and queries, and the tokens they return
         _rule("watch-alive", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], [alive]),
         _rule("see-alive", "egress", ["liveliness_token"], [alive]),
@@ -94,7 +100,9 @@ def access_control(run: str, n: int) -> dict:
     ]
     rules, subjects, policies = list(everyone), [], []
     for user, p in permissions(run, n).items():
-        mine = []
+        # ask the coordinator what this user may ask, and get its answers
+        mine = [_rule(f"{user}-ask", "ingress", ["query"], asks(run, user)),
+                _rule(f"{user}-answers", "egress", ["reply"], asks(run, user))]
         if p.get("put"):
             mine.append(_rule(f"{user}-put", "ingress", ["put"], p["put"]))
         if p.get("token"):
@@ -159,3 +167,27 @@ def _write_private(path: Path, text: str) -> None:
     with os.fdopen(fd, "w") as f:
         f.write(text)
     os.chmod(path, 0o600)  # also when the file was already there
+
+
+def in_memory(files: dict[str, Path]) -> tuple[dict[str, Path], dict[str, list[int]]]:
+    """The files of write() as anonymous in-memory files (memfd), for processes started
+    by this one: each role's config as /proc/self/fd/N, the router's naming the password
+    dictionary the same way. Returns (config path per role, the fds each role must
+    inherit). Nothing is on disk once the caller removes the directory, and the files die
+    with the last process holding them, however it ends (SIGKILL included)."""
+    def memfd(name: str, text: str) -> int:
+        fd = os.memfd_create(f"qnash-{name}")  # close-on-exec: passed on purpose only
+        os.write(fd, text.encode())
+        return fd
+
+    pw = memfd("passwords", files["passwords"].read_text())
+    router = files["router"].read_text().replace(
+        json.dumps(str(json.loads(files["router"].read_text())["transport"]["auth"]["usrpwd"]
+                       ["dictionary_file"])), json.dumps(f"/proc/self/fd/{pw}"))
+    paths, fds = {}, {}
+    for role, path in files.items():
+        if role == "passwords":
+            continue
+        fd = memfd(role, router if role == "router" else path.read_text())
+        paths[role], fds[role] = Path(f"/proc/self/fd/{fd}"), [fd] + ([pw] if role == "router" else [])
+    return paths, fds

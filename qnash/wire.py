@@ -11,6 +11,11 @@ FIFO subscriber (ordered per sender, and no Python callback on the hot path):
                                    nothing came (DoS)
   qnash/RUN/player/I/tick          coordinator -> player I: [k]
                                    A tick [k] lets rounds up to k start; [-1] means stop.
+  qnash/RUN/player/I/resend        coordinator -> player I, at the end of the run: [[a, b], ...]
+                                   the rounds a..b whose states the recording lacks; the player
+                                   recomputes them from its history and sends them again
+  qnash/RUN/medium/resend          coordinator -> medium: [[a, b], ...] rounds the recorder
+                                   lacks; the medium sends the round messages again (to it)
   qnash/RUN/coordinator/round      medium -> coordinator, once per round: [k, decision,
                                    [tx bytes of players 1..N or None], [rx bytes to 1..N]],
                                    decision 0 delivered, 1 jammed by the schedule, 2 dropped
@@ -40,6 +45,13 @@ DECISIONS = {DELIVERED: "delivered", JAMMED: "jammed", INCOMPLETE: "incomplete"}
 # why a message was dropped (counted per key and reason, in the trace and the summary)
 MALFORMED, OUT_OF_RANGE, ID_MISMATCH = "malformed", "out_of_range", "id_mismatch"
 STALE, FUTURE, DUPLICATE, NON_NEIGHBOUR = "stale", "future", "duplicate", "non_neighbour"
+# not bad input: in real time a message after its round's deadline is expected, and counted
+# apart from the drops
+LATE = "late"
+REASONS = (MALFORMED, OUT_OF_RANGE, ID_MISMATCH, STALE, FUTURE, DUPLICATE, NON_NEIGHBOUR, LATE)
+# a tally of drops keeps at most this many distinct keys (the rest under OTHER_KEYS): no
+# sender can grow a process's memory or the summary by inventing keys
+MAX_KEYS, OTHER_KEYS = 32, "(other keys)"
 
 
 class WireError(ValueError):
@@ -65,6 +77,14 @@ def rx_key(run, i):
 def tick_keys(run, n):
     """The clock's addressees: the medium, then every player."""
     return [key(run, "medium", "tick")] + [key(run, "player", i, "tick") for i in range(1, n + 1)]
+
+
+def resend_key(run, i):
+    return key(run, "player", i, "resend")
+
+
+def medium_resend_key(run):
+    return key(run, "medium", "resend")
 
 
 def round_key(run):
@@ -278,6 +298,20 @@ def decode_drops(data: bytes) -> list[tuple[str, str, int]]:
     return [tuple(e) for e in m]
 
 
+def resend(ranges: list[list[int]]) -> bytes:
+    """Rounds a..b (inclusive) whose states the coordinator asks player I for again."""
+    return pack([[int(a), int(b)] for a, b in ranges])
+
+
+def decode_resend(data: bytes, rounds: int) -> list[tuple[int, int]]:
+    m = unpack(data)
+    if not (isinstance(m, list) and m and all(
+            isinstance(e, list) and len(e) == 2 and _int(e[0]) and _int(e[1])
+            and 0 <= e[0] <= e[1] < rounds for e in m)):
+        raise WireError(f"resend: expected [[a, b], ...] with 0 <= a <= b < {rounds}")
+    return [(a, b) for a, b in m]
+
+
 def history(closed: int, state_k: int, rx_bytes: list) -> bytes:
     """Reply to player I: rounds 0..closed are recorded, its states up to state_k, and what
     the medium sent it each round (rx bytes, or None: nothing came)."""
@@ -302,7 +336,10 @@ class Drops:
         self._new: dict[tuple[str, str], int] = {}
 
     def count(self, topic: str, reason: str) -> None:
-        k = (topic.removeprefix(self.prefix), reason)
+        topic = topic.removeprefix(self.prefix)
+        if (topic, reason) not in self.total and len({t for t, _ in self.total}) >= MAX_KEYS:
+            topic = OTHER_KEYS  # bounded: a flood of invented keys is one entry
+        k = (topic, reason)
         self.total[k] = self.total.get(k, 0) + 1
         self._new[k] = self._new.get(k, 0) + 1
 
@@ -310,5 +347,8 @@ class Drops:
         """The drops since the last take, as a drops message (None if there were none)."""
         if not self._new:
             return None
+        self.bad = sum(c for (_, r), c in self._new.items() if r != LATE)
         out, self._new = [[k, r, c] for (k, r), c in self._new.items()], {}
         return drops(out)
+
+    bad = 0  # of the last take: drops other than late messages (those are worth a line)

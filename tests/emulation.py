@@ -112,7 +112,10 @@ class Cluster:
     session of the test's own watches the rounds, so a process can be killed at a chosen
     round and started again."""
 
-    def __init__(self, tmp_path: Path, config, rounds: int, *coordinator_flags):
+    def __init__(self, tmp_path: Path, config, rounds: int, *coordinator_flags,
+                 router: bool = True, env: dict | None = None):
+        """router=False: the compose / separate-hosts layout, where the coordinator is the
+        router (--listen) and there is no router of its own."""
         import zenoh
 
         from coordinator.up import free_port
@@ -123,10 +126,15 @@ class Cluster:
         self.out = tmp_path / "run.mcap"
         self.procs: dict[str, subprocess.Popen] = {}
         bus = ["--connect", self.endpoint]
+        self.env = env
         self.argv = {"router": ["router", "--listen", self.endpoint],
-                     "coordinator": ["coordinator", config, *bus, "--rounds", rounds, "--out",
-                                     self.out, "--json", *coordinator_flags],
+                     "coordinator": ["coordinator", config,
+                                     *(bus if router else ["--listen", self.endpoint]),
+                                     "--rounds", rounds, "--out", self.out, "--json",
+                                     *coordinator_flags],
                      "jammer": ["jammer", *bus]}
+        if not router:
+            del self.argv["router"]
         n = load(config).n
         for i in range(1, n + 1):
             self.argv[f"player{i}"] = ["player", "--id", i, *bus]
@@ -143,7 +151,8 @@ class Cluster:
 
     def start(self, name: str) -> subprocess.Popen:
         log = open(self.dir / f"{name}.log", "ab")  # appended: a restart keeps the story
-        self.procs[name] = start(*self.argv[name], stderr=log,
+        env = None if self.env is None else {**os.environ, **self.env}
+        self.procs[name] = start(*self.argv[name], stderr=log, env=env,
                                  stdout=subprocess.PIPE if name == "coordinator" else log)
         return self.procs[name]
 
@@ -160,7 +169,8 @@ class Cluster:
     def result(self, timeout: float = 300) -> tuple[int, dict | None]:
         p = self.procs["coordinator"]
         out, _ = p.communicate(timeout=timeout)
-        return p.returncode, (json.loads(out) if p.returncode == 0 else None)
+        lines = out.decode().strip().splitlines()  # a summary also when it exits 1 (lost)
+        return p.returncode, (json.loads(lines[-1]) if lines else None)
 
     def close(self) -> None:
         self._sub.undeclare()

@@ -8,6 +8,7 @@ Deselect with `-m "not docker"`.
 import json
 import os
 import shutil
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -49,8 +50,11 @@ def test_compose_matches_simulate(tmp_path):
         not_here("no apt-get to install docker.io, docker-compose, debootstrap")
 
     runs = tmp_path / "runs"
+    with socket.socket() as s:  # the coordinator's published port: a free one, not 7447
+        s.bind(("127.0.0.1", 0))
+        host_port = s.getsockname()[1]
     env = {**os.environ, "QNASH_CONFIG": CONFIG, "QNASH_ROUNDS": str(ROUNDS),
-           "QNASH_RUNS_DIR": str(runs)}
+           "QNASH_RUNS_DIR": str(runs), "QNASH_HOST_PORT": str(host_port)}
     p = subprocess.run(["bash", str(SCRIPT)], cwd=ROOT, env=env, stdin=subprocess.DEVNULL,
                        capture_output=True, text=True, timeout=1500)
     if p.returncode == CANNOT_RUN:

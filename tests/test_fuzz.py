@@ -203,7 +203,7 @@ def snapshot(node) -> dict:
         return {"k": node.k, "ticked": node.ticked, "last": copy.deepcopy(node.last),
                 "got": copy.deepcopy(node.got)}
     out = {"granted": node.granted, "sent": node.sent, "states": copy.deepcopy(node._states),
-           "last_batch": node._last_batch, "batch_t": node._batch_t}
+           "batch_t": node._batch_t}
     for owner, obj in (("me", node.me), ("enc", node.me._enc)):
         for name, v in vars(obj).items():
             if isinstance(v, np.ndarray):
@@ -676,7 +676,8 @@ class Fed:
 
     # what is not the run's state: the bus, threads, presence (the liveliness thread), and
     # the drop counters, which are checked on their own
-    NOT_STATE = {"dropped", "drops", "present", "_presence", "_ticked", "lateness"}
+    NOT_STATE = {"dropped", "drops", "present", "_presence", "_ticked", "lateness",
+                 "state_t", "progress_t"}  # the last two: clocks (when, not what)
 
     def __init__(self, path, cfg, net: Net):
         self.session = peer_session()

@@ -286,9 +286,10 @@ def test_bad_messages_injected_into_qnash_up_are_dropped_counted_and_change_noth
                 + inj.expected[f"player{i}"][f"player/{i}/rx"][wire.FUTURE]), rx
     assert dropped["jammer"]["medium/tick"] == {wire.MALFORMED: len(GARBAGE) + 2,
                                                 wire.OUT_OF_RANGE: 2}
-    # the replayed old tick was taken: the medium resent its last round, which the
-    # coordinator dropped as a duplicate (as it did the one injected)
-    assert dropped["coordinator"]["coordinator/round"][wire.DUPLICATE] >= 2
+    # the injected duplicate round is dropped; the medium's resend of its last round on
+    # the replayed old tick goes to the players alone (their stale drops above), since the
+    # recorder asks the medium itself for any round it lacks
+    assert dropped["coordinator"]["coordinator/round"][wire.DUPLICATE] >= 1
     # only the keys something was injected on (or resent to) have drops; reasons are known
     for at, keys in dropped.items():
         assert at in inj.expected, at

@@ -183,6 +183,19 @@ def test_compose_override_passes_each_service_its_own_file():
     assert "/secure/passwords.txt" in [v.rsplit(":", 2)[1] for v in over["coordinator"]["volumes"]]
 
 
+def test_compose_publishes_the_router_on_loopback_only_and_has_no_version():
+    yaml = pytest.importorskip("yaml")
+    files = {f: yaml.safe_load((ROOT / f).read_text()) for f in ("docker-compose.yml",
+                                                                  "docker-compose.secure.yml")}
+    for f, doc in files.items():
+        assert "version" not in doc, f  # obsolete in compose v2; 1.29 reads the file without it
+    services = files["docker-compose.yml"]["services"]
+    # `qnash monitor --connect tcp/localhost:7447` from the host, and from nowhere else
+    assert services["coordinator"]["ports"] == ["127.0.0.1:${QNASH_HOST_PORT:-7447}:7447"]
+    assert all("ports" not in svc for name, svc in services.items() if name != "coordinator")
+    assert all("ports" not in svc for svc in files["docker-compose.secure.yml"]["services"].values())
+
+
 # -- what Zenoh enforces: bare sessions against the generated router -------------------------
 
 RUN = "acl"
@@ -302,11 +315,17 @@ def test_only_owners_declare_tokens_and_queryables(acl_router):
                                         lambda q: q.reply(str(q.key_expr), b"coord"))]
         wait_for(lambda: len(alive) == 2, 10, "the coordinator's token")
         time.sleep(0.3)
-        for asker in (obs, p3):
+        for asker in (obs, p2, p3):
             assert [r.ok.payload.to_bytes() for r in asker.get(wire.key(RUN, "config"), timeout=2)
                     if r.ok] == [b"cfg"]
-            assert [r.ok.payload.to_bytes() for r in asker.get(wire.history_key(RUN, 3), timeout=2)
-                    if r.ok] == [b"coord"]
+        # a player's history is its own: player 3 gets it, player 2 and the observer do not
+        assert [r.ok.payload.to_bytes() for r in p3.get(wire.history_key(RUN, 3), timeout=2)
+                if r.ok] == [b"coord"]
+        # (player 2's own forged queryable answers it inside its session: not the router's)
+        for name, asker in (("observer", obs), ("player 2", p2)):
+            assert b"coord" not in [r.ok.payload.to_bytes() for r in
+                                    asker.get(wire.history_key(RUN, 3), timeout=1) if r.ok], name
+        assert [r for r in p3.get(wire.last_key(RUN), timeout=1) if r.ok] == []  # the jammer's
         # nobody may ask anything else of it
         assert [r for r in p3.get(wire.key(RUN, "coordinator", "wake"), timeout=1) if r.ok] == []
         for x in (watch, *forged, own, *fake, token, *real):
@@ -429,3 +448,71 @@ def test_hand_started_secure_deployment_equals_simulate(tmp_path, topology):
     finally:
         stop(procs)
     assert_same_result(json.loads(out.strip().splitlines()[-1]), simulate(NODOS, rounds))
+
+
+def test_a_wrong_password_is_said_at_once_as_such_in_one_line(acl_router, tmp_path):
+    """Not retried for the whole --wait and reported as a connection failure: exit 2."""
+    _, files = acl_router
+    cfg = json.loads(files["player2"].read_text())
+    cfg["transport"]["auth"]["usrpwd"]["password"] += "x"
+    bad = tmp_path / "bad.json5"
+    bad.write_text(json.dumps(cfg))
+    t0 = time.monotonic()
+    p = run_cli("player", "--id", 2, "--run", RUN, "--zenoh-config", bad, "--wait", 30,
+                timeout=60)
+    assert p.returncode == 2, p.stderr
+    assert time.monotonic() - t0 < 15  # at once, not after --wait
+    assert p.stderr.strip().splitlines() == [
+        f"qnash: the router at {cfg['connect']['endpoints'][0]} refused the session: wrong or "
+        "unknown user/password in the --zenoh-config file"]
+
+
+def test_listening_beyond_loopback_without_access_control_warns(tmp_path):
+    port = free_endpoint().rsplit(":", 1)[1]
+    p = start("router", "--listen", f"tcp/0.0.0.0:{port}", stderr=subprocess.PIPE)
+    try:
+        wait_for(lambda: socket.socket().connect_ex(("127.0.0.1", int(port))) == 0, 30,
+                 "the router")
+    finally:
+        stop([p])
+    err = p.stderr.read().decode()
+    assert (f"qnash: warning: listening on tcp/0.0.0.0:{port} without access control" in err), err
+    # on loopback, or with the access-control file of `qnash secure`, no warning
+    files = cli_json("secure", tmp_path / "sec", "--config", NODOS, "--listen",
+                     f"tcp/0.0.0.0:{port}")["files"]
+    for args in (["--listen", f"tcp/127.0.0.1:{port}"], ["--zenoh-config", files["router"]]):
+        q = start("router", *args, stderr=subprocess.PIPE)
+        try:
+            wait_for(lambda: socket.socket().connect_ex(("127.0.0.1", int(port))) == 0, 30,
+                     "the router")
+        finally:
+            stop([q])
+        assert "warning" not in q.stderr.read().decode(), args
+
+
+def test_qnash_up_secure_keeps_no_secret_on_disk_even_when_killed(tmp_path):
+    """The credentials live in memory files that die with the run: nothing in the
+    temporary directory while it runs, nothing after `up` is SIGKILLed."""
+    import os
+    import re
+    import signal
+
+    from tests.emulation import alive
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    log = tmp_path / "up.log"
+    p = start("up", NODOS, "--secure", "--rounds", 10**6, "--out", tmp_path / "s.mcap",
+              stdout=subprocess.DEVNULL, stderr=open(log, "wb"),
+              env={**os.environ, "TMPDIR": str(tmp)})
+    m = wait_for(lambda: re.search(r"pids: (.*)", log.read_text()), 60, "the pids")
+    pids = [int(x) for x in re.findall(r"\b(\d+)\b", m[1])]
+    wait_for(lambda: (tmp_path / "s.mcap").exists() and (tmp_path / "s.mcap").stat().st_size
+             > 20000, 60, "the run to be going")
+    leftovers = [q for q in tmp.rglob("*") if "secure" in q.name or q.name == "passwords.txt"]
+    assert leftovers == [], leftovers
+    assert "held in memory only" in log.read_text()
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    wait_for(lambda: not any(alive(q) for q in pids), 30, "every child of up to exit")
+    assert [q for q in tmp.rglob("*") if "secure" in q.name or "password" in q.name] == []

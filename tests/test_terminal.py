@@ -1,0 +1,394 @@
+"""The CLI as a person runs it: at a real pseudo-terminal, not through pipes.
+
+A progress bar, a colour console or a library that swaps stdout only misbehaves when stdout
+and stderr are a tty, so every test here starts the command under `pty.fork()` and reads
+what would be on the screen: the exit code, the lines, and never a traceback.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import json
+import os
+import pty
+import re
+import select
+import signal
+import socket
+import struct
+import subprocess
+import termios
+import time
+from pathlib import Path
+
+import pytest
+
+from coordinator.up import free_port
+from tests.conftest import CONFIGS, ROOT, run_cli
+from tests.emulation import QNASH, alive, children, start, stop, verify, wait_for
+
+CONFIG = CONFIGS / "paper-nodos.toml"
+ROWS, COLS = 24, 80  # the classic terminal
+
+# CSI (colours, cursor moves, erase), OSC (titles, links) and the two-byte escapes
+_ANSI = re.compile(r"\x1b\[[0-?]*[ -/]*[@-~]|\x1b\][^\x07\x1b]*(?:\x07|\x1b\\)|\x1b[()][0-9A-Za-z]"
+                   r"|\x1b[=>78]")
+
+
+def strip_ansi(raw: str) -> str:
+    return _ANSI.sub("", raw).replace("\r\n", "\n")
+
+
+_TOKEN = re.compile(r"\x1b\[([0-?]*)[ -/]*([@-~])|\x1b\][^\x07\x1b]*(?:\x07|\x1b\\)|\x1b[()]?.|"
+                    r"[\r\n\b\t]|[^\x1b\r\n\b\t]+", re.S)
+
+
+def render(raw: str) -> list[str]:
+    """The lines left on a terminal (of unbounded width and scrollback) after it has shown
+    raw: carriage returns, cursor moves up and down and line erases applied, as they are by
+    rich's progress bar, which redraws itself in place and erases itself at the end."""
+    rows: list[list[str]] = [[]]
+    r = c = 0
+    for m in _TOKEN.finditer(raw):
+        tok = m.group(0)
+        if m.group(2):  # CSI
+            args = [int(a) if a.isdigit() else 0 for a in m.group(1).split(";")]
+            n = max(args[0], 1)
+            op = m.group(2)
+            if op == "A":
+                r = max(r - n, 0)
+            elif op in "BE":
+                r += n
+                c = 0 if op == "E" else c
+            elif op == "C":
+                c += n
+            elif op == "D":
+                c = max(c - n, 0)
+            elif op == "G":
+                c = n - 1
+            elif op in "KJ":
+                while r >= len(rows):
+                    rows.append([])
+                row, how = rows[r], args[0]
+                if how == 0:
+                    del row[c:]
+                elif how == 1:
+                    row[:c + 1] = [" "] * min(c + 1, len(row))
+                else:
+                    row.clear()
+                if op == "J" and how == 0:
+                    del rows[r + 1:]
+                elif op == "J" and how == 2:
+                    rows = [[] for _ in rows]
+        elif tok.startswith("\x1b"):
+            continue  # colours are CSI 'm' above; anything else moves nothing we look at
+        elif tok == "\r":
+            c = 0
+        elif tok == "\n":
+            r += 1
+        elif tok == "\b":
+            c = max(c - 1, 0)
+        elif tok == "\t":
+            c = (c // 8 + 1) * 8
+        else:
+            while r >= len(rows):
+                rows.append([])
+            row = rows[r]
+            if len(row) < c:
+                row.extend(" " * (c - len(row)))
+            row[c:c + len(tok)] = tok
+            c += len(tok)
+    return ["".join(row).rstrip() for row in rows]
+
+
+class Screen(str):
+    """What a command wrote at the terminal, ANSI escapes stripped (all of it: also what
+    was later drawn over); .lines: the non-blank lines left on the screen at the end."""
+
+    lines: list[str]
+
+    def __new__(cls, raw: str):
+        s = super().__new__(cls, strip_ansi(raw))
+        s.lines = [ln for ln in render(raw) if ln.strip()]
+        return s
+
+
+def _env(env: dict | None) -> dict:
+    e = dict(os.environ if env is None else env)
+    e["TERM"] = e.get("TERM") if e.get("TERM") not in (None, "", "dumb") else "xterm-256color"
+    for k in ("COLUMNS", "LINES", "NO_COLOR", "QNASH_RUN", "QNASH_CONFIG", "QNASH_ROUNDS"):
+        e.pop(k, None)  # a person's shell sets none of these
+    return e
+
+
+def at_terminal(argv, timeout: float, cwd=ROOT, env: dict | None = None) -> tuple[int, Screen]:
+    """Run argv with a pseudo-terminal as its stdin, stdout and stderr (and controlling
+    terminal); (exit code, what it wrote with the ANSI escapes stripped, whose .lines are
+    what is left on the screen). Past `timeout`
+    seconds the child is interrupted, then killed (by pid), and the test fails with what
+    was on the screen so far."""
+    argv = [str(a) for a in argv]
+    env = _env(env)
+    pid, fd = pty.fork()
+    if pid == 0:  # the child: nothing here may return into pytest
+        try:
+            os.chdir(cwd)
+            os.execvpe(argv[0], argv, env)
+        finally:
+            os._exit(127)
+    fcntl.ioctl(fd, termios.TIOCSWINSZ, struct.pack("HHHH", ROWS, COLS, 0, 0))
+    chunks: list[bytes] = []
+    deadline = time.monotonic() + timeout
+    status = None
+    try:
+        while time.monotonic() < deadline:
+            r, _, _ = select.select([fd], [], [], min(max(deadline - time.monotonic(), 0), 1.0))
+            if not r:
+                continue
+            try:
+                data = os.read(fd, 65536)
+            except OSError as e:
+                if e.errno == errno.EIO:  # Linux: every slave end is closed
+                    break
+                raise
+            if not data:
+                break
+            chunks.append(data)
+        status = _reap(pid, max(deadline - time.monotonic(), 0) + 5)
+        if status is None:  # overran: Ctrl-C first (qnash up then stops what it started)
+            for sig in (signal.SIGINT, signal.SIGKILL):
+                os.kill(pid, sig)
+                if _reap(pid, 10) is not None:
+                    break
+    finally:
+        os.close(fd)
+    text = Screen(b"".join(chunks).decode("utf-8", "replace"))
+    if status is None:
+        raise AssertionError(f"{' '.join(argv)} ran over {timeout} s at a terminal; the "
+                             f"screen so far:\n{text}")
+    return os.waitstatus_to_exitcode(status), text
+
+
+def _reap(pid: int, within: float) -> int | None:
+    """The wait status of child pid once it has exited, or None if it runs past `within` s."""
+    end = time.monotonic() + within
+    while True:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            return status
+        if time.monotonic() >= end:
+            return None
+        time.sleep(0.05)
+
+
+def qnash(*args) -> list[str]:
+    return [*QNASH, *map(str, args)]
+
+
+def assert_clean(rc: int, text: str, want: int = 0) -> None:
+    assert "Traceback" not in text, text
+    assert rc == want, f"exit code {rc}, screen:\n{text}"
+
+
+def assert_summary(text: str, rounds: int) -> None:
+    lines = text.lines
+    assert any(re.fullmatch(rf"\s*successful rounds\s+{rounds}", ln) for ln in lines), text
+    assert any(re.fullmatch(rf"\s*rounds\s+{rounds}", ln) for ln in lines), text
+    assert any(ln.strip().startswith("||x - x*||") for ln in lines), text
+
+
+def assert_verifies(mcap: Path, rounds: int | None = None) -> None:
+    p = verify(mcap)
+    assert p.returncode == 0, p.stdout + p.stderr
+    if rounds is not None:
+        assert p.stdout.startswith(f"verified {rounds} rounds"), p.stdout
+
+
+# -- the emulation at a terminal ------------------------------------------------------------
+
+def test_up_at_a_terminal(tmp_path):
+    """The README's first command, as a new user types it."""
+    out = tmp_path / "a.mcap"
+    rc, text = at_terminal(qnash("up", CONFIG, "--rounds", 1500, "--out", out), 300)
+    assert_clean(rc, text)
+    assert_summary(text, 1500)
+    codes = [ln for ln in text.lines if ln.strip().startswith("exit codes")]
+    assert len(codes) == 1, text
+    assert "'coordinator': 0" in codes[0] and "'player5': 0" in codes[0], codes[0]
+    assert_verifies(out, 1500)
+
+
+def test_up_json_at_a_terminal(tmp_path):
+    out = tmp_path / "j.mcap"
+    rc, text = at_terminal(qnash("up", CONFIG, "--rounds", 1500, "--out", out, "--json"), 300)
+    assert_clean(rc, text)
+    objs = [ln.strip() for ln in text.lines if ln.lstrip().startswith("{")]
+    assert len(objs) == 1, text
+    res = json.loads(objs[0])
+    assert res["rounds"] == res["successful_rounds"] == 1500
+    assert res["mcap"] and Path(res["mcap"]).resolve() == out.resolve()
+    assert set(res["exit_codes"].values()) == {0}, res["exit_codes"]
+    assert_verifies(out, 1500)
+
+
+def test_coordinator_with_progress_at_a_terminal(tmp_path):
+    """A run started by hand: router, jammer and players in the background, the coordinator
+    (with its progress bar) in the person's terminal."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "c.mcap"
+    procs = []
+    try:
+        for name, argv in [("router", ["router", "--listen", ep]),
+                           ("jammer", ["jammer", "--connect", ep]),
+                           *[(f"player{i}", ["player", "--id", i, "--connect", ep])
+                             for i in range(1, 6)]]:
+            log = open(tmp_path / f"{name}.log", "wb")
+            procs.append(start(*argv, stdout=log, stderr=subprocess.STDOUT))
+        rc, text = at_terminal(qnash("coordinator", CONFIG, "--rounds", 1500, "--progress",
+                                     "--connect", ep, "--out", out), 300)
+        assert_clean(rc, text)
+        assert_summary(text, 1500)
+        assert any("emulation of" in ln and "c.mcap" in ln for ln in text.lines), text
+        for p in procs[1:]:  # the coordinator said stop: the jammer and players leave by themselves
+            assert p.wait(30) == 0
+    finally:
+        stop(procs[::-1])
+    logs = "".join((tmp_path / f).read_text() for f in os.listdir(tmp_path) if f.endswith(".log"))
+    assert "Traceback" not in logs, logs
+    assert_verifies(out, 1500)
+
+
+def test_simulate_at_a_terminal():
+    """20,000 rounds: long enough for the progress bar."""
+    rc, text = at_terminal(qnash("simulate", CONFIG), 300)
+    assert_clean(rc, text)
+    assert_summary(text, 20000)
+    assert re.search(r"\b\d+/20000\b", text), text  # the bar was drawn at least once
+    assert not any("/20000" in ln for ln in text.lines), text.lines  # and erased at the end
+    assert re.fullmatch(r"simulate \S*paper-nodos\.toml", text.lines[0]), text.lines
+
+
+# -- commands on a recording ----------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("rec") / "r.mcap"
+    p = run_cli("up", CONFIG, "--rounds", 300, "--out", out, timeout=300)
+    assert p.returncode == 0, p.stderr
+    return out
+
+
+def test_replay_verify_at_a_terminal(recording):
+    rc, text = at_terminal(qnash("replay", recording, "--verify"), 300)
+    assert_clean(rc, text)
+    lines = text.lines
+    assert len(lines) == 1 and lines[0].startswith("verified 300 rounds ("), text
+
+
+def test_report_at_a_terminal(recording, tmp_path):
+    rc, text = at_terminal(qnash("report", recording, "--out", tmp_path / "rep"), 300)
+    assert_clean(rc, text)
+    lines = text.lines
+    assert lines[0].startswith(f"report of {recording}: 300 rounds, ||x - x*|| = "), text
+    assert (tmp_path / "rep" / "report.md").is_file()
+    assert any(ln.strip().endswith("fig1.png") for ln in lines), text
+
+
+def test_info_at_a_terminal(recording):
+    rc, text = at_terminal(qnash("info", recording), 120)
+    assert_clean(rc, text)
+    lines = text.lines
+    assert lines[0] == f"{recording} (complete)", text
+    assert any(re.fullmatch(r"\s*rounds recorded\s+300 of 300 .*", ln) for ln in lines), text
+    assert any(ln.strip().startswith("channels (") for ln in lines), text
+
+
+# -- monitor --------------------------------------------------------------------------------
+
+def test_monitor_with_no_flags_finds_a_running_up(tmp_path):
+    """`qnash up` in one terminal, `qnash monitor --once` in another: no --connect needed."""
+    from qnash import runfile
+
+    out = tmp_path / "m.mcap"
+    log = open(tmp_path / "up.log", "wb")
+    up = subprocess.Popen([*QNASH, "up", str(CONFIG), "--rounds", "20000", "--out", str(out)],
+                          cwd=ROOT, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
+    kids: list[int] = []
+    try:
+        # its run file, naming its own pid, is how monitor finds it
+        wait_for(lambda: _run_file_pid("default") == up.pid and runfile.find("default"), 60,
+                 "the run file of qnash up")
+        kids = wait_for(lambda: c if len(c := children(up.pid)) >= 8 else None, 60,
+                        "the 8 processes of qnash up")
+        rc, text = at_terminal(qnash("monitor", "--once"), 120)
+        assert_clean(rc, text)
+        lines = text.lines
+        assert any(ln.startswith("qnash run 'default'") for ln in lines), text
+        rnd = [ln for ln in lines if re.match(r"\W*round\b", ln)]
+        assert rnd and re.search(r"\b\d+ / 20000\b", rnd[0]), text
+        theta = [ln for ln in lines if re.match(r"\W*theta\b", ln)]
+        assert theta and re.search(r"\btheta\W+[0-9.e-]+", theta[0]), text
+        assert up.poll() is None, "qnash up ended before the monitor looked: " + \
+            (tmp_path / "up.log").read_text()
+    finally:
+        if up.poll() is None:
+            up.send_signal(signal.SIGINT)  # Ctrl-C: up stops every process it started
+        try:
+            rc_up = up.wait(60)
+        except subprocess.TimeoutExpired:
+            up.kill()
+            up.wait()
+            raise
+        log.close()
+    assert rc_up == 130, (tmp_path / "up.log").read_text()
+    assert not [k for k in kids if alive(k)], "processes of qnash up outlived it"
+    assert "Traceback" not in (tmp_path / "up.log").read_text(), (tmp_path / "up.log").read_text()
+    # the coordinator finished the MCAP on its way out: the rounds it holds verify
+    p = verify(out)
+    assert p.returncode == 0 and p.stdout.startswith("verified "), p.stdout + p.stderr
+
+
+def _run_file_pid(run: str) -> int | None:
+    from qnash import runfile
+
+    try:
+        return json.loads((runfile.folder() / f"{run}.json").read_text())["pid"]
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def _listening(port: int) -> bool:
+    """A router (anyone's) listens there; a port only in TIME_WAIT after a run is not one."""
+    try:
+        socket.create_connection(("127.0.0.1", port), timeout=1).close()
+        return True
+    except OSError:
+        return False
+
+
+def test_monitor_with_nothing_running_says_how_to_start_one():
+    # nothing of ours runs now; a run name nobody uses, so no stray run can answer; and the
+    # default endpoint free, else a router there would answer (that is another message)
+    try:
+        wait_for(lambda: not _listening(7447), 60, "nothing listening on tcp/127.0.0.1:7447")
+    except AssertionError:
+        pytest.skip("something else listens on tcp/127.0.0.1:7447")
+    t0 = time.monotonic()
+    rc, text = at_terminal(qnash("monitor", "--once", "--wait", 0, "--timeout", 2,
+                                 "--run", "nosuchrun"), 60)
+    assert "Traceback" not in text, text
+    assert rc != 0, text
+    lines = text.lines
+    assert len(lines) == 1, text
+    assert "qnash up" in lines[0] or "--connect" in lines[0], text
+    assert "nosuchrun" in lines[0], text
+    assert ".rs" not in text, text  # no Rust source location from Zenoh
+    assert time.monotonic() - t0 < 30
+
+
+def test_bad_flag_at_a_terminal():
+    rc, text = at_terminal(qnash("up", CONFIG, "--rounds", 0), 60)
+    assert_clean(rc, text, 2)
+    lines = text.lines
+    assert len(lines) == 1 and "--rounds" in lines[0], text
