@@ -51,7 +51,7 @@ def run_coordinator(cfg: Config, rounds: int, mode: str = "lockstep", run: str =
                     listen=None, connect=None, zenoh_config=None, out: Path | None = None,
                     wait_s: float = 60.0, idle_s: float = 30.0, window: int = 256,
                     progress=None, log=None, on_missing: str = "wait",
-                    summary_file: Path | None = None, repair_s: float = 30.0) -> dict:
+                    summary_file: Path | None = None, repair_s: float = 15.0) -> dict:
     """The run's summary; `lost` in it (and a non-zero exit of the CLI) when the recording
     lacks anything after asking again. With summary_file, the summary is also written
     there (atomically): a channel no terminal, logger or library can redirect."""
@@ -383,7 +383,7 @@ class _Coordinator:
                 self.tick(self.last_tick)  # a repeated tick: resend what may have been lost
 
     def run(self, wait_s: float, idle_s: float, window: int, progress,
-            repair_s: float = 30.0) -> dict:
+            repair_s: float = 15.0) -> dict:
         self._spawn(self._heartbeat)
         self._spawn(self._serve_history)
         try:
@@ -477,7 +477,7 @@ class _Coordinator:
     def _repair(self, repair_s: float) -> None:
         """Every round and every player's every state must be in the file: ask the medium
         for the rounds it lacks, then a player for its states (it recomputes them from its
-        history, which needs the rounds), again every 10 s, for up to repair_s."""
+        history, which needs the rounds), again every 5 s, for up to repair_s."""
         deadline = time.monotonic() + repair_s
         while (self.decisions == -1).any() and time.monotonic() < deadline:
             self._ask_medium(time.monotonic())
@@ -490,7 +490,7 @@ class _Coordinator:
         self.repairing = True
         asked = -1e9
         while (lacking := self._lacking_states()) and time.monotonic() < deadline:
-            if time.monotonic() - asked >= 10.0:
+            if time.monotonic() - asked >= 5.0:
                 for i, ks in lacking.items():
                     self.log(f"coordinator: the recording lacks {ks.size} state(s) of player {i} "
                              f"from round {ks[0]}; asking for them again")

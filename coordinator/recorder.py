@@ -49,7 +49,9 @@ class Recorder:
             self._f = open(path, "wb")
         except OSError as e:
             raise RecorderError(f"cannot write the recording {path}: {e.strerror or e}") from None
-        self._w = Writer(self._f, compression=CompressionType.ZSTD)
+        # the data section's CRC too: then `qnash info` notices any flipped byte, metadata
+        # included (a crc32 over what is written anyway: no cost measurable here)
+        self._w = Writer(self._f, compression=CompressionType.ZSTD, enable_data_crcs=True)
         self._w.start(profile="qnash", library="qnash")
         self._schema = {
             kind: self._w.register_schema(f"qnash.{kind}", "jsonschema", json.dumps(s).encode())

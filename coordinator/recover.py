@@ -43,7 +43,7 @@ def rewrite(src: Path, dst: Path, message: MessageFn | None = None,
     if finished:
         with open(src, "rb") as f:
             try:
-                summary = read_summary(f)
+                summary = read_summary(f, data_end=False)  # it only marks where that ends
             except TraceError as e:  # the data section may be whole all the same
                 bad_summary = str(e)
     s = summary[0] if summary else None
@@ -73,7 +73,8 @@ def rewrite(src: Path, dst: Path, message: MessageFn | None = None,
             channels[r.id] = (cid, r.topic)
             out["channels"] += 1
 
-        for r in read_records(f, skipped=skipped, known=known):
+        for r in read_records(f, skipped=skipped, known=known,
+                              data_end=summary[1] if summary else None):
             if len(skipped) > seen:  # what follows a skip may be its chunk's message indexes
                 seen, pending = len(skipped), len(skipped) - 1
             if isinstance(r, MessageIndex):

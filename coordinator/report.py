@@ -209,11 +209,12 @@ def _markdown(trace: Trace, s: Series, v: dict) -> str:
         ("‖x − x*‖ without quantization", _fmt(v["error_final_unquantized"])),
         ("θ final", _fmt(v["theta_final"])),
         ("range of Q for x, for y", f"{v['Q_x_range']}, {v['Q_y_range']}"),
-        ("saturations", _fmt(summ["saturations"]) if summ else "n/a"),
+        ("saturations", _fmt(summ.get("saturations", "n/a")) if summ else "n/a"),
         ("bits per round", v["bits_per_round"]),
     ]
-    if summ and summ.get("wall_s"):
-        rows.append(("wall (s), rounds/s", f"{summ['wall_s']:.3g}, {summ['rounds_per_s']:.4g}"))
+    wall, rate = (summ or {}).get("wall_s"), (summ or {}).get("rounds_per_s")
+    if wall and all(type(v) in (int, float) for v in (wall, rate)):  # as the coordinator writes
+        rows.append(("wall (s), rounds/s", f"{wall:.3g}, {rate:.4g}"))
     late = "; orange: rounds dropped as late" if d["incomplete"] else ""
     table_md = "\n".join(f"| {k} | {_fmt(x) if not isinstance(x, str) else x} |" for k, x in rows)
     return f"""# qnash report: {trace.path.name}

@@ -18,6 +18,7 @@ import math
 import mmap
 import os
 import re
+import stat
 import struct
 import tomllib
 import zlib
@@ -155,10 +156,10 @@ def _plausible(buf, pos: int, limit: int) -> bool:
 
 
 def _resync(buf, start: int, limit: int, known=(), after: int | None = None) -> int | None:
-    """The first offset >= start at which reading can go on after damage: a chunk whose CRC
-    checks, a record at an offset the summary names (known), the DataEnd record, or, from
-    `after` on (past the end the damaged record declares), any record that reads to exactly
-    its length and is followed by a record header. None: nothing reads after start."""
+    """The first offset >= start at which reading can go on after damage: a record at an
+    offset the summary names (known), or one that reads to exactly its length: a chunk whose
+    CRC checks, the DataEnd record, or, from `after` on (past the end the damaged record
+    declares), any record followed by a record header. None: nothing reads after start."""
     known = sorted(k for k in set(known) if start <= k < limit)
     q, i = start, 0
     while True:
@@ -176,10 +177,11 @@ def _resync(buf, start: int, limit: int, known=(), after: int | None = None) -> 
             r, _, end, used = record(buf, at, limit)
         except _Bad:
             pass
-        else:
-            if (isinstance(r, (Chunk, DataEnd))
-                    or (after is not None and at >= after and used == end
-                        and _plausible(buf, end, limit))):
+        else:  # what comes to its length exactly: a chunk (its CRC checked), a DataEnd,
+            # or past the damaged record's end, anything followed by a record header
+            if used == end and (isinstance(r, Chunk) or (isinstance(r, DataEnd) and end - at == 13)
+                                or (after is not None and at >= after
+                                    and _plausible(buf, end, limit))):
                 return at
         q = at + 1
 
@@ -203,7 +205,8 @@ def _crc(buf, start: int, end: int, crc: int = 0) -> int:
     return crc
 
 
-def read_records(f, strict: bool = False, skipped: list | None = None, known=()) -> Iterator:
+def read_records(f, strict: bool = False, skipped: list | None = None, known=(),
+                 data_end: int | None = None) -> Iterator:
     """Every record of the data section in file order, to its DataEnd (or Footer) record.
 
     Each record is read whole, a chunk's records yielded only once its CRC checks; at the
@@ -212,11 +215,12 @@ def read_records(f, strict: bool = False, skipped: list | None = None, known=())
     (a finished file, where nothing may be torn) or a chunk that reads comes later (then its
     length was damaged). Any other record that does not read is damage: TraceError naming
     its byte, or, given a list `skipped`, a Damage noted there and reading goes on at the next
-    record that reads (a chunk whose CRC checks, or an offset in `known`)."""
+    record that reads (a chunk whose CRC checks, or an offset in `known`). data_end: where
+    the summary says the DataEnd record is (nothing after it is read)."""
     name = getattr(f, "name", "the file")
     buf, release = _view(f)
     try:
-        limit = len(buf)
+        limit = len(buf) if data_end is None else min(len(buf), data_end + 13)
         if buf[:len(MAGIC)] != MAGIC:
             raise TraceError(f"{name}: not an MCAP file")
         prev = pos = natural = len(MAGIC)  # natural: where the last record's fields ended
@@ -269,9 +273,10 @@ def read_records(f, strict: bool = False, skipped: list | None = None, known=())
         release()
 
 
-def read_summary(f) -> tuple[Summary, int, int] | None:
-    """(the summary section, where the data section ends, its CRC) of a finished file, checked
-    against the footer's CRC; None if the file has no summary. TraceError if it is damaged."""
+def read_summary(f, data_end: bool = True) -> tuple[Summary, int, int] | None:
+    """(the summary section, where the data section ends (its DataEnd record), the data
+    section's CRC) of a finished file, checked against the footer's CRC; None if the file has
+    no summary. TraceError if it is damaged (or, unless not data_end, its DataEnd record)."""
     name = getattr(f, "name", "the file")
     buf, release = _view(f)
     try:
@@ -308,12 +313,15 @@ def read_summary(f) -> tuple[Summary, int, int] | None:
                     s.metadata_indexes.append(r)
                 elif isinstance(r, AttachmentIndex):
                     s.attachment_indexes.append(r)
-            end, _, _, _ = record(buf, start - 13, start)
-            if not isinstance(end, DataEnd):
-                raise _Bad("no DataEnd record before the summary section")
+            pos, crc = start - 13, 0
+            if data_end:
+                end, _, _, _ = record(buf, pos, start)
+                if not isinstance(end, DataEnd):
+                    raise _Bad("no DataEnd record before the summary section")
+                crc = end.data_section_crc
         except _Bad as e:
             raise TraceError(f"{name}: damaged at byte {pos} (the summary section: {e})") from None
-        return s, start - 13, end.data_section_crc
+        return s, start - 13, crc
     finally:
         release()
 
@@ -345,6 +353,8 @@ def held(f, chunk_indexes, start: int, end: int) -> tuple[int, int | None]:
 def magic(path: Path) -> bytes:
     """The file's last 8 bytes, after checking that it starts as an MCAP file does."""
     try:
+        if not stat.S_ISREG(os.stat(path).st_mode):  # a pipe would block the open
+            raise TraceError(f"{path}: not a regular file, so not a recording")
         with open(path, "rb") as f:
             head = f.read(len(MAGIC))
             f.seek(max(0, os.fstat(f.fileno()).st_size - len(MAGIC)))
@@ -369,7 +379,7 @@ class Trace:
         self.start_ns = self.end_ns = None
         self.damage: list[Damage] = []  # what did not read, found on opening
         self.known: tuple[int, ...] = ()  # where the summary says records start
-        self.chunks: tuple[tuple[int, int], ...] = ()  # (offset, length) of each chunk, by the summary
+        self.chunks: tuple[tuple[int, int], ...] = ()  # (offset, length) of each, by the summary
         self.data_end = self.data_crc = None
         # complete: the writer finished (footer); else it was killed and the tail is torn
         self.complete = tail == MAGIC and self._read_summary()
@@ -448,7 +458,7 @@ class Trace:
             finally:
                 release()
             if self.data_crc:
-                for _ in read_records(f, strict=True, known=self.known):
+                for _ in read_records(f, strict=True, known=self.known, data_end=self.data_end):
                     pass  # raises at the first record that does not read, or at the CRC
 
     # -- what the coordinator wrote as metadata
@@ -533,7 +543,8 @@ class Trace:
         kinds = None if kinds is None else set(kinds)
         chans: dict[int, tuple[str, str, int | None]] = {}
         with open(self.path, "rb") as f:
-            for r in read_records(f, strict=self.complete, known=self.known):
+            for r in read_records(f, strict=self.complete, known=self.known,
+                                  data_end=self.data_end):
                 if isinstance(r, Message):
                     c = chans.get(r.channel_id)
                     if c is None:
@@ -579,7 +590,7 @@ def info(trace: Trace) -> dict:
     recorded = sum(decisions.values())
     jammed = cfg.jammed(trace.rounds)
     if _numbers(s.get("x_final"), cfg.n) and all(
-            s.get(k) is None or _numbers(s.get(k)) for k in ("theta_final", "error_final")):
+            k in s and (s[k] is None or _numbers(s[k])) for k in ("theta_final", "error_final")):
         x_final, theta, error = s["x_final"], s["theta_final"], s["error_final"]
     else:
         x_final, theta, error = _final(trace, cfg)

@@ -79,6 +79,7 @@ class Up:
         for name, path in (zenoh_configs or {}).items():  # e.g. qnash.secure's, per role
             if name in self.argv:
                 self.argv[name] += ["--zenoh-config", str(path)]
+        self.router_extra = self.argv["router"][len(self.router_argv) + 1:]
         # file descriptors a process inherits: its summary file, qnash.secure.in_memory's
         self.fds = {name: list(v) for name, v in (fds or {}).items()}
         self.fds.setdefault("coordinator", []).append(self._summary.fileno())
@@ -101,7 +102,8 @@ class Up:
 
         for attempt in range(tries):
             r, w = os.pipe()
-            self.argv["router"] = [*self.router_argv, self.endpoint, "--ready-fd", str(w)]
+            self.argv["router"] = [*self.router_argv, self.endpoint, *self.router_extra,
+                                   "--ready-fd", str(w)]
             self._start("router", extra_fds=[w])
             os.close(w)
             with os.fdopen(r, "rb") as f:  # "ready", or EOF when it exited

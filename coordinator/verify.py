@@ -61,11 +61,16 @@ def verify(trace: Trace) -> dict:
     except NotVerified as e:
         lost = (trace.summary or {}).get("lost")
         if lost:  # the run said so itself: not an alteration
-            err = NotVerified(f"{e} (the run reported its recording incomplete: "
-                              f"{describe_lost(lost)})")
+            try:
+                said = describe_lost(lost)
+            except (AttributeError, KeyError, TypeError):
+                said = "its summary's `lost` is unreadable"
+            err = NotVerified(f"{e} (the run reported its recording incomplete: {said})")
             err.k, err.player, err.field = e.k, e.player, e.field
             raise err from None
-        if e.k is not None and trace.summary is not None and not _reproduces(trace, cfg):
+        if (e.k is not None and trace.summary is not None
+                and not (trace.decisions() == -1).any()  # a missing decision: that is named
+                and not _reproduces(trace, cfg)):
             err = NotVerified(f"config altered: the recorded config and decisions do not "
                               f"reproduce the recorded summary (first difference: {e})")
             err.k, err.player, err.field = e.k, e.player, e.field
@@ -105,7 +110,7 @@ def _replay(trace: Trace, cfg: Config) -> dict:
         _compare(k, "tx", r.tx, {i: wire.tx(i, k, q[i - 1].tolist()) for i in range(1, n + 1)},
                  gaps if d not in (wire.INCOMPLETE, wire.JAMMED) else None)
         if d is None:
-            gaps.append(("the medium's decision", None))
+            gaps.insert(0, ("decision of the medium", None))  # named first: the rest follows
         else:
             if (d == wire.JAMMED) != bool(jammed[k]):
                 raise NotVerified(

@@ -43,9 +43,9 @@ def native_stdout_to_stderr() -> None:
 
 
 def load_config(path: Path) -> zenoh.Config:
-    """A Zenoh config file; one with no extension (a /proc/self/fd/N that `qnash up
-    --secure` hands its children, so that no secret is ever on disk) is read as JSON5."""
-    if Path(path).suffix in (".json", ".json5", ".yaml", ".yml"):
+    """A Zenoh config file; a /proc/self/fd/N (what `qnash up --secure` hands its children,
+    so that no secret is on disk) is read as JSON5: Zenoh wants an extension."""
+    if not str(path).startswith("/proc/self/fd/"):
         return zenoh.Config.from_file(str(path))
     try:
         text = Path(path).read_text()

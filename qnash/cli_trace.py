@@ -242,7 +242,9 @@ def recover(
     json: JsonOpt = False,
 ) -> None:
     """Rewrite FILE, whose writer was killed (no footer), into a valid MCAP holding every
-    chunk it flushed: all rounds up to the last flush."""
+    chunk it flushed: all rounds up to the last flush. A damaged chunk (a flipped byte, a
+    bad length) is skipped and the rest kept; what was skipped and how many messages that
+    cost is one line, and the exit code is then 1."""
     from coordinator.recover import recover as rewrite
 
     try:

@@ -35,3 +35,27 @@ def write_config(tmp_path):
         p.write_text(text + extra)
         return p
     return make
+
+
+@pytest.fixture
+def cluster(tmp_path):
+    """cluster(config, rounds, *coordinator_flags, router=True, env=None): a run started by
+    hand, one real process per role (tests/emulation.py's Cluster), stopped at the end
+    (a process a test left stopped with SIGSTOP is continued first)."""
+    import os
+    import signal
+
+    from tests.emulation import Cluster
+
+    made = []
+
+    def make(config, rounds, *flags, **kw):
+        made.append(Cluster(tmp_path, config, rounds, *flags, **kw))
+        return made[-1]
+
+    yield make
+    for c in made:
+        for p in c.procs.values():
+            if p.poll() is None:
+                os.kill(p.pid, signal.SIGCONT)
+        c.close()

@@ -184,6 +184,25 @@ def load(config):
     return load_config(Path(config))
 
 
+def dropped_whole(path, rounds):
+    """Which rounds the medium dropped as incomplete (after checking each is recorded once)."""
+    import numpy as np
+
+    d = decisions(path)
+    assert sorted(d) == list(range(rounds)), "every round is recorded exactly once"
+    return np.array([d[k] == 2 for k in range(rounds)])
+
+
+def assert_whole(path: Path, rounds: int) -> None:
+    """The rule of the recorder: every round verifies, and `info` calls the file complete."""
+    v = verify(path)
+    assert v.returncode == 0, v.stdout + v.stderr
+    assert f"verified {rounds} rounds" in v.stdout, v.stdout
+    info = subprocess.run([*QNASH, "info", str(path)], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+    assert info.stdout.splitlines()[0].endswith("(complete)"), info.stdout
+
+
 def verify(path: Path) -> subprocess.CompletedProcess:
     return subprocess.run([*QNASH, "replay", str(path), "--verify"], cwd=ROOT,
                           capture_output=True, text=True, timeout=600)

@@ -212,10 +212,11 @@ def test_the_norms_by_blocks_equal_the_norms_by_svd(monkeypatch):
 
 
 def test_rounds_beyond_the_bound_by_flag(tmp_path):
-    for cmd in ("simulate", "schedule"):
+    for cmd in ("simulate", "schedule", "up", "coordinator"):  # refused as a bad flag
         r = run_cli(cmd, CONFIGS / "paper-nodos.toml", "--rounds", MAX_ROUNDS + 1, "--json")
         assert r.returncode == 2 and r.stdout == "", r.stderr
-        _rejected(r.stderr, f"{MAX_ROUNDS + 1} rounds: at most {MAX_ROUNDS}")
+        _rejected(r.stderr, f"qnash {cmd}: error: Invalid value for '--rounds'",
+                  f"less than or equal to {MAX_ROUNDS}")
 
 
 def _first_nonfinite(cfg, rounds):

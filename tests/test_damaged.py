@@ -130,12 +130,17 @@ def test_a_valid_mcap_that_is_not_a_qnash_recording(tmp_path):
                                   "report": "no qnash.config metadata"})
 
 
-def test_a_directory_and_an_unreadable_file(tmp_path):
+def test_a_directory_and_a_pipe(tmp_path):
     d = tmp_path / "dir.mcap"
     d.mkdir()
     each(d, tmp_path, NOT_MCAP, {c: "is a directory" for c in COMMANDS})
-    if os.geteuid() == 0:
-        pytest.skip("root reads a file whatever its permissions")
+    fifo = tmp_path / "pipe.mcap"  # opening it would wait for a writer
+    os.mkfifo(fifo)
+    each(fifo, tmp_path, NOT_MCAP, {c: "not a regular file" for c in COMMANDS})
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root reads a file whatever its permissions")
+def test_an_unreadable_file(tmp_path):
     p = tmp_path / "locked.mcap"
     p.write_bytes(b"\x89MCAP0\r\n")
     p.chmod(0)
@@ -374,3 +379,25 @@ def test_a_few_mutations_through_real_processes(short, tmp_path):
 
 def test_the_real_recording_itself(short, tmp_path):
     each(short, tmp_path, {c: {0} for c in COMMANDS})
+
+
+def test_a_summary_with_a_key_renamed_or_of_another_type(short, tmp_path):
+    """Metadata records have no CRC: a flipped byte of the run's summary JSON renames a key
+    or changes a value. Every command still answers in one line (or 0: what it reads holds)."""
+    keys = list(json.loads(Trace(short).metadata["qnash.summary"]["json"])) + ["lost"]
+    for key in keys:
+        for how in ("renamed", "a string"):
+            def change(s: dict) -> dict:
+                if how == "renamed":
+                    return {("X" + k if k == key else k): v for k, v in s.items()}
+                return {**s, key: "x"}
+
+            p = tmp_path / "summary.mcap"
+            rewrite(short, p, metadata=lambda n, m: {**m, "json": json.dumps(change(
+                json.loads(m["json"])))} if n == "qnash.summary" else m)
+            for cmd in (["info", p], ["replay", p, "--verify"],
+                        ["report", p, "--out", tmp_path / "r"]):
+                rc, _, err = inproc(*cmd)
+                assert rc in (0, 1, 2) and "Traceback" not in err, (key, how, cmd[0], err)
+                if rc != 0:
+                    assert len(err.strip().splitlines()) == 1, (key, how, cmd[0], err)

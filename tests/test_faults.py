@@ -5,35 +5,14 @@ from __future__ import annotations
 import re
 import time
 
-import numpy as np
-import pytest
 
 from coordinator.simulate import simulate as simulate_in_process
 from players.process import BATCH
 from tests.conftest import CONFIGS, run_cli
-from tests.emulation import (Cluster, assert_same_result, decisions, load, simulate, start,
-                             verify, wait_for)
+from tests.emulation import (assert_same_result, dropped_whole, load, simulate, start, verify,
+                             wait_for)
 
 NODOS = CONFIGS / "paper-nodos.toml"
-
-
-@pytest.fixture
-def cluster(tmp_path):
-    made = []
-
-    def make(config, rounds, *flags):
-        made.append(Cluster(tmp_path, config, rounds, *flags))
-        return made[-1]
-
-    yield make
-    for c in made:
-        c.close()
-
-
-def dropped_whole(path, rounds):
-    d = decisions(path)
-    assert sorted(d) == list(range(rounds)), "every round is recorded exactly once"
-    return np.array([d[k] == 2 for k in range(rounds)])
 
 
 def test_player_killed_in_lockstep_rebuilds_from_the_recording_and_rejoins(cluster):

@@ -7,31 +7,14 @@ import os
 import signal
 import time
 
-import numpy as np
 import pytest
 
 from coordinator.simulate import simulate as simulate_in_process
 from tests.conftest import CONFIGS
-from tests.emulation import (Cluster, assert_same_result, decisions, load, simulate, verify,
-                             wait_for)
+from tests.emulation import (Cluster, assert_same_result, assert_whole, dropped_whole, load,
+                             simulate, verify, wait_for)
 
 NODOS = CONFIGS / "paper-nodos.toml"
-
-
-@pytest.fixture
-def cluster(tmp_path):
-    made = []
-
-    def make(config, rounds, *flags, **kw):
-        made.append(Cluster(tmp_path, config, rounds, *flags, **kw))
-        return made[-1]
-
-    yield make
-    for c in made:
-        for p in c.procs.values():  # never leave a stopped process behind
-            if p.poll() is None:
-                os.kill(p.pid, signal.SIGCONT)
-        c.close()
 
 
 def hang(c: Cluster, name: str, at: int, seconds: float) -> int:
@@ -46,22 +29,19 @@ def hang(c: Cluster, name: str, at: int, seconds: float) -> int:
     return c.round
 
 
-def dropped(path, rounds) -> np.ndarray:
-    d = decisions(path)
-    assert sorted(d) == list(range(rounds)), "every round is recorded exactly once"
-    return np.array([d[k] == 2 for k in range(rounds)])
-
-
 @pytest.mark.slow
-def test_player_hung_in_lockstep_the_run_pauses_and_loses_nothing(cluster):
+@pytest.mark.parametrize("name, seconds", [("player3", 12), ("coordinator", 11)])
+def test_hung_in_lockstep_the_run_pauses_and_loses_nothing(cluster, name, seconds):
+    """A player: the run waits for it. The coordinator: the medium goes on closing the
+    rounds it was granted, whose messages never reach the recorder; when it is back it
+    asks the medium (and at the end the players) for what it lacks."""
     c = cluster(NODOS, 3000)
-    hang(c, "player3", 1000, 12)
+    hang(c, name, 1000, seconds)
     rc, r = c.result()
     assert rc == 0, c.log("coordinator")
     assert "lost" not in r
     assert_same_result(r, simulate(NODOS, 3000))
-    v = verify(c.out)
-    assert v.returncode == 0, v.stderr
+    assert_whole(c.out, 3000)
 
 
 @pytest.mark.slow
@@ -72,25 +52,12 @@ def test_player_hung_in_real_time_catches_up_and_its_rounds_are_dropped_whole(cl
     rc, r = c.result()
     assert rc == 0, c.log("coordinator") + c.log("player3")
     assert "lost" not in r
-    late = dropped(c.out, 3000)
+    late = dropped_whole(c.out, 3000)
     assert late[900:2400].sum() >= 1000  # the 12 s outage: nobody got those rounds
     ref = simulate_in_process(cfg, 3000, jammed=cfg.jammed(3000) | late)
     assert_same_result(r, ref)
     assert late[2500:].sum() < 100  # caught up: the last rounds run as usual
-    v = verify(c.out)
-    assert v.returncode == 0, v.stderr
-
-
-@pytest.mark.slow
-def test_coordinator_hung_in_lockstep_no_round_goes_unrecorded(cluster):
-    c = cluster(NODOS, 3000)
-    hang(c, "coordinator", 1000, 11)
-    rc, r = c.result()
-    assert rc == 0, c.log("coordinator")
-    assert "lost" not in r
-    assert_same_result(r, simulate(NODOS, 3000))
-    v = verify(c.out)
-    assert v.returncode == 0, v.stderr
+    assert_whole(c.out, 3000)
 
 
 @pytest.fixture

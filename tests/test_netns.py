@@ -5,7 +5,6 @@ on its own, in Linux network namespaces joined by veth pairs to a bridge. Player
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import threading
@@ -17,7 +16,8 @@ import pytest
 
 from coordinator.simulate import simulate as simulate_in_process
 from tests.conftest import CONFIGS, ROOT
-from tests.emulation import assert_same_result, decisions, load, simulate, verify, wait_for
+from tests.emulation import (assert_same_result, decisions, load, simulate, stop, verify,
+                             wait_for)
 
 SUBNET = "10.199.7"  # inside namespaces this test creates, nowhere else
 
@@ -276,16 +276,7 @@ class SeparateHosts:
                 f()
             except Exception:
                 pass
-        procs = list(self.procs.values())[::-1]
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in procs:
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        stop(list(self.procs.values())[::-1])
         for f in self.files:
             f.close()
         self.commands.close()
@@ -392,7 +383,7 @@ def test_lockstep_through_20ms_delay_and_5pct_loss_is_bit_exact(separate_hosts):
     """Player 3 behind 20 ms each way and 5 % random loss of what reaches it: TCP resends
     what was lost, the run only slows, and lockstep is still simulate bit for bit."""
     need_iptables()
-    rounds = 1500
+    rounds = 600  # ~18 rounds/s through 20 ms and 5 % loss: some 35 s
     net = separate_hosts()
     net.drop(3, 0.05)
     ep = net.delay(0.020)

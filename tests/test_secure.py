@@ -335,14 +335,16 @@ def test_only_owners_declare_tokens_and_queryables(acl_router):
 # -- real runs ---------------------------------------------------------------------------
 
 def test_up_secure_equals_simulate_and_leaves_nothing_behind(tmp_path):
-    rounds = 500
+    import os
+
+    rounds, tmp = 500, tmp_path / "tmp"
+    tmp.mkdir()
     p = run_cli("up", NODOS, "--rounds", rounds, "--secure", "--out", tmp_path / "run.mcap",
-                "--json", timeout=900)
+                "--json", timeout=900, env={**os.environ, "TMPDIR": str(tmp)})
     assert p.returncode == 0, p.stderr
     line = next(ln for ln in p.stderr.splitlines() if "--secure" in ln)
-    where = Path(line.split(" in ", 1)[1].split(" (removed")[0])
-    assert where.is_absolute() and ROOT.resolve() not in where.resolve().parents, where
-    assert not where.exists(), f"{where} left behind"
+    assert "held in memory only" in line, line
+    assert list(tmp.iterdir()) == [], "left behind"
     res = json.loads(p.stdout.strip().splitlines()[-1])
     assert_same_result(res, simulate(NODOS, rounds))
     assert set(res["exit_codes"].values()) == {0}

@@ -316,9 +316,10 @@ def test_monitor_with_no_flags_finds_a_running_up(tmp_path):
                           cwd=ROOT, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
     kids: list[int] = []
     try:
-        # its run file, naming its own pid, is how monitor finds it
-        wait_for(lambda: _run_file_pid("default") == up.pid and runfile.find("default"), 60,
-                 "the run file of qnash up")
+        # its router's run file, naming the router's pid (a child of this up), is how
+        # monitor finds it
+        wait_for(lambda: _run_file_pid("default") in children(up.pid)
+                 and runfile.find("default"), 60, "the run file of qnash up")
         kids = wait_for(lambda: c if len(c := children(up.pid)) >= 8 else None, 60,
                         "the 8 processes of qnash up")
         rc, text = at_terminal(qnash("monitor", "--once"), 120)

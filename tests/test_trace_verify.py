@@ -124,6 +124,23 @@ def test_a_missing_message_is_named(paper, tmp_path):
     assert p.returncode == 1 and f"round {k}, player 4: no tx of player 4 recorded" in p.stderr
 
 
+def test_a_missing_decision_is_named_not_blamed_on_the_config(paper, tmp_path):
+    """A hole of rounds (their decision, rx and tx gone, as when the recorder's link lapsed
+    and nobody resent them): verify names the first, it does not say "config altered"."""
+    k = 700
+
+    def drop(topic, data):
+        kind = topic_kind(topic)[0]
+        if kind == "round":
+            return None if k <= msgpack.unpackb(data)[0] < k + 50 else data
+        return data
+
+    p = verify(tampered(paper[0], tmp_path / "hole.mcap", message=drop))
+    assert p.returncode == 1
+    assert f"round {k}: no decision of the medium recorded" in p.stderr, p.stderr
+    assert "config altered" not in p.stderr
+
+
 @pytest.mark.parametrize("name, why", [("qnash.config", "no config"),
                                        ("qnash.dos", "no DoS schedule")])
 def test_missing_config_or_schedule_is_reported(paper, tmp_path, name, why):

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import signal
 import subprocess
 import sys
 import time
@@ -14,25 +13,11 @@ import time
 import msgpack
 import pytest
 
-from coordinator.up import free_port
-from tests.conftest import CONFIGS, ROOT, run_cli
-from tests.emulation import (Cluster, alive, assert_same_result, simulate, start, verify,
-                             wait_for)
+from tests.conftest import CONFIGS, run_cli
+from tests.emulation import (alive, assert_same_result, assert_whole, simulate, start,
+                             verify, wait_for)
 
 NODOS, PAPER = CONFIGS / "paper-nodos.toml", CONFIGS / "paper.toml"
-
-
-@pytest.fixture
-def cluster(tmp_path):
-    made = []
-
-    def make(config, rounds, *flags, **kw):
-        made.append(Cluster(tmp_path, config, rounds, *flags, **kw))
-        return made[-1]
-
-    yield make
-    for c in made:
-        c.close()
 
 
 class Hogs:
@@ -92,10 +77,7 @@ def test_states_lost_once_are_asked_for_again_and_the_recording_verifies(tmp_pat
     assert r["repaired"] == {"player3": 501}
     assert "player 3: sent 501 state(s) again from round 1000" in err
     assert_same_result(r, simulate(PAPER, 30000))
-    v = verify(out)
-    assert v.returncode == 0, v.stderr
-    assert "verified 30000 rounds" in v.stdout
-    assert run_cli("info", out).stdout.splitlines()[0].endswith("(complete)")
+    assert_whole(out, 30000)
 
 
 @pytest.mark.slow
@@ -108,10 +90,7 @@ def test_quick_start_beside_cpu_hogs_records_everything(tmp_path, attempt):
     assert rc == 0, err
     assert "lost" not in r and r["dropped"] == {}
     assert_same_result(r, simulate(PAPER, 150000))
-    v = verify(out)
-    assert v.returncode == 0, v.stderr
-    assert "verified 150000 rounds" in v.stdout
-    assert run_cli("info", out).stdout.splitlines()[0].endswith("(complete)")
+    assert_whole(out, 150000)
 
 
 @pytest.mark.slow
@@ -128,9 +107,7 @@ def test_two_players_then_the_jammer_killed_and_restarted_lockstep_paper(cluster
     assert rc == 0, c.log("coordinator")
     assert "lost" not in r
     assert_same_result(r, simulate(PAPER, rounds))
-    v = verify(c.out)
-    assert v.returncode == 0, v.stderr
-    assert f"verified {rounds} rounds" in v.stdout
+    assert_whole(c.out, rounds)
 
 
 def test_coordinator_that_is_the_router_killed_everyone_exits_3(cluster):
