@@ -259,6 +259,8 @@ class _Coordinator:
         if k > self.last_tick:
             raise wire.WireError(f"round {k} not started yet", wire.FUTURE)
         if (self.decisions[k:end] != -1).any():
+            if time.monotonic() - self._asked_medium < 10.0:
+                return  # we asked the medium again, and it was in flight after all
             raise wire.WireError(f"round {k} already recorded", wire.DUPLICATE)
         for i, (t, r) in enumerate(zip(tx, rx), start=1):
             # the exact bytes the medium handled: they must be round k's, from / to i
@@ -465,10 +467,16 @@ class _Coordinator:
         C = self.contiguous
         if C >= self.rounds - 1 or now - self._asked_medium < every:
             return
-        if self.closed > C or now - self.progress_t > every:
-            missing = np.flatnonzero(self.decisions[C + 1:] == -1) + C + 1
-            self.medium_resend.put(wire.resend(ranges(missing)[:256]))
-            self._asked_medium = now
+        if self.closed > C:  # a gap: exactly the rounds missing below the last heard of
+            missing = np.flatnonzero(self.decisions[C + 1:self.closed] == -1) + C + 1
+        elif self.mode == "lockstep" and now - self.progress_t > every:
+            # nothing new: the rounds after C may all have been lost (in real time the
+            # ticker goes on, so a loss shows as a gap)
+            missing = np.arange(C + 1, self.rounds)
+        else:
+            return
+        self.medium_resend.put(wire.resend(ranges(missing)[:256]))
+        self._asked_medium = now
 
     def _lacking_states(self) -> dict[int, np.ndarray]:
         return {i: ks for i in range(1, self.n + 1)

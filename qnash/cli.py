@@ -214,14 +214,17 @@ def router(listen: Annotated[Optional[list[str]], typer.Option(
     """A Zenoh router (a Python session in router mode): no zenohd to install."""
     import signal
     import threading
+    import time
 
     from qnash.bus import DEFAULT_ENDPOINT, open_session, warn_if_open
 
     listen = listen or _listen_of(zenoh_config) or [DEFAULT_ENDPOINT]
     warn_if_open(listen, zenoh_config)
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *a: stop.set())
-    signal.signal(signal.SIGINT, lambda *a: stop.set())
+    # a flag, not an Event: Event.set() in a handler can deadlock on the lock the main
+    # thread holds inside Event.wait() (seen: a router that outlived a killed `up`)
+    stopped: list[int] = []
+    signal.signal(signal.SIGTERM, lambda *a: stopped.append(1))
+    signal.signal(signal.SIGINT, lambda *a: stopped.append(1))
 
     def serve():
         from qnash import runfile
@@ -236,10 +239,16 @@ def router(listen: Annotated[Optional[list[str]], typer.Option(
                 os.write(ready_fd, b"ready\n")
                 os.close(ready_fd)
             try:
-                stop.wait()
+                while not stopped:
+                    time.sleep(0.1)
             finally:
                 if announce:
                     runfile.remove(announce, listen[0])
+                # closing a router session can wait on peers that are dying with us (seen
+                # when `up` was killed): a router holds no state, so a bounded exit
+                bound = threading.Timer(3.0, os._exit, (0,))
+                bound.daemon = True  # it must not keep a clean exit waiting
+                bound.start()
     _bus_errors(serve)
 
 

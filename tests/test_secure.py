@@ -516,5 +516,10 @@ def test_qnash_up_secure_keeps_no_secret_on_disk_even_when_killed(tmp_path):
     assert "held in memory only" in log.read_text()
     os.kill(p.pid, signal.SIGKILL)
     p.wait()
-    wait_for(lambda: not any(alive(q) for q in pids), 30, "every child of up to exit")
+    try:
+        wait_for(lambda: not any(alive(q) for q in pids), 30, "every child of up to exit")
+    except AssertionError:
+        left = {q: open(f"/proc/{q}/cmdline").read().replace("\0", " ")[:120]
+                for q in pids if alive(q)}
+        raise AssertionError(f"still running after up was killed: {left}") from None
     assert [q for q in tmp.rglob("*") if "secure" in q.name or "password" in q.name] == []
