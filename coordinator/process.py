@@ -222,9 +222,7 @@ class _Coordinator:
         if reason not in wire.REASONS:
             reason = "other"
         keys = self.dropped.setdefault(at, {})
-        if key not in keys and len(keys) >= wire.MAX_KEYS:
-            key = wire.OTHER_KEYS
-        d = keys.setdefault(key, {})
+        d = keys.setdefault(wire.bounded(keys, key), {})
         d[reason] = d.get(reason, 0) + c
 
     def _handle(self, s) -> None:

@@ -54,6 +54,11 @@ REASONS = (MALFORMED, OUT_OF_RANGE, ID_MISMATCH, STALE, FUTURE, DUPLICATE, NON_N
 MAX_KEYS, OTHER_KEYS = 32, "(other keys)"
 
 
+def bounded(keys, key: str) -> str:
+    """`key`, or OTHER_KEYS once `keys` (those tallied so far) holds MAX_KEYS others."""
+    return key if key in keys or len(keys) < MAX_KEYS else OTHER_KEYS
+
+
 class WireError(ValueError):
     """A malformed bus message; .reason is one of the drop reasons above."""
 
@@ -334,11 +339,12 @@ class Drops:
         self.prefix = key(run, "")
         self.total: dict[tuple[str, str], int] = {}
         self._new: dict[tuple[str, str], int] = {}
+        self._keys: set[str] = set()  # the keys tallied (bounded: see `bounded`)
+        self.bad = 0  # of the last take: drops other than late messages (worth a line)
 
     def count(self, topic: str, reason: str) -> None:
-        topic = topic.removeprefix(self.prefix)
-        if (topic, reason) not in self.total and len({t for t, _ in self.total}) >= MAX_KEYS:
-            topic = OTHER_KEYS  # bounded: a flood of invented keys is one entry
+        topic = bounded(self._keys, topic.removeprefix(self.prefix))
+        self._keys.add(topic)
         k = (topic, reason)
         self.total[k] = self.total.get(k, 0) + 1
         self._new[k] = self._new.get(k, 0) + 1
@@ -350,5 +356,3 @@ class Drops:
         self.bad = sum(c for (_, r), c in self._new.items() if r != LATE)
         out, self._new = [[k, r, c] for (k, r), c in self._new.items()], {}
         return drops(out)
-
-    bad = 0  # of the last take: drops other than late messages (those are worth a line)
