@@ -13,7 +13,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # run as a script from anywhere, as bench/emulation.py
-from coordinator.simulate import simulate  # noqa: E402
+from qnash.coordinator.simulate import simulate  # noqa: E402
 from qnash.config import parse  # noqa: E402
 
 

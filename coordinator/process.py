@@ -35,7 +35,7 @@ from qnash.runinfo import RunInfo
 
 from .history import History
 from .recorder import Recorder, RecorderError
-from .trace import REPAIR
+from qnash.traces.trace import REPAIR
 from .summary import describe_lost, summary
 
 

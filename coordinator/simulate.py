@@ -12,7 +12,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from players import Players
+from qnash.players import Players
 from qnash.config import Config, Diverged
 
 from .summary import summary

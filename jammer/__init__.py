@@ -1,1 +1,1 @@
-"""The jammer: DoS schedules and their statistics; the medium process (jammer.medium)."""
+"""The jammer: DoS schedules and their statistics; the medium process (qnash.jammer.medium)."""

@@ -36,7 +36,7 @@ def _load(path: Path) -> Config:
 @app.command()
 def design(config: ConfigArg, json: JsonOpt = False) -> None:
     """Lemma 2, Lemma 3 and Theorem 1 for CONFIG: h bound, ||H||, rho(Hbar), C, R bounds."""
-    from players.design import design as run
+    from qnash.players.design import design as run
 
     cfg = _load(config)
     d = run(cfg.game, cfg.graph, cfg.algo)
@@ -55,7 +55,7 @@ def design(config: ConfigArg, json: JsonOpt = False) -> None:
 @app.command()
 def schedule(config: ConfigArg, json: JsonOpt = False, rounds: RoundsOpt = None) -> None:
     """The DoS schedule of CONFIG: n(0,t), |Xi(0,t)|, tau_D, T, eta, kappa, resilience."""
-    from jammer.dos import stats
+    from qnash.jammer.dos import stats
 
     cfg = _load(config)
     k = rounds or cfg.rounds
@@ -80,7 +80,7 @@ def schedule(config: ConfigArg, json: JsonOpt = False, rounds: RoundsOpt = None)
 @app.command()
 def simulate(config: ConfigArg, rounds: RoundsOpt = None, json: JsonOpt = False) -> None:
     """Run CONFIG in one process (all players over the in-memory medium)."""
-    from coordinator.simulate import simulate as run
+    from qnash.coordinator.simulate import simulate as run
 
     from .progress import Progress
 
@@ -185,7 +185,7 @@ def player(
     wait: WaitOpt = 30.0,
 ) -> None:
     """Run player ID: fetch the run's config from the coordinator, then play every round."""
-    from players.process import run_player
+    from qnash.players.process import run_player
 
     _bus_errors(lambda: run_player(id, run, connect, zenoh_config, wait))
 
@@ -194,7 +194,7 @@ def player(
 def jammer(connect: ConnectOpt = None, run: RunOpt = "default", zenoh_config: ZenohOpt = None,
            wait: WaitOpt = 30.0) -> None:
     """Run the medium: forward each round's integers to the neighbours, or drop the round (DoS)."""
-    from jammer.medium import run_jammer
+    from qnash.jammer.medium import run_jammer
 
     _bus_errors(lambda: run_jammer(run, connect, zenoh_config, wait))
 
@@ -308,8 +308,8 @@ def coordinator(
     the recording lacks anything after asking again (the summary's `lost` says what)."""
     import signal
 
-    from coordinator.process import run_coordinator
-    from coordinator.summary import describe_lost
+    from qnash.coordinator.process import run_coordinator
+    from qnash.coordinator.summary import describe_lost
     from qnash.bus import native_stdout_to_stderr, warn_if_open
 
     from .progress import Progress
@@ -365,8 +365,8 @@ def up(
     import shutil
     import tempfile
 
-    from coordinator.up import free_port
-    from coordinator.up import up as run_up
+    from qnash.coordinator.up import free_port
+    from qnash.coordinator.up import up as run_up
 
     cfg = _load(config)
     out = out or Path("runs") / f"{config.stem}.mcap"

@@ -47,7 +47,7 @@ def _find_run(cmd: str, run: str, connect, zenoh_config, fn):
 
 
 def _trace(cmd: str, path: Path):
-    from coordinator.trace import Trace, TraceError
+    from qnash.traces.trace import Trace, TraceError
 
     try:
         return Trace(path)
@@ -64,7 +64,7 @@ def _too_large(cmd: str, path) -> None:
 
 def _or_fail(cmd: str, fn, file=None):
     """A recording that lacks what the command needs is bad input: one line, exit 2."""
-    from coordinator.trace import TraceError
+    from qnash.traces.trace import TraceError
     from qnash.config import ConfigError
 
     try:
@@ -81,7 +81,7 @@ def _or_fail(cmd: str, fn, file=None):
 def info(file: McapArg, json: JsonOpt = False) -> None:
     """What a recording holds: config, rounds, DoS share, players, channels and message
     counts, the final error and the duration."""
-    from coordinator.trace import info as read
+    from qnash.traces.trace import info as read
 
     d = _or_fail("info", lambda: read(_trace("info", file)), file)
     if json:
@@ -152,7 +152,7 @@ def replay(
         _fail(f"qnash replay: --rate must be > 0, got {rate:g}")
     if start_offset is not None and start_offset < 0:
         _fail(f"qnash replay: --start-offset must be >= 0, got {start_offset:g}")
-    from coordinator.replay import patterns, replay as play, serve_config
+    from qnash.traces.replay import patterns, replay as play, serve_config
     from qnash.bus import open_session
 
     try:
@@ -179,8 +179,8 @@ def replay(
 
 
 def _verify(trace, file: Path, json: bool) -> None:
-    from coordinator.trace import TraceError
-    from coordinator.verify import NotVerified, verify
+    from qnash.traces.trace import TraceError
+    from qnash.traces.verify import NotVerified, verify
     from qnash.config import ConfigError
 
     try:
@@ -217,7 +217,7 @@ def report(
     in fig4.csv."""
     if out.exists() and not out.is_dir():
         _fail(f"qnash report: --out {out}: exists and is not a directory")
-    from coordinator.report import report as write
+    from qnash.traces.report import report as write
 
     trace = _trace("report", file)
     try:
@@ -245,7 +245,7 @@ def recover(
     chunk it flushed: all rounds up to the last flush. A damaged chunk (a flipped byte, a
     bad length) is skipped and the rest kept; what was skipped and how many messages that
     cost is one line, and the exit code is then 1."""
-    from coordinator.recover import recover as rewrite
+    from qnash.traces.recover import recover as rewrite
 
     try:
         res = rewrite(file, o)
@@ -283,7 +283,7 @@ def monitor(
 ) -> None:
     """A live view of a running (or replayed) emulation: round, DoS state, ||x - x*||, theta,
     rounds/s and each player's saturations. --json prints one snapshot (implies --once)."""
-    from coordinator.monitor import View, Watch, table
+    from qnash.traces.monitor import View, Watch, table
     from qnash.bus import open_session
 
     signal.signal(signal.SIGTERM, _interrupt)

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from jammer.dos import Schedule
-from players import Algorithm, Game, Graph
+from qnash.jammer.dos import Schedule
+from qnash.players import Algorithm, Game, Graph
 
 
 class ConfigError(ValueError):

@@ -118,7 +118,7 @@ class Cluster:
         router (--listen) and there is no router of its own."""
         import zenoh
 
-        from coordinator.up import free_port
+        from qnash.coordinator.up import free_port
         from qnash import wire
         from qnash.bus import open_session
 

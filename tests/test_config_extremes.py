@@ -12,11 +12,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from coordinator.simulate import simulate
-from jammer.dos import stats
-from players import Players
-from players import design as design_mod
-from players.design import design
+from qnash.coordinator.simulate import simulate
+from qnash.jammer.dos import stats
+from qnash.players import Players
+from qnash.players import design as design_mod
+from qnash.players.design import design
 from qnash import output
 from qnash.config import MAX_PLAYERS, MAX_ROUNDS, ConfigError, Diverged, load, parse
 from tests.conftest import CONFIGS, run_cli

@@ -23,8 +23,8 @@ from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import Writer
 
-from coordinator.recover import rewrite
-from coordinator.trace import Trace
+from qnash.traces.recover import rewrite
+from qnash.traces.trace import Trace
 from tests.conftest import CONFIGS, cli_json, run_cli
 from tests.trace_recordings import messages
 

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from players.design import design
+from qnash.players.design import design
 from qnash.config import load
 from tests.conftest import CONFIGS, cli_json
 

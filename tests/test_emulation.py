@@ -8,8 +8,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from coordinator.simulate import simulate as simulate_in_process
-from jammer.medium import STRETCH
+from qnash.coordinator.simulate import simulate as simulate_in_process
+from qnash.jammer.medium import STRETCH
 from qnash.config import load
 from qnash.wire import kind_of, tx_key
 from tests.conftest import CONFIGS, ROOT
@@ -96,7 +96,7 @@ def test_sigint_stops_every_process(tmp_path):
 def test_player_with_an_id_outside_the_run_fails_clearly(tmp_path):
     from tests.emulation import start, stop
     from qnash.config import load as _load  # noqa: F401
-    from coordinator.up import free_port
+    from qnash.coordinator.up import free_port
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     router = start("router", "--listen", ep, stderr=subprocess.DEVNULL)

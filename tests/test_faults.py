@@ -6,8 +6,8 @@ import re
 import time
 
 
-from coordinator.simulate import simulate as simulate_in_process
-from players.process import BATCH
+from qnash.coordinator.simulate import simulate as simulate_in_process
+from qnash.players.process import BATCH
 from tests.conftest import CONFIGS, run_cli
 from tests.emulation import (assert_same_result, dropped_whole, load, simulate, start, verify,
                              wait_for)

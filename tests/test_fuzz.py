@@ -25,11 +25,11 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from coordinator.process import _Coordinator
-from coordinator.recorder import Recorder
-from coordinator.simulate import simulate as simulate_in_process
-from jammer.medium import Medium
-from players.process import PlayerNode
+from qnash.coordinator.process import _Coordinator
+from qnash.coordinator.recorder import Recorder
+from qnash.coordinator.simulate import simulate as simulate_in_process
+from qnash.jammer.medium import Medium
+from qnash.players.process import PlayerNode
 from qnash import wire
 from qnash.config import load, parse
 from tests.conftest import CONFIGS

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from coordinator.simulate import simulate as simulate_in_process
+from qnash.coordinator.simulate import simulate as simulate_in_process
 from tests.conftest import CONFIGS
 from tests.emulation import (Cluster, assert_same_result, assert_whole, dropped_whole, load,
                              simulate, verify, wait_for)

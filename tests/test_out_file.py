@@ -7,7 +7,7 @@ from __future__ import annotations
 import shutil
 import time
 
-from coordinator.up import free_port
+from qnash.coordinator.up import free_port
 from tests.conftest import CONFIGS, run_cli
 from tests.emulation import verify
 

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from players.quantizer import HalfQuantizer, Quantizer, q_R
+from qnash.players.quantizer import HalfQuantizer, Quantizer, q_R
 
 
 def test_rounding_edges_of_eq4():

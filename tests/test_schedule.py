@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from jammer.dos import Schedule, stats
+from qnash.jammer.dos import Schedule, stats
 
 
 def test_round_jammed_iff_k_delta_in_an_interval():

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from coordinator.simulate import simulate
-from players import Players
+from qnash.coordinator.simulate import simulate
+from qnash.players import Players
 from qnash.config import load
 from tests.conftest import CONFIGS, cli_json
 

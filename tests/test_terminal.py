@@ -24,7 +24,7 @@ from pathlib import Path
 
 import pytest
 
-from coordinator.up import free_port
+from qnash.coordinator.up import free_port
 from tests.conftest import CONFIGS, ROOT, run_cli
 from tests.emulation import QNASH, alive, children, start, stop, verify, wait_for
 

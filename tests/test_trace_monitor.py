@@ -4,7 +4,7 @@ import signal
 import subprocess
 from pathlib import Path
 
-from coordinator.up import free_port
+from qnash.coordinator.up import free_port
 from tests.conftest import CONFIGS, ROOT, cli_json, run_cli
 from tests.emulation import QNASH, children, wait_for
 

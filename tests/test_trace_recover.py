@@ -11,11 +11,11 @@ import pytest
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 
-from coordinator.recover import rewrite
-from coordinator.trace import topic_kind
-from coordinator.up import free_port
-from jammer.medium import STRETCH
-from players.process import BATCH
+from qnash.traces.recover import rewrite
+from qnash.traces.trace import topic_kind
+from qnash.coordinator.up import free_port
+from qnash.jammer.medium import STRETCH
+from qnash.players.process import BATCH
 from qnash import wire
 from tests.conftest import CONFIGS, cli_json, run_cli
 from tests.emulation import start, stop, wait_for

@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from coordinator.up import free_port
+from qnash.coordinator.up import free_port
 from qnash import wire
 from qnash.bus import open_session
 from tests.conftest import cli_json, run_cli

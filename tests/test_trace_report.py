@@ -5,8 +5,8 @@ import struct
 import numpy as np
 import pytest
 
-from coordinator.simulate import simulate
-from players.unquantized import unquantized
+from qnash.coordinator.simulate import simulate
+from qnash.players.unquantized import unquantized
 from qnash.config import load
 from tests.conftest import CONFIGS, cli_json, run_cli
 from tests.trace_recordings import recording

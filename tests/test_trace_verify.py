@@ -5,8 +5,8 @@ import json
 import msgpack
 import pytest
 
-from coordinator.recover import rewrite
-from coordinator.trace import topic_kind
+from qnash.traces.recover import rewrite
+from qnash.traces.trace import topic_kind
 from qnash import wire
 from tests.conftest import cli_json, run_cli
 from tests.emulation import decisions

@@ -12,13 +12,13 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 
-from jammer.medium import STRETCH
-from players import Players
-from players.process import BATCH
+from qnash.jammer.medium import STRETCH
+from qnash.players import Players
+from qnash.players.process import BATCH
 from qnash import wire
 from qnash.config import Config
 
-from .summary import bits_per_round, describe_lost, summary
+from qnash.coordinator.summary import bits_per_round, describe_lost, summary
 from .trace import CONFIG, DOS, REPAIR, Msg, Trace, TraceError
 
 # How many rounds a message may trail its round in the file (lockstep grants 256 ahead).
@@ -84,7 +84,7 @@ def _reproduces(trace: Trace, cfg: Config) -> bool:
     The re-run depends on nothing else, so a corrupt message leaves this true, while a config
     that is not the one that ran makes it false.
     """
-    from .simulate import simulate
+    from qnash.coordinator.simulate import simulate
 
     res = simulate(cfg, trace.rounds, jammed=trace.decisions() != wire.DELIVERED)
     return all(trace.summary.get(key) == res[key] for key in SUMMARY_FIELDS)

@@ -634,7 +634,7 @@ def lacking(trace: Trace, n: int) -> str | None:
     """What a finished recording lacks, in one line (None: nothing): what the run's summary
     says it lost, else what the message counts show (every round has one decision, and one
     rx and one state per player)."""
-    from .summary import describe_lost
+    from qnash.coordinator.summary import describe_lost
 
     s = trace.summary
     if s is None:

@@ -15,7 +15,7 @@ import numpy as np
 import zenoh
 from rich.table import Table
 
-from players.process import BATCH
+from qnash.players.process import BATCH
 from qnash import wire
 from qnash.config import ConfigError, parse
 
