@@ -1,4 +1,5 @@
-"""The MCAP trace: every bus message as its exact wire bytes, player states as JSON.
+"""The MCAP trace: every bus message as its exact wire bytes, player states as JSON (the
+layout: qnash/recording.py).
 
 Self-contained: the config and the DoS intervals are metadata records, the summary is
 written last. The open chunk is flushed every `flush_s` so a killed coordinator loses at
@@ -13,30 +14,12 @@ from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
 
-from qnash import wire
 from qnash.config import Config
-
-_INT = {"type": "integer"}
-_INTS = {"type": "array", "items": _INT}
-SCHEMAS = {
-    # msgpack channels: the schema documents the array layout of the wire bytes
-    "tick": {"title": "tick [k]", "type": "array", "prefixItems": [_INT]},
-    "tx": {"title": "tx [id, k, Q]", "type": "array", "prefixItems": [_INT, _INT, _INTS]},
-    "rx": {"title": "rx [k, [[l, Q], ...] | null]", "type": "array",
-           "prefixItems": [_INT, {"type": ["array", "null"]}]},
-    "round": {"title": "round [k, decision: 0 delivered, 1 jammed, 2 incomplete]", "type": "array",
-              "prefixItems": [_INT, _INT]},
-    "state": {"title": "player state after round k", "type": "object",
-              "properties": {"id": _INT, "k": _INT, "x": {"type": "number"},
-                             "theta": {"type": "number"}, "successes": _INT,
-                             "max_abs_q_x": _INT, "max_abs_q_y": _INT, "saturations": _INT},
-              "required": list(wire.STATE_FIELDS)},
-    "drops": {"title": "dropped messages [[key, reason, count], ...]", "type": "array",
-              "items": {"type": "array", "prefixItems": [{"type": "string"}, {"type": "string"}, _INT]}},
-}
+from qnash.errors import QnashError
+from qnash.recording import CONFIG, DOS, SCHEMAS
 
 
-class RecorderError(RuntimeError):
+class RecorderError(QnashError, RuntimeError):
     """The recording cannot be written (disk full, I/O error): one line naming the file."""
 
 
@@ -60,11 +43,11 @@ class Recorder:
         self._channels: dict[str, int] = {}
         self._seq = 0
         self._flush_s, self._last_flush = flush_s, time.monotonic()
-        self._w.add_metadata("qnash.config", {
+        self._w.add_metadata(CONFIG, {
             "toml": cfg.text, "rounds": str(rounds), "mode": mode, "run": run,
             "Delta": repr(cfg.Delta), "seed": str(cfg.dos.get("seed")),
         })
-        self._w.add_metadata("qnash.dos", {"intervals": json.dumps(cfg.schedule.intervals()),
+        self._w.add_metadata(DOS, {"intervals": json.dumps(cfg.schedule.intervals()),
                                            "kind": str(cfg.dos.get("kind", "none"))})
         self.counts: dict[str, int] = {}
 
@@ -79,9 +62,6 @@ class Recorder:
             enc = "json" if kind == "state" else "msgpack"
             ch = self._channels[topic] = self._w.register_channel(topic, enc, self._schema[kind])
         return ch
-
-    def record_json(self, topic: str, kind: str, obj) -> None:
-        self.record(topic, kind, json.dumps(obj).encode())
 
     def record(self, topic: str, kind: str, data: bytes, t_ns: int | None = None) -> None:
         """kind: tick | tx | rx | round | drops (msgpack wire bytes) | state (JSON)."""

@@ -1,7 +1,7 @@
 """The in-process simulator: all N players in one Players object over an in-memory medium.
 
-The medium is the jammer's rule with no network: round k is delivered whole to everyone,
-or (DoS) to no one. A run whose state diverges (not finite) stops with Diverged, naming the
+The medium is the jammer's rule with no network (jammer/delivery.py): round k is delivered
+whole to everyone, or (DoS) to no one. A run whose state diverges (not finite) stops with Diverged, naming the
 first round and player, as a player process does.
 """
 
@@ -14,6 +14,8 @@ import numpy as np
 
 from qnash.players import Players
 from qnash.config import Config, Diverged
+from qnash.jammer.delivery import decision
+from qnash.wire import DELIVERED
 
 from .summary import summary
 
@@ -38,7 +40,8 @@ def simulate(cfg: Config, rounds: int | None = None, jammed: np.ndarray | None =
             # Python bools: cheaper to test
             for k, jam in zip(range(k0, k1), jammed[k0:k1].tolist()):
                 q = encode(k)
-                step(k, None if jam else q)
+                # in one process every message is in: delivered unless jammed
+                step(k, q if decision(jam, True) == DELIVERED else None)
                 if progress is not None and (k + 1) % every == 0:
                     progress(k + 1)
             if team.nonfinite() is not None:
@@ -54,7 +57,7 @@ def _diverged(cfg: Config, jammed: np.ndarray, k0: int, k1: int) -> Diverged:
     team = Players(cfg.game, cfg.graph, cfg.algo, range(cfg.n))
     for k, jam in enumerate(jammed[:k1].tolist()):
         q = team.encode(k)
-        team.step(k, None if jam else q)
+        team.step(k, q if decision(jam, True) == DELIVERED else None)
         if k >= k0 and (i := team.nonfinite()) is not None:
             return Diverged.at(k, i, team.s[i])
     raise AssertionError("the rerun did not diverge")  # the run is deterministic

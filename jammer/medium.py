@@ -3,7 +3,8 @@
 For each round it collects every player's integers, then either forwards to each receiver
 one bundle holding only its neighbours' messages, or drops the round for everyone: when the
 DoS schedule covers k*Delta, or when the round is still incomplete at its deadline (the
-next tick, in real time). Rounds are atomic, so theta stays synchronised in every player.
+next tick, in real time). Rounds are atomic, so theta stays synchronised in every player
+(the rule: jammer/delivery.py).
 
 `Medium` is that rule with no network (messages in, messages out); `run_jammer` puts it on
 Zenoh. A restarted jammer resumes after the last round the coordinator recorded.
@@ -14,27 +15,29 @@ from __future__ import annotations
 import sys
 from collections import deque
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
-import zenoh
+from numpy.typing import NDArray
 
 from qnash import wire
-from qnash.bus import check_absent, open_session, watch_coordinator
+from qnash.bus import open_bus
 from qnash.config import Config
+from qnash.errors import QnashError
 from qnash.output import Lines
-from qnash.runinfo import fetch, query
+from qnash.runinfo import fetch
+from qnash.transport import Bus, check_absent, query, watch_coordinator
+from qnash.wire import STRETCH
 
+from .delivery import decision, deliveries
 
-# at most this many jammed rounds per notice: keeps the trace in round order within what a
-# reader buffers (the players' states of a stretch are recorded after its decisions)
-STRETCH = 1024
 # the last rounds kept for the recorder, which may ask for them again (its link lapsed): in
 # lockstep the clock grants at most a window past what it recorded, so the medium is never
 # further ahead than the window plus a stretch; in real time this is 40 s at Delta = 10 ms
 RETAIN = 4096
 
 
-class JammerError(RuntimeError):
+class JammerError(QnashError, RuntimeError):
     pass
 
 
@@ -59,14 +62,14 @@ class Medium:
     last: Closed | None = None
     drops: wire.Drops = field(init=False)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         n = self.n = self.cfg.n
         self.R = self.cfg.algo.R
         self.jammed = self.cfg.jammed(self.rounds)
         # the first round >= k that is not jammed: a lockstep medium closes a stretch of DoS
         # in one notice, once every player has sent its first round (nothing flows in it)
         free = np.flatnonzero(~self.jammed)
-        self._free = np.append(free, self.rounds)
+        self._free: NDArray[np.intp] = np.append(free, self.rounds)
         self.neighbours = [[l + 1 for l in self.cfg.graph.neighbours(i)] for i in range(n)]
         self.tx_keys = [wire.tx_key(self.run, i) for i in range(1, n + 1)]
         self.tick_key = wire.key(self.run, "medium", "tick")
@@ -140,12 +143,9 @@ class Medium:
             count = 1
             if self.jammed[k] and not self.realtime:
                 count = min(STRETCH, int(self._free[np.searchsorted(self._free, k)]) - k)
-            if self.jammed[k] or not complete:
-                rx = [wire.rx(k, None, count)] * self.n
-                code = wire.JAMMED if self.jammed[k] else wire.INCOMPLETE
-            else:
-                rx = [wire.rx(k, [[l, got[l][0]] for l in nbrs]) for nbrs in self.neighbours]
-                code = wire.DELIVERED
+            code = decision(bool(self.jammed[k]), complete)
+            rx = deliveries(k, {i: q for i, (q, _) in got.items()} if code == wire.DELIVERED
+                            else None, self.neighbours, count)
             tx = [got[i][1] if i in got else None for i in range(1, self.n + 1)]
             self.last = Closed(k, rx, wire.bundle(k, code, tx, rx, count), count)
             out.append(self.last)
@@ -156,25 +156,24 @@ class Medium:
         return out
 
 
-def run_jammer(run: str = "default", connect=None, zenoh_config=None, wait_s: float = 30.0) -> int:
-    with open_session(connect=connect, user_config=zenoh_config, wait_s=wait_s) as session:
-        info = fetch(session, run, wait_s)
-        check_absent(session, run, "jammer", "the jammer")
+def run_jammer(run: str = "default", connect: list[str] | None = None,
+               zenoh_config: Path | None = None, wait_s: float = 30.0,
+               bus: Bus | None = None) -> int:
+    """The medium on its own Zenoh session (or on `bus`), until the coordinator says stop."""
+    with bus or open_bus(connect=connect, user_config=zenoh_config, wait_s=wait_s) as b:
+        info = fetch(b, run, wait_s)
+        check_absent(b, run, "jammer", "the jammer")
         medium = Medium(info.cfg, info.rounds, run, info.mode == "realtime")
         n = medium.n
-        rx = [session.declare_publisher(wire.rx_key(run, i + 1)) for i in range(n)]
+        rx = [b.publisher(wire.rx_key(run, i + 1)) for i in range(n)]
         # the recording path loses nothing (BLOCK: a full queue makes the put wait). The
         # rounds keep the deliveries' priority, so the recorder hears of a round before any
         # player can (a restart rebuilds from it); the drops go on a lower one.
-        to_coordinator = session.declare_publisher(
-            wire.round_key(run), congestion_control=zenoh.CongestionControl.BLOCK)
-        drops = session.declare_publisher(wire.drops_key(run, "jammer"),
-                                          congestion_control=zenoh.CongestionControl.BLOCK,
-                                          priority=zenoh.Priority.DATA_LOW)
+        to_coordinator = b.publisher(wire.round_key(run), block=True)
+        drops = b.publisher(wire.drops_key(run, "jammer"), block=True, low=True)
         # every player's integers and the clock, in order, through one subscriber
-        inbox = session.declare_subscriber(wire.key(run, "medium", "**"),
-                                           zenoh.handlers.FifoChannel(4096))
-        last = query(session, wire.last_key(run), wait_s) or None
+        inbox = b.subscribe(wire.key(run, "medium", "**"), 4096)
+        last = query(b, wire.last_key(run), wait_s) or None
         try:
             resent = medium.resume(last)
         except wire.WireError as e:
@@ -192,20 +191,20 @@ def run_jammer(run: str = "default", connect=None, zenoh_config=None, wait_s: fl
                     pub.put(data)
 
         publish([resent] if resent else [])
-        _token = session.liveliness().declare_token(wire.key(run, "alive", "jammer"))
+        b.token(wire.key(run, "alive", "jammer"))
         say = Lines("jammer")
-        _watch = watch_coordinator(session, run, "jammer")
+        watch_coordinator(b, run, "jammer")
         while True:
-            s = inbox.recv()
-            if str(s.key_expr) == medium.resend_key:
-                for b in medium.again(s.payload.to_bytes()):
-                    to_coordinator.put(b)  # the recorder's alone: the players had theirs
+            key, data = inbox.recv()
+            if key == medium.resend_key:
+                for m in medium.again(data):
+                    to_coordinator.put(m)  # the recorder's alone: the players had theirs
                 continue
-            closed = medium.on_message(str(s.key_expr), s.payload.to_bytes())
+            closed = medium.on_message(key, data)
             if closed is None:
                 return 0
             publish(closed)
             if (d := medium.drops.take()) is not None:
                 drops.put(d)
                 if medium.drops.bad:
-                    say(f"jammer: dropped a bad message on {s.key_expr}")
+                    say(f"jammer: dropped a bad message on {key}")

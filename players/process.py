@@ -13,21 +13,25 @@ from __future__ import annotations
 
 import sys
 import time
-
-import zenoh
+from collections.abc import Callable
+from pathlib import Path
+from typing import cast
 
 from qnash import wire
-from qnash.bus import check_absent, open_session, watch_coordinator
+from qnash.bus import open_bus
 from qnash.config import Config, Diverged
+from qnash.errors import QnashError
 from qnash.output import Lines
-from qnash.runinfo import fetch, query
+from qnash.runinfo import fetch
+from qnash.transport import Bus, check_absent, query, watch_coordinator
+from qnash.wire import BATCH
 
 from .player import Players
 
-BATCH, BATCH_S = 64, 0.1  # state reports: at most this many rounds or seconds per message
+BATCH_S = 0.1  # s: a state report waits at most this long (and wire.BATCH rounds)
 
 
-class PlayerError(RuntimeError):
+class PlayerError(QnashError, RuntimeError):
     pass
 
 
@@ -45,7 +49,7 @@ class PlayerNode:
         self.drops = wire.Drops(run)
         self.granted = -1
         self.sent: bytes | None = None  # round k's message, once sent
-        self._states: list[list] = []
+        self._states: list[wire.StateEntry] = []
         self._batch_t = time.monotonic()
 
     @property
@@ -53,7 +57,7 @@ class PlayerNode:
         return self.me.k
 
     def rebuild(self, rx_bytes: list[bytes | None], report_after: int,
-                wanted=None) -> list[tuple[str, bytes]]:
+                wanted: Callable[[int], bool] | None = None) -> list[tuple[str, bytes]]:
         """Replay rounds 0..len-1 from what the medium sent (None: nothing came); states
         after round `report_after` (or, given `wanted(k)`, those it wants) are reported again
         (the coordinator lacks them)."""
@@ -86,7 +90,7 @@ class PlayerNode:
         for k in range(self.k, len(rx_bytes)):
             bundle = None
             if rx_bytes[k] is not None:
-                rk, bundle = wire.decode_rx(rx_bytes[k], self.n, self.R)
+                rk, bundle = wire.decode_rx(cast(bytes, rx_bytes[k]), self.n, self.R)
                 if rk != k:
                     raise wire.WireError(f"history: round {rk} recorded as round {k}")
             if self.sent is None:
@@ -151,7 +155,7 @@ class PlayerNode:
                 self.me.encode(j)  # the round closed before our slot: it still counts
             self._step(j, bundle, report=True)
 
-    def _step(self, k: int, bundle, report: bool) -> None:
+    def _step(self, k: int, bundle: wire.Bundle | None, report: bool) -> None:
         me = self.me
         me.step(k, None if bundle is None else {l - 1: q for l, q in bundle})
         if me.nonfinite() is not None:  # diverged: stop in one line, before it goes on the wire
@@ -174,32 +178,33 @@ class PlayerNode:
         return out
 
 
-def run_player(i: int, run: str = "default", connect=None, zenoh_config=None,
-               wait_s: float = 30.0) -> int:
+def run_player(i: int, run: str = "default", connect: list[str] | None = None,
+               zenoh_config: Path | None = None, wait_s: float = 30.0,
+               bus: Bus | None = None) -> int:
+    """Player i on its own Zenoh session (or on `bus`, an in-memory one say), until the
+    coordinator says stop."""
     import numpy as np
 
     np.seterr(all="ignore")  # a diverging state is said in one line (Diverged), not as warnings
-    with open_session(connect=connect, user_config=zenoh_config, wait_s=wait_s) as session:
-        info = fetch(session, run, wait_s)
+    with bus or open_bus(connect=connect, user_config=zenoh_config, wait_s=wait_s) as b:
+        info = fetch(b, run, wait_s)
         if not 1 <= i <= info.cfg.n:
             raise PlayerError(f"--id {i}: run {run!r} has players 1..{info.cfg.n}")
-        check_absent(session, run, f"player/{i}", f"player {i}")
+        check_absent(b, run, f"player/{i}", f"player {i}")
         node = PlayerNode(info.cfg, info.rounds, i, run, realtime=info.mode == "realtime")
         # the recording path loses nothing: a full queue makes the put wait (BLOCK) instead of
         # dropping, on its own priority so that a wait never holds up the round's integers
-        record = {"congestion_control": zenoh.CongestionControl.BLOCK,
-                  "priority": zenoh.Priority.DATA_LOW}
-        pubs = {"tx": session.declare_publisher(wire.tx_key(run, i)),
-                "state": session.declare_publisher(wire.state_key(run, i), **record),
-                "drops": session.declare_publisher(wire.drops_key(run, f"player{i}"), **record)}
+        pubs = {"tx": b.publisher(wire.tx_key(run, i)),
+                "state": b.publisher(wire.state_key(run, i), block=True, low=True),
+                "drops": b.publisher(wire.drops_key(run, f"player{i}"), block=True, low=True)}
         resend_key = wire.resend_key(run, i)
         caught = -1e9  # when we last caught up (real time, behind)
         cut, cut_once = _state_cut(i)
         # ticks and the medium's deliveries, in order, through one subscriber; declared
         # before the history is asked for, so no round falls between the two
-        inbox = session.declare_subscriber(wire.key(run, "player", i, "*"),
-                                           zenoh.handlers.FifoChannel(1024))
-        data = query(session, wire.history_key(run, i), wait_s)
+        inbox = b.subscribe(wire.key(run, "player", i, "*"), 1024)
+        data = query(b, wire.history_key(run, i), wait_s)
+        out: list[tuple[str, bytes]] | None  # None: stop (on_message)
         try:
             closed, state_k, rx_bytes = wire.decode_history(data)
             out = node.rebuild(rx_bytes, state_k)
@@ -208,32 +213,33 @@ def run_player(i: int, run: str = "default", connect=None, zenoh_config=None,
         if closed >= 0:
             print(f"player {i}: rebuilt rounds 0..{closed} from the coordinator's recording; "
                   f"rejoining at round {node.k}", file=sys.stderr)
-        for kind, b in out:
-            pubs[kind].put(b)
-        _token = session.liveliness().declare_token(wire.key(run, "alive", "player", i))
+        m: bytes | None  # a state batch may be cut to nothing (_state_cut)
+        for kind, m in out:
+            pubs[kind].put(m)
+        b.token(wire.key(run, "alive", "player", i))
         say = Lines(f"player {i}")
-        _watch = watch_coordinator(session, run, f"player {i}")
+        watch_coordinator(b, run, f"player {i}")
         while True:
-            s = inbox.recv()
-            resending = str(s.key_expr) == resend_key
+            key, data = inbox.recv()
+            resending = key == resend_key
             if resending:
-                out = _resend(session, node, s.payload.to_bytes(), wait_s)
+                out = _resend(b, node, data, wait_s)
             else:
-                out = node.on_message(str(s.key_expr), s.payload.to_bytes())
+                out = node.on_message(key, data)
             if out is None:
                 return 0
             if node.behind and time.monotonic() - caught >= 0.5:
-                out += _catch_up(session, node, wait_s)
+                out += _catch_up(b, node, wait_s)
                 caught = time.monotonic()
-            for kind, b in out:
-                if kind == "state" and cut and not (resending and cut_once) and not (b := cut(b)):
+            for kind, m in out:
+                if kind == "state" and cut and not (resending and cut_once) and not (m := cut(m)):
                     continue
-                pubs[kind].put(b)
+                pubs[kind].put(m)
                 if kind == "drops" and node.drops.bad:
-                    say(f"player {i}: dropped a bad message on {s.key_expr}")
+                    say(f"player {i}: dropped a bad message on {key}")
 
 
-def _state_cut(i: int):
+def _state_cut(i: int) -> tuple[Callable[[bytes], bytes | None] | None, bool]:
     """Fault injection for tests of the recorder: QNASH_FAULT_STATE_CUT="I:A-B" makes player
     I never deliver its states of rounds A..B (resends included), as if its link to the
     recorder were cut for them; "I:A-B:once" cuts only the first sending. (None, False) when
@@ -253,11 +259,11 @@ def _state_cut(i: int):
     return cut, once == "once"
 
 
-def _catch_up(session, node: PlayerNode, wait_s: float) -> list[tuple[str, bytes]]:
+def _catch_up(bus: Bus, node: PlayerNode, wait_s: float) -> list[tuple[str, bytes]]:
     k = node.k
     try:
         _, _, rx_bytes = wire.decode_history(
-            query(session, wire.history_key(node.run, node.i), max(wait_s, 60.0), timeout=30.0))
+            query(bus, wire.history_key(node.run, node.i), max(wait_s, 60.0), timeout=30.0))
         out = node.catch_up(rx_bytes)
     except wire.WireError as e:
         print(f"player {node.i}: cannot catch up ({e})", file=sys.stderr)
@@ -268,14 +274,14 @@ def _catch_up(session, node: PlayerNode, wait_s: float) -> list[tuple[str, bytes
     return out + node.poll()
 
 
-def _resend(session, node: PlayerNode, data: bytes, wait_s: float) -> list[tuple[str, bytes]]:
+def _resend(bus: Bus, node: PlayerNode, data: bytes, wait_s: float) -> list[tuple[str, bytes]]:
     """The coordinator lacks some of our states: recompute them from the history it
     recorded (the same rx bytes we stepped on) and send them again."""
     try:
         ranges = wire.decode_resend(data, node.rounds)
         # answered from the recording on the coordinator's main loop: give it time
         closed, _, rx_bytes = wire.decode_history(
-            query(session, wire.history_key(node.run, node.i), max(wait_s, 60.0), timeout=30.0))
+            query(bus, wire.history_key(node.run, node.i), max(wait_s, 60.0), timeout=30.0))
         out = node.recompute(rx_bytes, ranges)
     except wire.WireError as e:
         node.drops.count(wire.resend_key(node.run, node.i), e.reason)

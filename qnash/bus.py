@@ -1,28 +1,25 @@
-"""Opening a Zenoh session: a config from endpoints (or the user's own file), retried."""
+"""Zenoh: opening a session (a config from endpoints or the user's own file, retried) and
+`ZenohBus`, the real transport of qnash.transport's `Bus`."""
 
 from __future__ import annotations
 
 import json
 import os
 import sys
-import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypedDict
 
 import zenoh
+
+from .errors import BAD_INPUT
+from .transport import AlreadyPresent, BusError  # noqa: F401  (raised here, named there)
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
-class BusError(RuntimeError):
-    pass
-
-
-class AlreadyPresent(BusError):
-    """A second process claims a role (a player id, the jammer) that is already here."""
-
-
-class Refused(BusError):
+class Refused(BusError, exit_code=BAD_INPUT):
     """The router is there but refuses this session: wrong or missing credentials."""
 
 
@@ -73,7 +70,8 @@ def config(connect: list[str] | None = None, listen: list[str] | None = None,
     return cfg
 
 
-def open_session(connect=None, listen=None, user_config=None, wait_s: float = 30.0) -> zenoh.Session:
+def open_session(connect: list[str] | None = None, listen: list[str] | None = None,
+                 user_config: Path | None = None, wait_s: float = 30.0) -> zenoh.Session:
     """zenoh.open, retried while the router is not up yet (clients fail at once otherwise)."""
     native_stdout_to_stderr()
     # Zenoh's own log only when asked for (RUST_LOG=error, ...): our errors are one line each,
@@ -164,56 +162,122 @@ def zenoh_error(e: Exception) -> str:
     return " ".join(re.sub(r"\s*(at|-->)?\s*\S+\.rs:\d+(:\d+)?\.?", "", str(e)).split())
 
 
-def check_absent(session: zenoh.Session, run: str, role: str, who: str) -> None:
-    """Refuse to take a role whose liveliness token someone else holds."""
-    from . import wire
+class _Inbox:
+    def __init__(self, sub: zenoh.Subscriber[zenoh.Handler[zenoh.Sample]]):
+        self._sub = sub
 
-    if any(r.ok is not None for r in session.liveliness().get(wire.key(run, "alive", role),
-                                                             timeout=2.0)):
-        raise AlreadyPresent(f"{who} is already present in run {run!r}; not starting a second one")
+    def recv(self) -> tuple[str, bytes]:
+        s = self._sub.recv()
+        return str(s.key_expr), s.payload.to_bytes()
+
+    def try_recv(self) -> tuple[str, bytes] | None:
+        s = self._sub.try_recv()
+        return None if s is None else (str(s.key_expr), s.payload.to_bytes())
 
 
-def watch_coordinator(session: zenoh.Session, run: str, who: str, grace_s: float = 5.0):
-    """Exit (code 3) with a clear message when the run's coordinator disappears.
+class _Query:
+    def __init__(self, q: zenoh.Query):
+        self._q, self.key = q, str(q.key_expr)
 
-    The main loop blocks on a FIFO subscriber with no timeout; this is what keeps it from
-    hanging. Two signs, either one enough: the coordinator's liveliness token is deleted
-    (it died, its router lives on), or this session has no router at all for the grace
-    (the coordinator was the router, or the router is gone: then no DELETE can arrive).
-    The grace lets a normal stop, already on its way, win the race, and a restarted router
-    (the session reconnects, the token comes back) cancel it.
-    """
-    from . import wire
+    def reply(self, data: bytes) -> None:
+        try:
+            self._q.reply(self.key, data)
+        except (zenoh.ZError, OSError):
+            pass  # the asker is gone, or we are closing
 
-    lock = threading.Lock()
-    since: list[float | None] = [None]  # when the token went or the router link was lost
 
-    def gone(why: str):
-        sys.stderr.write(f"qnash {who}: the coordinator of run {run!r} is gone; exiting "
-                         f"({why})\n")
+class _Questions:
+    def __init__(self, queryable: zenoh.Queryable[zenoh.Handler[zenoh.Query]]):
+        self._queryable = queryable
+
+    def try_recv(self) -> _Query | None:
+        q = self._queryable.try_recv()
+        return None if q is None else _Query(q)
+
+
+class _PublisherOptions(TypedDict, total=False):  # of Session.declare_publisher
+    congestion_control: zenoh.CongestionControl
+    priority: zenoh.Priority
+
+
+class ZenohBus:
+    """A Zenoh session as a `qnash.transport.Bus`. Declarations live as long as the bus."""
+
+    def __init__(self, session: zenoh.Session):
+        self.session = session
+        self._keep: list[object] = []  # declared entities: undeclared when the session closes
+        self._closed = False
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def publisher(self, key: str, block: bool = False, low: bool = False) -> zenoh.Publisher:
+        opts: _PublisherOptions = {}
+        if block:
+            opts["congestion_control"] = zenoh.CongestionControl.BLOCK
+        if low:
+            opts["priority"] = zenoh.Priority.DATA_LOW
+        return self.session.declare_publisher(key, **opts)
+
+    def put(self, key: str, data: bytes) -> None:
+        self.session.put(key, data)
+
+    def subscribe(self, keyexpr: str, capacity: int) -> _Inbox:
+        sub = self.session.declare_subscriber(keyexpr, zenoh.handlers.FifoChannel(capacity))
+        self._keep.append(sub)
+        return _Inbox(sub)
+
+    def answer(self, key: str, data: bytes) -> None:
+        self._keep.append(self.session.declare_queryable(key, lambda q: q.reply(key, data)))
+
+    def questions(self, keyexpr: str, capacity: int, ring: bool = False) -> _Questions:
+        handler: zenoh.handlers.RingChannel[zenoh.Query] | zenoh.handlers.FifoChannel[zenoh.Query]
+        handler = (zenoh.handlers.RingChannel if ring else zenoh.handlers.FifoChannel)(capacity)
+        q = self.session.declare_queryable(keyexpr, handler)
+        self._keep.append(q)
+        return _Questions(q)
+
+    def ask(self, key: str, timeout: float) -> bytes | None:
+        for reply in self.session.get(key, timeout=timeout):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+        return None
+
+    def token(self, key: str) -> None:
+        self._keep.append(self.session.liveliness().declare_token(key))
+
+    def present(self, keyexpr: str, on_change: Callable[[str, bool], None]) -> None:
+        def changed(s: zenoh.Sample) -> None:
+            on_change(str(s.key_expr), s.kind == zenoh.SampleKind.PUT)
+        self._keep.append(self.session.liveliness().declare_subscriber(
+            keyexpr, changed, history=True))
+
+    def anyone(self, key: str) -> bool:
+        return any(r.ok is not None for r in self.session.liveliness().get(key, timeout=2.0))
+
+    def linked(self) -> bool:
+        return any(True for _ in self.session.info.routers_zid())
+
+    def lost(self, why: str) -> None:
+        """The loop blocks on a subscriber with no timeout: exit, in one line, code 3."""
+        sys.stderr.write(why + "\n")
         sys.stderr.flush()
         os._exit(3)
 
-    def on_change(sample):
-        with lock:
-            since[0] = time.monotonic() if sample.kind == zenoh.SampleKind.DELETE else None
+    def close(self) -> None:
+        self._closed = True
+        self._keep.clear()
+        self.session.close()  # type: ignore[no-untyped-call]  # unannotated in zenoh's stub
 
-    def watch():
-        routerless = None
-        while True:
-            time.sleep(0.2)
-            now = time.monotonic()
-            try:
-                linked = any(True for _ in session.info.routers_zid())
-            except Exception:  # the session is closing: the process is on its way out
-                return
-            routerless = None if linked else (routerless or now)
-            with lock:
-                token_gone = since[0]
-            if routerless is not None and now - routerless > grace_s:
-                gone(f"no router for {grace_s:g} s")
-            if token_gone is not None and now - token_gone > grace_s:
-                gone("its liveliness token was deleted")
+    def __enter__(self) -> ZenohBus:
+        return self
 
-    threading.Thread(target=watch, daemon=True, name="qnash-watch-coordinator").start()
-    return session.liveliness().declare_subscriber(wire.key(run, "alive", "coordinator"), on_change)
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_bus(connect: list[str] | None = None, listen: list[str] | None = None,
+             user_config: Path | None = None, wait_s: float = 30.0) -> ZenohBus:
+    """open_session as a Bus."""
+    return ZenohBus(open_session(connect, listen, user_config, wait_s))

@@ -35,11 +35,43 @@ Player ids on the wire are 1-based, as in configs and the paper.
 
 from __future__ import annotations
 
+import json
+from collections.abc import Callable, Collection, Sequence
+from typing import (
+    TYPE_CHECKING,
+    Any,
+    SupportsFloat,
+    SupportsInt,
+    TypeAlias,
+    TypedDict,
+    TypeGuard,
+    cast,
+)
+
 import msgpack
 
+from .errors import QnashError
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
 STOP = -1
+# at most this many jammed rounds per notice of the medium (a lockstep stretch of DoS): keeps
+# the trace in round order within what a reader buffers (a stretch's states come after it)
+STRETCH = 1024
+# at most this many rounds per state report of a player (and so the most a player's states
+# lag behind its rounds in the trace)
+BATCH = 64
 DELIVERED, JAMMED, INCOMPLETE = 0, 1, 2
 DECISIONS = {DELIVERED: "delivered", JAMMED: "jammed", INCOMPLETE: "incomplete"}
+
+
+def tally(decisions: ArrayLike) -> dict[str, int]:
+    """How many rounds of each decision, from an array of codes (-1: not recorded)."""
+    import numpy as np
+
+    d = np.asarray(decisions)
+    return {name: int((d == code).sum()) for code, name in DECISIONS.items()}
 
 
 # why a message was dropped (counted per key and reason, in the trace and the summary)
@@ -54,61 +86,62 @@ REASONS = (MALFORMED, OUT_OF_RANGE, ID_MISMATCH, STALE, FUTURE, DUPLICATE, NON_N
 MAX_KEYS, OTHER_KEYS = 32, "(other keys)"
 
 
-def bounded(keys, key: str) -> str:
+def bounded(keys: Collection[str], key: str) -> str:
     """`key`, or OTHER_KEYS once `keys` (those tallied so far) holds MAX_KEYS others."""
     return key if key in keys or len(keys) < MAX_KEYS else OTHER_KEYS
 
 
-class WireError(ValueError):
+class WireError(QnashError, ValueError):
     """A malformed bus message; .reason is one of the drop reasons above."""
 
-    def __init__(self, msg: str, reason: str = MALFORMED):
+    def __init__(self, msg: str, reason: str = MALFORMED) -> None:
         super().__init__(msg)
         self.reason = reason
 
 
-def key(run: str, *parts) -> str:
+def key(run: str, *parts: object) -> str:
     return "/".join(["qnash", run, *map(str, parts)])
 
 
-def tx_key(run, i):
+# i: a player id, or "*" in a key expression (any player)
+def tx_key(run: str, i: int | str) -> str:
     return key(run, "medium", "tx", i)
 
 
-def rx_key(run, i):
+def rx_key(run: str, i: int | str) -> str:
     return key(run, "player", i, "rx")
 
 
-def tick_keys(run, n):
+def tick_keys(run: str, n: int) -> list[str]:
     """The clock's addressees: the medium, then every player."""
     return [key(run, "medium", "tick")] + [key(run, "player", i, "tick") for i in range(1, n + 1)]
 
 
-def resend_key(run, i):
+def resend_key(run: str, i: int | str) -> str:
     return key(run, "player", i, "resend")
 
 
-def medium_resend_key(run):
+def medium_resend_key(run: str) -> str:
     return key(run, "medium", "resend")
 
 
-def round_key(run):
+def round_key(run: str) -> str:
     return key(run, "coordinator", "round")
 
 
-def state_key(run, i):
+def state_key(run: str, i: int | str) -> str:
     return key(run, "coordinator", "state", i)
 
 
-def history_key(run, i):
+def history_key(run: str, i: int | str) -> str:
     return key(run, "coordinator", "history", i)
 
 
-def last_key(run):
+def last_key(run: str) -> str:
     return key(run, "coordinator", "last")
 
 
-def drops_key(run, who: str):
+def drops_key(run: str, who: str) -> str:
     """who: 'jammer' or 'player3'."""
     return key(run, "coordinator", "drops", who)
 
@@ -116,30 +149,58 @@ def drops_key(run, who: str):
 KINDS = ("tx", "rx", "tick", "round", "state", "drops")
 
 
-def kind_of(topic: str) -> str:
-    """tx | rx | tick | round | state | drops, from a key of this run ('' for others)."""
+def topic_kind(topic: str) -> tuple[str, int | None]:
+    """(kind, player) of a key of a run: its last segment naming a kind (tx | rx | tick |
+    round | state | drops, '' for none), and the player id next to it (None for none)."""
     parts = topic.split("/")
-    if len(parts) < 4:
-        return ""
-    last = parts[-1] if parts[-1] in KINDS else parts[-2]
-    return last if last in KINDS else ""
+    for p in range(len(parts) - 1, 0, -1):
+        if parts[p] in KINDS:
+            for q in (p + 1, p - 1):
+                if 0 <= q < len(parts) and parts[q].isdigit():
+                    return parts[p], int(parts[q])
+            return parts[p], None
+    return "", None
 
 
-pack = msgpack.Packer(use_bin_type=True).pack
+# msgpack has no type hints: what it packs is any nesting of lists (or tuples), dicts, str,
+# bytes, int, float, bool and None; what it unpacks (lists for arrays) is Any until checked
+pack: Callable[[object], bytes] = msgpack.Packer(use_bin_type=True).pack
+
+# what the decoders give, checked: msgpack decodes an array as a list, so a bundle's entry
+# [l, [Q_1 .. Q_N]] is a list of an int and a list of ints, which a list type cannot say
+Entry: TypeAlias = list[Any]
+Bundle: TypeAlias = list[Entry]  # round k's delivery to one player: its neighbours' entries
 
 
-def unpack(data: bytes):
+def unpack(data: bytes) -> Any:
     try:
         return msgpack.unpackb(data, raw=False, strict_map_key=False)
     except Exception as e:  # msgpack raises several types for bad input
         raise WireError(f"not msgpack ({type(e).__name__})") from None
 
 
-def _int(v) -> bool:
+def _int(v: object) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
-def tx(i: int, k: int, q) -> bytes:
+MODES = ("lockstep", "realtime")
+
+
+def run_info(toml: str, rounds: int, mode: str) -> bytes:
+    """The coordinator's config reply: the run's TOML text, its rounds and its mode."""
+    return pack({"toml": toml, "rounds": int(rounds), "mode": str(mode)})
+
+
+def decode_run(data: bytes) -> tuple[str, int, str]:
+    m = unpack(data)
+    if not (isinstance(m, dict) and isinstance(m.get("toml"), str) and _int(m.get("rounds"))
+            and m["rounds"] > 0 and m.get("mode") in MODES):
+        raise WireError('config: expected {"toml": str, "rounds": int > 0, "mode": '
+                        '"lockstep" | "realtime"}')
+    return m["toml"], m["rounds"], m["mode"]
+
+
+def tx(i: int, k: int, q: Sequence[int]) -> bytes:
     return pack([i, k, q])
 
 
@@ -160,17 +221,17 @@ def decode_tx(data: bytes, n: int, R: int) -> tuple[int, int, list[int]]:
     return i, k, q
 
 
-def rx(k: int, bundle, count: int = 1) -> bytes:
+def rx(k: int, bundle: Sequence[Sequence[object]] | None, count: int = 1) -> bytes:
     """Round k's delivery to one player; with count > 1 (lockstep), the notice that rounds
     k .. k+count-1 are all over with nothing (a stretch of DoS closed in one message)."""
     return pack([k, bundle] if count == 1 else [k, None, count])
 
 
-def decode_rx(data: bytes, n: int, R: int) -> tuple[int, list | None]:
+def decode_rx(data: bytes, n: int, R: int) -> tuple[int, Bundle | None]:
     return decode_rx_range(data, n, R)[:2]
 
 
-def decode_rx_range(data: bytes, n: int, R: int) -> tuple[int, list | None, int]:
+def decode_rx_range(data: bytes, n: int, R: int) -> tuple[int, Bundle | None, int]:
     """(k, bundle or None, count of rounds it closes)."""
     m = unpack(data)
     if not (isinstance(m, list) and len(m) in (2, 3) and _int(m[0]) and m[0] >= 0):
@@ -204,7 +265,7 @@ def decode_tick(data: bytes, rounds: int | None = None) -> int:
         raise WireError("tick: expected [k]")
     if rounds is not None and m[0] > rounds:
         raise WireError(f"tick: round {m[0]} > {rounds}", OUT_OF_RANGE)
-    return m[0]
+    return cast(int, m[0])
 
 
 def round_(k: int, decision: int) -> bytes:
@@ -212,7 +273,8 @@ def round_(k: int, decision: int) -> bytes:
     return pack([k, decision])
 
 
-def bundle(k: int, decision: int, tx_bytes: list, rx_bytes: list, count: int = 1) -> bytes:
+def bundle(k: int, decision: int, tx_bytes: list[bytes | None], rx_bytes: list[bytes],
+           count: int = 1) -> bytes:
     """count > 1: rounds k .. k+count-1, all jammed, closed at once (tx: round k's)."""
     return pack([k, decision, tx_bytes, rx_bytes] + ([count] if count > 1 else []))
 
@@ -226,7 +288,7 @@ def decode_round(data: bytes) -> tuple[int, int]:
     return m[0], m[1]
 
 
-def decode_bundle(data: bytes, n: int) -> tuple[int, int, list, list, int]:
+def decode_bundle(data: bytes, n: int) -> tuple[int, int, list[bytes | None], list[bytes], int]:
     """(k, decision, tx bytes or None per player, rx bytes per player, count of rounds)."""
     m = unpack(data)
     if isinstance(m, list) and len(m) == 5:
@@ -247,50 +309,88 @@ def decode_bundle(data: bytes, n: int) -> tuple[int, int, list, list, int]:
 STATE_FIELDS = ("id", "k", "x", "theta", "successes", "max_abs_q_x", "max_abs_q_y", "saturations")
 
 
-def state(i, k, x, theta, successes, mqx, mqy, sat) -> bytes:
+class State(TypedDict):
+    """A player's state after round k, as decode_state(s) give it: the STATE_FIELDS."""
+
+    id: int
+    k: int
+    x: float
+    theta: float
+    successes: int
+    max_abs_q_x: int
+    max_abs_q_y: int
+    saturations: int
+
+
+# a state in a batch (state_entry): [k, x, theta, successes, max|Q_x|, max|Q_y|, saturations]
+StateEntry: TypeAlias = list[int | float]
+
+
+def state(i: int, k: int, x: SupportsFloat, theta: SupportsFloat, successes: SupportsInt,
+          mqx: SupportsInt, mqy: SupportsInt, sat: SupportsInt) -> bytes:
     return pack([i, k, float(x), float(theta), int(successes), int(mqx), int(mqy), int(sat)])
 
 
-def _is_state(m) -> bool:
+def _is_state(m: object) -> TypeGuard[list[Any]]:
     return (isinstance(m, list) and len(m) == len(STATE_FIELDS)
             and all(_int(m[j]) for j in (0, 1, 4, 5, 6, 7))
             and all(isinstance(m[j], float) for j in (2, 3)))
 
 
-def decode_state(data: bytes) -> dict:
+def decode_state(data: bytes) -> State:
     m = unpack(data)
     if not _is_state(m):
         raise WireError("state: expected " + str(list(STATE_FIELDS)))
-    return dict(zip(STATE_FIELDS, m))
+    return cast(State, dict(zip(STATE_FIELDS, m)))
 
 
-def state_entry(k, x, theta, successes, mqx, mqy, sat) -> list:
+def state_record(st: State) -> bytes:
+    """A state as the recorder writes it (JSON, readable in any MCAP tool): a dict of
+    STATE_FIELDS, from decode_states."""
+    return json.dumps(st).encode()
+
+
+def decode_state_record(data: bytes) -> dict[str, Any]:
+    """A recorded state: a dict of STATE_FIELDS (WireError otherwise). Only "id" and "k" are
+    checked (ints): the others are whatever the JSON holds."""
+    try:
+        st = json.loads(data)
+    except ValueError:
+        raise WireError("state: not JSON") from None
+    if not (isinstance(st, dict) and all(f in st for f in STATE_FIELDS)
+            and _int(st["id"]) and _int(st["k"])):
+        raise WireError("state: expected a JSON object of " + ", ".join(STATE_FIELDS))
+    return st
+
+
+def state_entry(k: int, x: SupportsFloat, theta: SupportsFloat, successes: SupportsInt,
+                mqx: SupportsInt, mqy: SupportsInt, sat: SupportsInt) -> StateEntry:
     return [k, float(x), float(theta), int(successes), int(mqx), int(mqy), int(sat)]
 
 
-def states(i: int, entries: list[list]) -> bytes:
+def states(i: int, entries: list[StateEntry]) -> bytes:
     """A batch of player i's state entries (state_entry), in round order."""
     return pack([i, entries])
 
 
-def decode_states(data: bytes) -> list[dict]:
+def decode_states(data: bytes) -> list[State]:
     """A batch [I, [[k, x, theta, ...], ...]] or a single state, as state dicts."""
     m = unpack(data)
     if _is_state(m):
-        return [dict(zip(STATE_FIELDS, m))]
+        return [cast(State, dict(zip(STATE_FIELDS, m)))]
     if not (isinstance(m, list) and len(m) == 2 and _int(m[0]) and isinstance(m[1], list)):
         raise WireError("state: expected [id, [[k, x, theta, ...], ...]]")
-    out = []
+    out: list[State] = []
     for e in m[1]:
         full = [m[0], *e] if isinstance(e, list) else None
         if not _is_state(full):
             raise WireError("state: entry must be [k, x, theta, successes, max|Q_x|, "
                             "max|Q_y|, saturations]")
-        out.append(dict(zip(STATE_FIELDS, full)))
+        out.append(cast(State, dict(zip(STATE_FIELDS, full))))
     return out
 
 
-def drops(entries: list[list]) -> bytes:
+def drops(entries: Sequence[Sequence[object]]) -> bytes:  # [[key, reason, count], ...]
     return pack(entries)
 
 
@@ -317,13 +417,13 @@ def decode_resend(data: bytes, rounds: int) -> list[tuple[int, int]]:
     return [(a, b) for a, b in m]
 
 
-def history(closed: int, state_k: int, rx_bytes: list) -> bytes:
+def history(closed: int, state_k: int, rx_bytes: list[bytes | None]) -> bytes:
     """Reply to player I: rounds 0..closed are recorded, its states up to state_k, and what
     the medium sent it each round (rx bytes, or None: nothing came)."""
     return pack([closed, state_k, rx_bytes])
 
 
-def decode_history(data: bytes) -> tuple[int, int, list]:
+def decode_history(data: bytes) -> tuple[int, int, list[bytes | None]]:
     m = unpack(data)
     if not (isinstance(m, list) and len(m) == 3 and _int(m[0]) and _int(m[1])
             and isinstance(m[2], list) and len(m[2]) == m[0] + 1
@@ -335,7 +435,7 @@ def decode_history(data: bytes) -> tuple[int, int, list]:
 class Drops:
     """The messages one process dropped, per key and reason; reported in batches."""
 
-    def __init__(self, run: str):
+    def __init__(self, run: str) -> None:
         self.prefix = key(run, "")
         self.total: dict[tuple[str, str], int] = {}
         self._new: dict[tuple[str, str], int] = {}

@@ -21,11 +21,10 @@ from functools import lru_cache
 import msgpack
 import numpy as np
 import pytest
-import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from qnash.coordinator.process import _Coordinator
+from qnash.coordinator.node import CoordinatorNode
 from qnash.coordinator.recorder import Recorder
 from qnash.coordinator.simulate import simulate as simulate_in_process
 from qnash.jammer.medium import Medium
@@ -646,58 +645,35 @@ def test_a_medium_in_real_time_takes_tick_rounds_and_drops_beyond():
 
 # -- the coordinator --------------------------------------------------------------------------
 
-class Sample:
-    def __init__(self, key: str, data: bytes):
-        self.key_expr, self._data = key, data
-
-    @property
-    def payload(self):
-        return self
-
-    def to_bytes(self) -> bytes:
-        return self._data
-
-
-def peer_session() -> zenoh.Session:
-    """A Zenoh session that reaches nobody: peer mode, no endpoints, no scouting."""
-    c = zenoh.Config()
-    c.insert_json5("mode", json.dumps("peer"))
-    c.insert_json5("listen/endpoints", "[]")
-    c.insert_json5("connect/endpoints", "[]")
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("scouting/gossip/enabled", "false")
-    return zenoh.open(c)
-
-
 class Fed:
-    """A real _Coordinator on a real (isolated) session and a real Recorder, fed by hand with
-    the traffic of a Net's run: the medium's bundles and one state batch per player and
-    round, the clock (last_tick) moved as a lockstep grant would."""
+    """A real CoordinatorNode and a real Recorder, fed by hand with the traffic of a Net's
+    run: the medium's bundles and one state batch per player and round, the clock moved
+    (on_ticked) as a lockstep grant would."""
 
-    # what is not the run's state: the bus, threads, presence (the liveliness thread), and
-    # the drop counters, which are checked on their own
-    NOT_STATE = {"dropped", "drops", "present", "_presence", "_ticked", "lateness",
-                 "state_t", "progress_t"}  # the last two: clocks (when, not what)
+    # what is not the run's state: presence, and the drop counters, which are checked on
+    # their own; and the clocks (when, not what)
+    NOT_STATE = {"dropped", "drops", "present", "lateness", "state_t", "progress_t", "t_wait",
+                 "t_said", "t0", "asked_medium", "asked_players", "repair_deadline", "wall"}
 
     def __init__(self, path, cfg, net: Net):
-        self.session = peer_session()
         self.path = path
         self.rec = Recorder(path, cfg, net.rounds, "lockstep", RUN)
-        self.c = _Coordinator(self.session, cfg, net.rounds, "lockstep", RUN, self.rec,
-                              log=lambda m: None, on_missing="wait")
+        self.c = CoordinatorNode(cfg, net.rounds, "lockstep", RUN, self.rec,
+                                 log=lambda m: None, on_missing="wait")
         self.net = net
         self.starts = sorted(net.bundles)
         self.state_msgs = {k: [wire.states(i, [net.states[(i, k)]]) for i in range(1, N + 1)]
                            for k in range(net.rounds)}
 
     def handle(self, key: str, data: bytes) -> None:
-        self.c._handle(Sample(key, data))
+        assert self.c.on_message(key, data, now=0.0) == []  # it answers nothing to these
 
     def feed(self, start: int) -> int:
         """The bundle that starts at round `start`, then every player's states for its
         rounds; the end of its rounds."""
         k, _, count = span(self.net.bundles[start])
-        self.c.last_tick = max(self.c.last_tick, k + count - 1)
+        if k + count - 1 > self.c.last_tick:
+            self.c.on_ticked(k + count - 1, 0)
         self.handle(wire.round_key(RUN), self.net.bundles[start])
         for j in range(k, k + count):
             for i, b in enumerate(self.state_msgs[j], start=1):
@@ -727,7 +703,7 @@ class Fed:
 
     def close(self) -> None:
         self.rec.close()
-        self.session.close()
+        self.c.close()
 
 
 def trace(path) -> dict[str, list]:
@@ -875,7 +851,8 @@ def test_coordinator_drops_bad_messages_and_records_the_run_unchanged(tmp_path):
         H = 0
         while H < 8:  # rounds 0..7 recorded before the junk
             H = f.feed(f.starts[[s >= H for s in f.starts].index(True)])
-        f.c.last_tick = G = H + 5  # rounds H..G started, not recorded: the DoS stretch too
+        G = H + 5  # rounds H..G started, not recorded: the DoS stretch too
+        f.c.on_ticked(G, 0)
         assert G < ROUNDS - 1 and not f.c.dropped
         assert any(span(net.bundles[s])[2] > 1 for s in f.starts if H <= s <= G)
 
@@ -928,6 +905,8 @@ def test_coordinator_drops_bad_messages_and_records_the_run_unchanged(tmp_path):
             if s >= H:
                 f.feed(s)
         for s in ref.starts:
+            if s == H:  # the same clock as the fuzzed coordinator's
+                ref.c.on_ticked(G, 0)
             ref.feed(s)
         c = f.c
         assert c.decisions.tolist() == codes_of(net.bundles)

@@ -15,7 +15,7 @@ import numpy as np
 import zenoh
 from rich.table import Table
 
-from qnash.players.process import BATCH
+from qnash.wire import BATCH
 from qnash import wire
 from qnash.config import ConfigError, parse
 
@@ -163,9 +163,8 @@ class Watch:
             for reply in session.get(key, timeout=1.0):
                 if reply.ok is not None:
                     try:
-                        m = wire.unpack(reply.ok.payload.to_bytes())
-                        self.view.on_config(m["toml"], int(m["rounds"]), str(m["mode"]))
-                    except (wire.WireError, KeyError, TypeError, ValueError, ConfigError):
+                        self.view.on_config(*wire.decode_run(reply.ok.payload.to_bytes()))
+                    except (wire.WireError, ConfigError):
                         pass
             self._stop.wait(0.5)
 

@@ -9,7 +9,6 @@ any Zenoh client) sees the run again.
 
 from __future__ import annotations
 
-import json
 import time
 
 import zenoh
@@ -40,7 +39,7 @@ def patterns(trace: Trace, topics: list[str] | None) -> list[zenoh.KeyExpr] | No
 def serve_config(session: zenoh.Session, trace: Trace):
     """The config queryable, answered from the recording (players and monitors ask it)."""
     try:
-        reply = wire.pack({"toml": trace.config_text, "rounds": trace.rounds, "mode": trace.mode})
+        reply = wire.run_info(trace.config_text, trace.rounds, trace.mode)
         key = wire.key(trace.run, "config")
     except TraceError:
         return None  # not a qnash recording: there is nothing to serve
@@ -51,9 +50,9 @@ def on_the_wire(m: Msg) -> bytes:
     """The bytes as they travelled: a recorded JSON state back in its msgpack wire form."""
     if m.kind == "state" and m.data[:1] == b"{":
         try:
-            st = json.loads(m.data)
+            st = wire.decode_state_record(m.data)
             return wire.state(*(st[f] for f in wire.STATE_FIELDS))
-        except (ValueError, KeyError, TypeError):
+        except (wire.WireError, TypeError):
             pass  # not a state the recorder wrote: send it as it is
     return m.data
 

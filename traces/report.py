@@ -9,7 +9,6 @@ fig4.csv holds the data of Fig. 4, one row per k.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -54,7 +53,7 @@ class Series:
                     if k < rounds:
                         self.Q[k, i - 1] = q
                 else:
-                    st = json.loads(m.data)
+                    st = wire.decode_state_record(m.data)
                     k, i = st["k"], st["id"]
                     if 0 <= k < rounds and 1 <= i <= n:
                         x[k + 1, i - 1], theta[k + 1] = st["x"], st["theta"]
@@ -176,8 +175,7 @@ def _numbers(trace: Trace, s: Series) -> dict:
     off = ~np.eye(s.cfg.n, dtype=bool)
     q_y = np.abs(s.Q[s.delivered][:, off])
     return {
-        "decisions": {name: int((s.decisions == code).sum())
-                      for code, name in wire.DECISIONS.items()},
+        "decisions": wire.tally(s.decisions),
         "x_final": [float(v) for v in s.x[-1]], "x_star": [float(v) for v in s.cfg.game.x_star],
         "error_final": float(s.error[-1]),
         "error_final_unquantized": float(s.error_unquantized[-1]),

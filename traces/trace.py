@@ -37,16 +37,17 @@ from mcap.stream_reader import breakup_chunk, get_chunk_data_stream
 from mcap.summary import Summary
 
 from qnash import wire
+from qnash.wire import topic_kind  # noqa: F401  (the one parser of keys; recover's too)
 from qnash.config import Config, ConfigError, parse
+from qnash.errors import BAD_INPUT, QnashError
+from qnash.recording import CONFIG, DOS, REPAIR, SUMMARY  # noqa: F401  (readers import them here)
 
 MAGIC = b"\x89MCAP0\r\n"
 KINDS = ("tick", "tx", "rx", "round", "state")
-CONFIG, DOS, SUMMARY = "qnash.config", "qnash.dos", "qnash.summary"
-REPAIR = "qnash.repair"  # states asked for again at the end are recorded from this sequence on
 MAX_CONFIG = 1 << 20  # bytes of TOML: a config is a few kB; a larger one is not parsed
 
 
-class TraceError(ValueError):
+class TraceError(QnashError, ValueError, exit_code=BAD_INPUT):
     """The file is not a readable qnash recording; str() is one line naming what is wrong."""
 
 
@@ -57,18 +58,6 @@ class Msg(NamedTuple):
     log_time: int  # ns
     sequence: int
     data: bytes
-
-
-def topic_kind(topic: str) -> tuple[str, int | None]:
-    """(kind, player) of a key: the last segment naming a kind, and an id next to it."""
-    parts = topic.split("/")
-    for p in range(len(parts) - 1, 0, -1):
-        if parts[p] in KINDS:
-            for q in (p + 1, p - 1):
-                if 0 <= q < len(parts) and parts[q].isdigit():
-                    return parts[p], int(parts[q])
-            return parts[p], None
-    return "", None
 
 
 # -- records, each read whole within the length it declares
@@ -585,8 +574,7 @@ def info(trace: Trace) -> dict:
     if _counts(s.get("decisions")):
         decisions = s["decisions"]
     else:
-        d = trace.decisions()
-        decisions = {name: int((d == code).sum()) for code, name in wire.DECISIONS.items()}
+        decisions = wire.tally(trace.decisions())
     recorded = sum(decisions.values())
     jammed = cfg.jammed(trace.rounds)
     if _numbers(s.get("x_final"), cfg.n) and all(
@@ -664,7 +652,7 @@ def _final(trace: Trace, cfg: Config):
     last: dict[int, dict[int, dict]] = {}
     for m in trace.messages(("state",)):
         try:
-            st = json.loads(m.data)
+            st = wire.decode_state_record(m.data)
             last.setdefault(st["k"], {})[st["id"]] = st
         except (ValueError, KeyError, TypeError):
             continue  # `replay --verify` names a malformed message

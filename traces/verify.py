@@ -12,11 +12,12 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 
-from qnash.jammer.medium import STRETCH
+from qnash.jammer.delivery import decision, deliveries
 from qnash.players import Players
-from qnash.players.process import BATCH
+from qnash.wire import BATCH, STRETCH
 from qnash import wire
 from qnash.config import Config
+from qnash.errors import QnashError
 
 from qnash.coordinator.summary import bits_per_round, describe_lost, summary
 from .trace import CONFIG, DOS, REPAIR, Msg, Trace, TraceError
@@ -27,7 +28,7 @@ SUMMARY_FIELDS = ("rounds", "successful_rounds", "x_final", "x_star", "error_fin
                   "max_abs_q_x", "max_abs_q_y", "saturations", "bits_per_round", "seed")
 
 
-class NotVerified(Exception):
+class NotVerified(QnashError):
     """str() is one line; k, player and field locate the first difference when there is one."""
 
     def __init__(self, reason: str, k: int | None = None, player: int | None = None,
@@ -112,15 +113,16 @@ def _replay(trace: Trace, cfg: Config) -> dict:
         if d is None:
             gaps.insert(0, ("decision of the medium", None))  # named first: the rest follows
         else:
-            if (d == wire.JAMMED) != bool(jammed[k]):
+            if d != decision(bool(jammed[k]), d != wire.INCOMPLETE):
                 raise NotVerified(
                     f"the medium's decision is {wire.DECISIONS[d]}, but the config's DoS schedule "
                     f"{'jams' if jammed[k] else 'does not jam'} k*Delta = {k * cfg.Delta:g} s "
                     "(schedule altered?)", k, field="round")
             delivered = d == wire.DELIVERED
             # the medium forwards to each player its neighbours' messages, or nothing (None)
-            rx = {i: wire.rx(k, [[l, q[l - 1].tolist()] for l in nbrs[i - 1]] if delivered else None)
-                  for i in range(1, n + 1)}
+            sent = deliveries(k, {i: q[i - 1].tolist() for i in range(1, n + 1)}
+                              if delivered else None, nbrs)
+            rx = dict(enumerate(sent, start=1))
             _compare(k, "rx", r.rx, rx, gaps)
             team.step(k, q if delivered else None)
             _compare(k, "state", r.state, {i: _state(team, i, k) for i in range(1, n + 1)}, gaps)
@@ -243,9 +245,9 @@ def _round_of(m: Msg, n: int, R: int) -> tuple[int, int | None]:
         elif m.kind == "round":
             k, i = wire.decode_round(m.data)[0], None
         else:
-            st = json.loads(m.data)
+            st = wire.decode_state_record(m.data)
             k, i = st["k"], st["id"]
-            if i != m.player or not isinstance(k, int):
+            if i != m.player:
                 raise wire.WireError(f"state of player {i} on the key of player {m.player}")
     except (wire.WireError, ValueError, KeyError, TypeError) as e:
         raise NotVerified(f"{m.topic} message #{m.sequence} is malformed ({e})", player=m.player,
@@ -259,7 +261,7 @@ def _state(team: Players, i: int, k: int) -> bytes:
     p = i - 1
     st = wire.state(i, k, team.x[p], team.theta[p], team.successes[p], team.max_abs_q_x[p],
                     team.max_abs_q_y[p], team.saturations[p])
-    return json.dumps(wire.decode_state(st)).encode()  # as the recorder writes it
+    return wire.state_record(wire.decode_state(st))  # as the recorder writes it
 
 
 def _compare(k: int, kind: str, got: dict[int, bytes], want: dict[int, bytes], gaps) -> None:
@@ -277,7 +279,7 @@ def _compare(k: int, kind: str, got: dict[int, bytes], want: dict[int, bytes], g
 def _field(kind: str, got: bytes, want: bytes) -> tuple[str, object, object]:
     """The first differing field: Q_i (x component) or Q_i,j (y component), or a state field."""
     if kind == "state":
-        a, b = json.loads(got), json.loads(want)
+        a, b = _json(got), _json(want)
         f = next((f for f in wire.STATE_FIELDS if a.get(f) != b.get(f)), "bytes")
         return f, a.get(f, "absent"), b.get(f)
     a, b = wire.unpack(got), wire.unpack(want)
@@ -292,6 +294,14 @@ def _field(kind: str, got: bytes, want: bytes) -> tuple[str, object, object]:
             f, x, y = _q_diff(la, qa, qb)
             return f"{f} (from player {la})", x, y
     return "bytes", got.hex(), want.hex()
+
+
+def _json(data: bytes) -> dict:
+    try:
+        st = json.loads(data)
+    except ValueError:
+        return {}
+    return st if isinstance(st, dict) else {}
 
 
 def _same_shape(a, b) -> bool:

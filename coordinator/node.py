@@ -1,0 +1,467 @@
+"""The coordinator with no network: the clock and the recorder's rule, as messages in and out.
+
+`CoordinatorNode` takes what arrives (`on_message`), presence changes (`on_presence`), the
+real-time ticker's ticks (`on_ticked`) and the passing of time (`on_clock(now)`), and
+returns what to publish as (key, bytes); it writes what it records into its Recorder. Every
+time is passed in, so it can be driven by a test clock. `coordinator.process` is the loop
+that puts it on a bus: one thread calls the node, others only enqueue for it.
+
+A run goes through phases:
+  WAITING    until every player and the jammer holds its liveliness token;
+  RUNNING    real time: the ticker's tick k at k*Delta; lockstep: a grant of `window`
+             rounds past the last round recorded without a gap (so a round the recorder
+             lost holds the clock until the medium has sent it again);
+  REPAIRING  every round and every player's every state must be in the file: the medium
+             is asked for rounds it lacks, then the players for states (they recompute
+             them from the history), for up to repair_s;
+  DONE       `result()` is the summary, with `lost` when something never came.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from enum import Enum
+from typing import Any, TypedDict, cast
+
+import numpy as np
+from numpy.typing import NDArray
+
+from qnash import wire
+from qnash.config import Config
+from qnash.errors import QnashError
+from qnash.output import Lines
+from qnash.recording import REPAIR
+
+from .history import History
+from .recorder import Recorder
+from .summary import describe_lost, summary
+
+LATE_WARN = 0.01  # real time: a warning when more rounds than this share are late
+FINAL_WAIT = 5.0  # s: every round closed but a final state missing: ask for it after this
+ASK_EVERY = 5.0  # s between two requests to a player for the states the recording lacks
+
+Out = list[tuple[str, bytes]]
+
+
+class CoordinatorError(QnashError, RuntimeError):
+    pass
+
+
+class Gap(TypedDict):
+    """Of what the recording lacks (`lost` in the summary): how many, and the first rounds."""
+
+    count: int
+    first_rounds: list[int]
+
+
+class Figures(TypedDict):
+    """A player's final figures, as in its wire.State (NaN and 0 when it never came)."""
+
+    x: float
+    theta: float
+    successes: int
+    max_abs_q_x: int
+    max_abs_q_y: int
+    saturations: int
+
+
+class Phase(str, Enum):
+    WAITING = "waiting"
+    RUNNING = "running"
+    REPAIRING = "repairing"
+    DONE = "done"
+
+
+class CoordinatorNode:
+    def __init__(self, cfg: Config, rounds: int, mode: str, run: str, rec: Recorder,
+                 log: Callable[[str], None], on_missing: str = "wait", window: int = 256,
+                 wait_s: float = 60.0, idle_s: float = 30.0, repair_s: float = 15.0):
+        self.cfg, self.rounds, self.mode, self.run = cfg, rounds, mode, run
+        self.realtime = mode == "realtime"
+        self.rec, self.log, self.on_missing = rec, log, on_missing
+        self.window, self.wait_s, self.idle_s, self.repair_s = window, wait_s, idle_s, repair_s
+        n = self.n = cfg.n
+        self.R = cfg.algo.R
+        self.phase = Phase.WAITING
+        # keys
+        self.prefix = wire.key(run, "")
+        self.tick_keys = wire.tick_keys(run, n)
+        self.wake_key = wire.key(run, "coordinator", "wake")
+        self.round_key = wire.round_key(run)
+        self.state_keys = {wire.state_key(run, i): i for i in range(1, n + 1)}
+        self.tx_keys = [wire.tx_key(run, i) for i in range(1, n + 1)]
+        self.rx_keys = [wire.rx_key(run, i) for i in range(1, n + 1)]
+        self.resend_keys = [wire.resend_key(run, i) for i in range(1, n + 1)]
+        self.medium_resend_key = wire.medium_resend_key(run)
+        self.drops_prefix = wire.drops_key(run, "")  # + who
+        self.senders = {"coordinator", "jammer", *(f"player{i}" for i in range(1, n + 1))}
+        # what was recorded
+        self.history = History(n, rounds)  # what the medium sent each player
+        self.decisions: NDArray[np.int8] = np.full(rounds, -1, dtype=np.int8)
+        self.state_seen: NDArray[np.bool_] = np.zeros((n, rounds), dtype=bool)
+        self.finals: dict[int, wire.State] = {}
+        self.recent: dict[int, bytes] = {}  # last round -> the medium's bundle that closed it
+        self.closed = -1  # the last round the medium closed
+        self.contiguous = -1  # every round up to this one is recorded
+        self.last_tick = -1
+        self.granted = -1  # lockstep
+        # drops and lateness
+        self.drops = wire.Drops(run)
+        self.dropped: dict[str, dict[str, dict[str, int]]] = {}  # at -> key -> reason -> count
+        self.late: dict[str, int] = {}  # real time: messages after their deadline, per sender
+        self.lateness: list[float] = []  # real time: s each tick was late (the ticker's)
+        self._say = Lines("coordinator", write=log)  # lines about drops: a few, then a count
+        # presence and the clocks (when, not what)
+        self.present: set[str] = set()
+        self.missing_since: float | None = None
+        self.t_wait = self.t_said = self.t0 = self.progress_t = self.state_t = math.nan
+        self.last_progress = -1  # closed, when progress_t was last set
+        self.asked_medium = -1e9
+        self.asked_players = -1e9
+        self.repair_deadline = math.nan
+        self.repairing = False  # states asked for again: recorded out of round order
+        self.repaired: dict[int, int] = {}  # states that came again, per player
+        self.wall = math.nan
+
+    # -- inputs ---------------------------------------------------------------------------
+    def start(self, now: float) -> None:
+        self.t_wait, self.t_said = now, now - 2.0
+
+    def on_message(self, topic: str, data: bytes, now: float) -> Out:
+        try:
+            if topic == self.round_key:
+                self._on_round(data, now)
+            elif topic in self.state_keys:
+                self._on_states(self.state_keys[topic], topic, data, now)
+            elif topic.startswith(self.drops_prefix) and "/" not in topic[len(self.drops_prefix):]:
+                self._on_drops(topic, data)
+            elif topic != self.wake_key:
+                raise wire.WireError(f"no such key {topic}")
+        except wire.WireError as e:
+            self._drop(topic, e.reason, str(e))
+        if (d := self.drops.take()) is not None:
+            self.rec.record(wire.drops_key(self.run, "coordinator"), "drops", d)
+        return []
+
+    def on_presence(self, role: str, here: bool, now: float) -> Out:
+        (self.present.add if here else self.present.discard)(role)
+        if self.phase is not Phase.WAITING and role in self.needed():
+            return self._changed(role, here, now)
+        return []
+
+    def on_ticked(self, k: int, t_ns: int) -> None:
+        """Tick k was published at t_ns (the real-time ticker, or a grant of ours)."""
+        self.last_tick = max(self.last_tick, k)
+        data = wire.tick(k)
+        for key in self.tick_keys:
+            self.rec.record(key, "tick", data, t_ns)
+
+    def on_clock(self, now: float) -> Out:
+        """What the passing of time asks for: the start, grants, asking again, watchdogs."""
+        if self.phase is Phase.WAITING:
+            if math.isnan(self.t_wait):
+                self.start(now)
+            return self._waiting(now)
+        if self.phase is Phase.RUNNING:
+            return self._running(now)
+        if self.phase is Phase.REPAIRING:
+            return self._repairing(now)
+        return []
+
+    # -- answers --------------------------------------------------------------------------
+    def last_answer(self) -> bytes:
+        """For a restarted jammer: the bundle of the last round recorded without a gap."""
+        C = self.contiguous
+        return self.recent[C] if C >= 0 else b""
+
+    def history_at(self, i: int) -> tuple[int, int]:
+        """For player i: every round up to C is recorded, its states up to state_k (the
+        bytes are read from `history` off this thread: rounds <= C are written)."""
+        C = self.contiguous
+        seen = self.state_seen[i - 1, :C + 1]
+        return C, int(np.argmin(seen)) - 1 if not seen.all() else C
+
+    def needed(self) -> list[str]:
+        return [f"player/{i}" for i in range(1, self.n + 1)] + ["jammer"]
+
+    def missing(self) -> list[str]:
+        return [r for r in self.needed() if r not in self.present]
+
+    def stop(self) -> Out:
+        data = wire.tick(wire.STOP)
+        return [(k, data) for k in self.tick_keys]
+
+    def close(self) -> None:
+        self.history.close()
+
+    # -- messages -------------------------------------------------------------------------
+    def _drop(self, topic: str, reason: str, why: str) -> None:
+        self.drops.count(topic, reason)
+        self._count("coordinator", topic.removeprefix(self.prefix), reason, 1)
+        self._say(f"coordinator: dropped a message on {topic} ({why})")
+
+    def _count(self, at: str, key: str, reason: str, c: int) -> None:
+        """Drops per sender, key and reason, bounded like wire.Drops: the senders are this
+        run's processes (others are 'other'), at most MAX_KEYS keys each."""
+        if at not in self.senders:
+            at = "other"
+        if reason == wire.LATE:
+            self.late[at] = self.late.get(at, 0) + c
+            return
+        if reason not in wire.REASONS:
+            reason = "other"
+        keys = self.dropped.setdefault(at, {})
+        d = keys.setdefault(wire.bounded(keys, key), {})
+        d[reason] = d.get(reason, 0) + c
+
+    def _on_drops(self, topic: str, data: bytes) -> None:
+        at = topic.rsplit("/", 1)[1]
+        for key, reason, c in wire.decode_drops(data):
+            self._count(at, key[:200], reason, c)
+            if reason != wire.LATE:
+                self._say(f"coordinator: {at} dropped {c} message(s) on {key[:200]} ({reason})")
+        self.rec.record(topic, "drops", data)
+
+    def _on_round(self, data: bytes, now: float) -> None:
+        k, code, tx, rx, count = wire.decode_bundle(data, self.n)
+        end = k + count  # a lockstep stretch of DoS closes rounds k..end-1 at once
+        if end > self.rounds:
+            raise wire.WireError(f"round {end - 1} >= {self.rounds}", wire.OUT_OF_RANGE)
+        if k > self.last_tick:
+            raise wire.WireError(f"round {k} not started yet", wire.FUTURE)
+        if (self.decisions[k:end] != -1).any():
+            if now - self.asked_medium < 10.0:
+                return  # we asked the medium again, and it was in flight after all
+            raise wire.WireError(f"round {k} already recorded", wire.DUPLICATE)
+        for i, (t, r) in enumerate(zip(tx, rx), start=1):
+            # the exact bytes the medium handled: they must be round k's, from / to i
+            if t is not None and wire.decode_tx(t, self.n, self.R)[:2] != (i, k):
+                raise wire.WireError(f"round {k}: tx of player {i} is not its round-{k} message")
+            rk, b, c = wire.decode_rx_range(r, self.n, self.R)
+            if rk != k or c != count or (b is None) != (code != wire.DELIVERED):
+                raise wire.WireError(f"round {k}: rx to player {i} does not match the decision")
+        for i in range(self.n):
+            if tx[i] is not None:
+                self.rec.record(self.tx_keys[i], "tx", cast(bytes, tx[i]))
+        # the trace keeps one rx per player and one decision per round, also in a stretch
+        per_round = [rx] if count == 1 else [[wire.rx(j, None)] * self.n for j in range(k, end)]
+        for j, rx_j in enumerate(per_round, start=k):
+            for i, (key, r) in enumerate(zip(self.rx_keys, rx_j), start=1):
+                self.rec.record(key, "rx", r)
+                if code == wire.DELIVERED:  # the history keeps what carries integers
+                    self.history.add(i, j, r)
+            self.rec.record(self.round_key, "round", wire.round_(j, code))
+        self.recent[end - 1] = data
+        self.decisions[k:end] = code
+        self.closed = max(self.closed, end - 1)
+        while self.contiguous + 1 < self.rounds and self.decisions[self.contiguous + 1] != -1:
+            self.contiguous += 1
+        for j in [j for j in self.recent if j < self.contiguous]:
+            del self.recent[j]  # memory stays flat: the file has it
+
+    def _on_states(self, i: int, topic: str, data: bytes, now: float) -> None:
+        for st in wire.decode_states(data):
+            k = st["k"]
+            if st["id"] != i:
+                self._drop(topic, wire.ID_MISMATCH, f"state of player {st['id']}")
+            elif not 0 <= k < self.rounds:
+                self._drop(topic, wire.OUT_OF_RANGE, f"state of round {k}")
+            elif k > max(self.last_tick, self.closed):  # a stretch may close beyond the grant
+                self._drop(topic, wire.FUTURE, f"state of round {k}, not started yet")
+            elif self.state_seen[i - 1, k]:
+                self._drop(topic, wire.DUPLICATE, f"state of round {k} again")
+            else:
+                self.state_seen[i - 1, k] = True
+                self.state_t = now
+                if self.repairing:
+                    self.repaired[i] = self.repaired.get(i, 0) + 1
+                self.rec.record(topic, "state", wire.state_record(st))
+                if k == self.rounds - 1:
+                    self.finals[i] = st
+
+    def _changed(self, role: str, here: bool, now: float) -> Out:
+        who = role.replace("/", " ")
+        if not here:
+            self.log(f"coordinator: {who} left with round {self.closed + 1} open")
+            if self.on_missing == "stop":
+                raise CoordinatorError(f"{who} left with round {self.closed + 1} open; stopped "
+                                       f"(--on-missing stop); the MCAP is valid up to here")
+            if self.missing_since is None:
+                self.missing_since = now
+            return []
+        self.log(f"coordinator: {who} is here again; repeating tick {self.last_tick}")
+        if not self.missing():
+            self.missing_since = None
+            self.progress_t = now  # the wait is over: progress may resume
+        # a repeated tick: everyone resends what may have been lost
+        return self._tick(self.last_tick) if self.last_tick >= 0 else []
+
+    def _tick(self, k: int) -> Out:
+        self.on_ticked(k, time.time_ns())
+        data = wire.tick(k)
+        return [(key, data) for key in self.tick_keys]
+
+    # -- the clock ------------------------------------------------------------------------
+    def _waiting(self, now: float) -> Out:
+        if missing := self.missing():
+            if now - self.t_said >= 2.0:
+                self.log(f"coordinator: run {self.run!r} waiting for {', '.join(missing)}")
+                self.t_said = now
+            if now - self.t_wait > self.wait_s:
+                raise CoordinatorError(f"gave up after {self.wait_s:g} s; missing: "
+                                       f"{', '.join(missing)}")
+            return []
+        self.log(f"coordinator: run {self.run!r}: all {self.n} players and the jammer are "
+                 f"here; {self.rounds} rounds, {self.mode}")
+        self.phase = Phase.RUNNING
+        self.t0 = self.progress_t = self.state_t = now
+        if self.realtime:
+            return []  # the loop starts the ticker
+        self.granted = min(self.rounds - 1, self.window - 1)
+        return self._tick(self.granted)
+
+    def _running(self, now: float) -> Out:
+        last = self.rounds - 1
+        if self.closed == last and (len(self.finals) == self.n or (
+                now - self.state_t > FINAL_WAIT and self.missing_since is None)):
+            # every round is closed (and its final states are here, or we ask for them)
+            self.wall = now - self.t0
+            self.phase = Phase.REPAIRING
+            self.repair_deadline = now + self.repair_s
+            return self._repairing(now)
+        out: Out = []
+        C = self.contiguous  # grants follow what is recorded, not what was heard of
+        if not self.realtime and self.granted < last and C + self.window // 2 >= self.granted:
+            self.granted = min(last, C + self.window)
+            out += self._tick(self.granted)
+        out += self._ask_medium(now)
+        if self.closed != self.last_progress:
+            self.last_progress, self.progress_t = self.closed, now
+        elif self.missing_since is not None:
+            if now - self.missing_since > self.wait_s:
+                raise CoordinatorError(
+                    f"gave up after waiting {self.wait_s:g} s for {', '.join(self.missing())} "
+                    f"with round {self.closed + 1} open")
+        elif now - self.progress_t > self.idle_s:
+            raise CoordinatorError(
+                f"no progress for {self.idle_s:g} s after round {self.closed}; missing: "
+                f"{', '.join(self.missing()) or 'nobody'}")
+        return out
+
+    def _ask_medium(self, now: float, every: float = 1.0) -> Out:
+        """Rounds the medium closed but the recorder never got (its link lapsed, say): a gap
+        behind the last round heard of, or nothing new for a second. The medium keeps its
+        last rounds and sends them again, to the recorder alone."""
+        C = self.contiguous
+        if C >= self.rounds - 1 or now - self.asked_medium < every:
+            return []
+        if self.closed > C:  # a gap: exactly the rounds missing below the last heard of
+            missing = np.flatnonzero(self.decisions[C + 1:self.closed] == -1) + C + 1
+        elif not self.realtime and now - self.progress_t > every:
+            # nothing new: the rounds after C may all have been lost (in real time the
+            # ticker goes on, so a loss shows as a gap)
+            missing = np.arange(C + 1, self.rounds)
+        else:
+            return []
+        self.asked_medium = now
+        return [(self.medium_resend_key, wire.resend(ranges(missing)[:256]))]
+
+    def lacking_states(self) -> dict[int, NDArray[np.intp]]:
+        return {i: ks for i in range(1, self.n + 1)
+                if (ks := np.flatnonzero(~self.state_seen[i - 1])).size}
+
+    def _repairing(self, now: float) -> Out:
+        """The rounds first (a player recomputes its states from them), then the states,
+        asked for again every ASK_EVERY s, until the deadline."""
+        if now >= self.repair_deadline:
+            self.phase, self.repairing = Phase.DONE, False
+            return []
+        if (self.decisions == -1).any():
+            return self._ask_medium(now)
+        lacking = self.lacking_states()
+        if not lacking:
+            self.phase, self.repairing = Phase.DONE, False
+            return []
+        out: Out = []
+        if not self.repairing:
+            # what comes now is recorded out of round order: say from which message on, so
+            # that `replay --verify` reads those first
+            self.rec.metadata(REPAIR, {"sequence": str(self.rec.sequence + 1)})
+            self.repairing = True
+        if now - self.asked_players >= ASK_EVERY:
+            for i, ks in lacking.items():
+                self.log(f"coordinator: the recording lacks {ks.size} state(s) of player {i} "
+                         f"from round {ks[0]}; asking for them again")
+                out.append((self.resend_keys[i - 1], wire.resend(ranges(ks)[:256])))
+            self.asked_players = now
+        return out
+
+    # -- the end --------------------------------------------------------------------------
+    def result(self) -> dict[str, Any]:
+        """The summary; `lost` in it when the recording lacks anything after asking again."""
+        return self._complete(self._summary(self.wall))
+
+    def _summary(self, wall: float) -> dict[str, Any]:
+        # a final state still missing after asking again: its figures are unknown (NaN,
+        # null in JSON), and `lost` says so
+        nan: Figures = {"x": math.nan, "theta": math.nan, "successes": 0, "max_abs_q_x": 0,
+                        "max_abs_q_y": 0, "saturations": 0}
+        f = [self.finals.get(i, nan) for i in range(1, self.n + 1)]
+        theta = {st["theta"] for st in self.finals.values()}
+        if len(theta) > 1:
+            raise CoordinatorError(f"theta is not synchronised across players: {sorted(theta)}")
+        res = summary(self.cfg, self.rounds, [st["x"] for st in f],
+                      theta.pop() if theta else math.nan,
+                      max(st["successes"] for st in f), [st["max_abs_q_x"] for st in f],
+                      [st["max_abs_q_y"] for st in f], [st["saturations"] for st in f], wall)
+        res["mode"] = self.mode
+        res["decisions"] = wire.tally(self.decisions)
+        res["messages"] = dict(self.rec.counts)
+        res["dropped"] = self.dropped
+        if self.realtime and self.lateness:
+            lat = np.array(self.lateness) * 1e3
+            res["tick_lateness_ms"] = {"p50": float(np.percentile(lat, 50)),
+                                       "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
+            res["late_rounds"] = res["decisions"]["incomplete"]
+            res["late_share"] = res["late_rounds"] / self.rounds
+            if res["late_share"] > LATE_WARN:
+                # the rounds dropped as late are DoS the config did not ask for
+                res.setdefault("warnings", []).append(
+                    f"{res['late_rounds']} of {self.rounds} rounds ({res['late_share']:.1%}) "
+                    f"were late and dropped whole: the run's DoS schedule is no longer the "
+                    f"config's (Delta = {self.cfg.Delta:g} s is too short for this machine or "
+                    "network; try --lockstep or a larger Delta)")
+                self.log(f"coordinator: warning: {res['warnings'][-1]}")
+        return res
+
+    def _complete(self, res: dict[str, Any]) -> dict[str, Any]:
+        """The rule of the recorder: complete, or the summary says what it lacks."""
+        lost: dict[str, dict[str, Gap]] = {}
+
+        def gap(ks: NDArray[np.intp]) -> Gap:
+            return {"count": int(ks.size), "first_rounds": [int(k) for k in ks[:5]]}
+        if (ks := np.flatnonzero(self.decisions == -1)).size:
+            lost["medium"] = {"round": gap(ks)}  # its decision, tx and rx
+        for i, ks in self.lacking_states().items():
+            lost[f"player{i}"] = {"state": gap(ks)}
+        if self.repaired:
+            res["repaired"] = {f"player{i}": c for i, c in sorted(self.repaired.items())}
+        if self.late:
+            res["late_messages"] = dict(self.late)
+            self.log(f"coordinator: {sum(self.late.values())} message(s) came after their "
+                     "round's deadline (real time: counted as late, their rounds dropped whole)")
+        if lost:
+            res["lost"] = lost
+            self.log(f"coordinator: the recording is incomplete: {describe_lost(lost)}")
+        return res
+
+
+def ranges(ks: NDArray[np.integer[Any]]) -> list[list[int]]:
+    """Sorted round numbers as inclusive ranges: [3, 4, 5, 9] -> [[3, 5], [9, 9]]."""
+    if not ks.size:
+        return []
+    cut = np.flatnonzero(np.diff(ks) != 1)
+    starts, ends = np.r_[ks[0], ks[cut + 1]], np.r_[ks[cut], ks[-1]]
+    return [[int(a), int(b)] for a, b in zip(starts, ends)]
