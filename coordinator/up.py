@@ -19,11 +19,13 @@ import tempfile
 import time
 from pathlib import Path
 
+from qnash.errors import QnashError
+
 _libc = ctypes.CDLL(None, use_errno=True)
 PR_SET_PDEATHSIG = 1
 
 
-class UpError(RuntimeError):
+class UpError(QnashError, RuntimeError):
     pass
 
 

@@ -4,14 +4,27 @@ from __future__ import annotations
 
 import os
 import sys
-from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
-from . import output
-from .config import MAX_ROUNDS, Config, ConfigError, load
+from . import cli_trace, output
+from .cli_common import (
+    ConnectOpt,
+    JsonOpt,
+    Mode,
+    OnMissing,
+    RunOpt,
+    WaitCoordinatorOpt,
+    ZenohOpt,
+    bus_errors,
+    fail,
+    interrupt,
+    one_line,
+)
+from .config import MAX_ROUNDS, Config, load
+from .errors import INTERRUPTED, QnashError
 
 app = typer.Typer(
     add_completion=False,
@@ -24,7 +37,6 @@ app = typer.Typer(
 
 ConfigArg = Annotated[Path, typer.Argument(help="Run config (TOML), e.g. configs/paper.toml.",
                                            show_default=False)]
-JsonOpt = Annotated[bool, typer.Option("--json", help="Print exactly one JSON object on stdout.")]
 RoundsOpt = Annotated[Optional[int], typer.Option("--rounds", min=1, max=MAX_ROUNDS,
                                                   help="Rounds to run (default: [run].rounds).")]
 
@@ -93,45 +105,6 @@ def simulate(config: ConfigArg, rounds: RoundsOpt = None, json: JsonOpt = False)
     _print_summary(f"simulate {config}", res)
 
 
-RunOpt = Annotated[str, typer.Option("--run", envvar="QNASH_RUN",
-                                      help="Run name: the key prefix qnash/RUN/ on the bus.")]
-ConnectOpt = Annotated[Optional[list[str]], typer.Option(
-    "--connect", help="Zenoh endpoint of the router, e.g. tcp/10.0.0.1:7447 (repeatable; "
-    "default tcp/127.0.0.1:7447).", show_default=False)]
-
-
-def _zenoh_config_file(path: Optional[Path]) -> Optional[Path]:
-    """A --zenoh-config that Zenoh cannot load is a usage error (one line, exit 2), found
-    before any retrying."""
-    if path is None:
-        return None
-    import re
-
-    import zenoh
-
-    try:
-        from qnash.bus import load_config
-
-        load_config(path)
-    except zenoh.ZError as e:
-        msg = re.sub(r" at \S+\.rs:\d+\.?$", "", str(e).strip())  # Zenoh's source location
-        where = re.search(r"--> (\d+):(\d+)", msg)
-        field = re.search(r'msg: "(.*?)(?:, expected one of .*)?", location: Some\(Location '
-                          r'\{ line: (\d+), column: (\d+)', msg)
-        if where and "=" in msg:  # a JSON5 syntax error: "line L, column C: expected ..."
-            msg = f"line {where[1]}, column {where[2]}: {msg.rsplit('=', 1)[1]}"
-        elif field:  # e.g. an unknown key
-            msg = f"line {field[2]}, column {field[3]}: {field[1]}"
-        raise typer.BadParameter(f"{path}: not a Zenoh config ({' '.join(msg.split())})")
-    return path
-
-
-ZenohOpt = Annotated[Optional[Path], typer.Option(
-    "--zenoh-config", help="Your own Zenoh JSON5 config (TLS, authentication, endpoints, "
-    "...); --connect/--listen still apply on top.", exists=True, dir_okay=False,
-    show_default=False, callback=_zenoh_config_file)]
-WaitOpt = Annotated[float, typer.Option("--wait", min=0, help="Seconds to keep retrying the "
-                                        "router and the coordinator at start.")]
 ModeOpt = Annotated[bool, typer.Option("--realtime/--lockstep", help="Tick every Delta "
                                        "wall-clock seconds, or run rounds back to back (default).")]
 
@@ -145,58 +118,43 @@ def _check_out(cmd: str, out: Path, config: Path, force: bool) -> None:
     or device, not an existing file unless --force, and in a folder we can write."""
     if out.exists() or out.is_symlink():
         if out.resolve() == config.resolve():
-            _fail(f"qnash {cmd}: --out {out} is the config itself; give the recording another name")
+            fail(f"qnash {cmd}: --out {out} is the config itself; give the recording another name")
         if out.is_dir():
-            _fail(f"qnash {cmd}: --out {out} is a directory; give a file name, e.g. {out}/run.mcap")
+            fail(f"qnash {cmd}: --out {out} is a directory; give a file name, e.g. {out}/run.mcap")
         if not out.is_file():
-            _fail(f"qnash {cmd}: --out {out} is not a regular file")
+            fail(f"qnash {cmd}: --out {out} is not a regular file")
         if not force:
-            _fail(f"qnash {cmd}: --out {out} exists; pass --force to overwrite it, or another --out")
+            fail(f"qnash {cmd}: --out {out} exists; pass --force to overwrite it, or another --out")
         if not os.access(out, os.W_OK):
-            _fail(f"qnash {cmd}: --out {out}: not writable")
+            fail(f"qnash {cmd}: --out {out}: not writable")
         return
     try:  # the one true test (root passes os.access checks that /proc then refuses)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.open("xb").close()
         out.unlink()
     except OSError as e:
-        _fail(f"qnash {cmd}: --out {out}: cannot write it ({e.strerror or e})")
-
-
-def _bus_errors(fn):
-    """Bus and run failures are one line and a non-zero exit, not a traceback."""
-    from qnash.bus import AlreadyPresent, BusError, Refused
-    from qnash.runinfo import NoCoordinator
-
-    try:
-        return fn()
-    except (AlreadyPresent, Refused) as e:  # a role taken, credentials refused: bad input
-        _fail(f"qnash: {e}", 2)
-    except (BusError, NoCoordinator) as e:
-        _fail(f"qnash: {e}", 1)
-    except RuntimeError as e:  # PlayerError, JammerError, CoordinatorError
-        _fail(f"qnash: {e}", 1)
+        fail(f"qnash {cmd}: --out {out}: cannot write it ({e.strerror or e})")
 
 
 @app.command()
 def player(
     id: Annotated[int, typer.Option("--id", min=1, help="This player's id, 1..N.", show_default=False)],
     connect: ConnectOpt = None, run: RunOpt = "default", zenoh_config: ZenohOpt = None,
-    wait: WaitOpt = 30.0,
+    wait: WaitCoordinatorOpt = 30.0,
 ) -> None:
     """Run player ID: fetch the run's config from the coordinator, then play every round."""
     from qnash.players.process import run_player
 
-    _bus_errors(lambda: run_player(id, run, connect, zenoh_config, wait))
+    bus_errors(lambda: run_player(id, run, connect, zenoh_config, wait))
 
 
 @app.command()
 def jammer(connect: ConnectOpt = None, run: RunOpt = "default", zenoh_config: ZenohOpt = None,
-           wait: WaitOpt = 30.0) -> None:
+           wait: WaitCoordinatorOpt = 30.0) -> None:
     """Run the medium: forward each round's integers to the neighbours, or drop the round (DoS)."""
     from qnash.jammer.medium import run_jammer
 
-    _bus_errors(lambda: run_jammer(run, connect, zenoh_config, wait))
+    bus_errors(lambda: run_jammer(run, connect, zenoh_config, wait))
 
 
 @app.command()
@@ -249,12 +207,7 @@ def router(listen: Annotated[Optional[list[str]], typer.Option(
                 bound = threading.Timer(3.0, os._exit, (0,))
                 bound.daemon = True  # it must not keep a clean exit waiting
                 bound.start()
-    _bus_errors(serve)
-
-
-class OnMissing(str, Enum):
-    wait = "wait"
-    stop = "stop"
+    bus_errors(serve)
 
 
 def _listen_of(zenoh_config: Optional[Path]) -> list[str]:
@@ -308,32 +261,32 @@ def coordinator(
     the recording lacks anything after asking again (the summary's `lost` says what)."""
     import signal
 
+    from qnash.bus import native_stdout_to_stderr, warn_if_open
     from qnash.coordinator.process import run_coordinator
     from qnash.coordinator.summary import describe_lost
-    from qnash.bus import native_stdout_to_stderr, warn_if_open
 
     from .progress import Progress
 
     cfg = _load(config)
     k = rounds or cfg.rounds
-    mode = "realtime" if realtime else "lockstep"
+    mode = Mode.realtime if realtime else Mode.lockstep
     out = out or Path("runs") / f"{run}.mcap"
     _check_out("coordinator", out, config, force)
     native_stdout_to_stderr()  # before the progress bar: Zenoh's own log must not reach stdout
     warn_if_open(listen or _listen_of(zenoh_config), zenoh_config)
-    signal.signal(signal.SIGTERM, _interrupt)  # finish the MCAP on SIGTERM too
-    with Progress(f"{mode} {config.name}", k, min_total=1 if progress else 10**18) as bar:
-        res = _bus_errors(lambda: run_coordinator(cfg, k, mode, run, listen, connect, zenoh_config,
-                                                  out, wait, progress=bar.update,
-                                                  on_missing=on_missing.value,
-                                                  summary_file=summary_file))
+    signal.signal(signal.SIGTERM, interrupt)  # finish the MCAP on SIGTERM too
+    with Progress(f"{mode.value} {config.name}", k, min_total=1 if progress else 10**18) as bar:
+        res = bus_errors(lambda: run_coordinator(cfg, k, mode.value, run, listen, connect,
+                                                 zenoh_config, out, wait, progress=bar.update,
+                                                 on_missing=on_missing.value,
+                                                 summary_file=summary_file))
     if json:
         output.emit_json(res)
     else:
-        _print_summary(f"{mode} emulation of {config} (trace: {res['mcap']})", res)
+        _print_summary(f"{mode.value} emulation of {config} (trace: {res['mcap']})", res)
     if "lost" in res:
-        _fail(f"qnash coordinator: the recording {res['mcap']} is incomplete: "
-              f"{describe_lost(res['lost'])}", 1)
+        fail(f"qnash coordinator: the recording {res['mcap']} is incomplete: "
+             f"{describe_lost(res['lost'])}", 1)
 
 
 @app.command()
@@ -372,7 +325,7 @@ def up(
     out = out or Path("runs") / f"{config.stem}.mcap"
     _check_out("up", out, config, force)
     if secure_dir and not secure:
-        _fail("qnash up: error: --secure-dir needs --secure (see qnash up --help)")
+        fail("qnash up: error: --secure-dir needs --secure (see qnash up --help)")
     files, fds, endpoint = None, None, None
     if secure:
         from .secure import in_memory, write
@@ -384,7 +337,7 @@ def up(
             if not secure_dir:  # in memory only: nothing of it survives the run, however it ends
                 files, fds = in_memory(files)
         except OSError as e:
-            _fail(f"qnash up: --secure: cannot write {where}: {e.strerror or e}", 1)
+            fail(f"qnash up: --secure: cannot write {where}: {e.strerror or e}", 1)
         finally:
             if not secure_dir:
                 shutil.rmtree(where, ignore_errors=True)
@@ -392,7 +345,8 @@ def up(
               + (f"in {where}" if secure_dir else "held in memory only (their temporary "
                                                   "files are removed before the run starts)"),
               file=sys.stderr, flush=True)
-    rc, res, why = run_up(config, cfg.n, "realtime" if realtime else "lockstep", rounds, out,
+    mode = Mode.realtime if realtime else Mode.lockstep
+    rc, res, why = run_up(config, cfg.n, mode.value, rounds, out,
                           zenoh_configs=files, endpoint=endpoint, fds=fds)
     if res is not None:
         if json:
@@ -401,7 +355,7 @@ def up(
             _print_summary(f"emulation of {config} ({cfg.n} players, trace: {res['mcap']})", res)
             print(f"  exit codes  {res['exit_codes']}")
     if rc:
-        _fail(f"qnash up: {why}", rc)
+        fail(f"qnash up: {why}", rc)
 
 
 @app.command("secure")
@@ -436,7 +390,7 @@ def secure_files(
     try:
         files = write(dir, run, cfg.n, connect=connect, listen=listen, router_dir=router_dir)
     except OSError as e:
-        _fail(f"qnash secure: cannot write {dir}: {e.strerror or e}", 1)
+        fail(f"qnash secure: cannot write {dir}: {e.strerror or e}", 1)
     out = {"dir": str(dir), "run": run, "players": cfg.n,
            "files": {k: str(v) for k, v in files.items()}}
     if json:
@@ -446,10 +400,6 @@ def secure_files(
         print(f"  {role:<12} {path}")
     print(f"e.g. qnash router --zenoh-config {files['router']}\n"
           f"     qnash player --id 1 --run {run} --zenoh-config {files['player1']}")
-
-
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt
 
 
 def _print_summary(title: str, res: dict) -> None:
@@ -469,10 +419,10 @@ def main(argv: list[str] | None = None) -> None:
     cmd = typer.main.get_command(app)
     try:
         rc = cmd.main(args=argv, prog_name="qnash", standalone_mode=False)
-    except ConfigError as e:
-        _fail(f"qnash: config error: {e}")
+    except QnashError as e:  # one raised outside a command's own handling (a config's, ...)
+        fail(f"qnash: {one_line(e)}", e.exit_code)
     except (typer.Abort, KeyboardInterrupt):
-        _fail("qnash: interrupted", 130)
+        fail("qnash: interrupted", INTERRUPTED)
     except typer.TyperException as e:  # click's usage errors, vendored by typer
         ctx = getattr(e, "ctx", None)
         if type(e).__name__ == "NoArgsIsHelpError" and ctx is not None:
@@ -480,14 +430,11 @@ def main(argv: list[str] | None = None) -> None:
             sys.exit(0)
         where = ctx.command_path if ctx is not None else "qnash"
         msg = " ".join(e.format_message().split())
-        _fail(f"{where}: error: {msg} (see {where} --help)", getattr(e, "exit_code", 2))
+        fail(f"{where}: error: {msg} (see {where} --help)", getattr(e, "exit_code", 2))
     sys.exit(rc if isinstance(rc, int) else 0)
 
 
-def _fail(line: str, code: int = 2) -> None:
-    sys.stderr.write(line + "\n")
-    sys.exit(code)
-
-
-# Commands on recorded traces (info, replay, report, monitor, recover) live in their own module.
-from . import cli_trace  # noqa: E402,F401
+# Commands on recorded traces (info, replay, report, recover, monitor) live in their own
+# module; registered last, so that --help lists them after the run commands, as always.
+for _command in cli_trace.COMMANDS:
+    app.command()(_command)

@@ -1,4 +1,5 @@
-"""CLI commands that work on recorded MCAP traces. Registered on qnash.cli.app.
+"""CLI commands that work on recorded MCAP traces. qnash.cli registers them (COMMANDS) on
+its app; this module imports qnash.cli_common, never qnash.cli.
 
 info, replay (--verify, or republish on Zenoh), report, recover, and monitor (a live view
 of a running or replayed run). A bad file or flag is one line and exit code 2.
@@ -14,11 +15,17 @@ from typing import Annotated, Optional
 import typer
 
 from . import output
-from .cli import ConnectOpt, JsonOpt, RunOpt, ZenohOpt, _bus_errors, _fail, _interrupt, app
+from .cli_common import (
+    ConnectOpt,
+    JsonOpt,
+    RunOpt,
+    WaitRouterOpt,
+    ZenohOpt,
+    bus_errors,
+    fail,
+    interrupt,
+)
 
-WaitOpt = Annotated[Optional[float], typer.Option(
-    "--wait", min=0, help="Seconds to keep retrying the router at start.  [default: 5]",
-    show_default=False, metavar="S")]
 McapArg = Annotated[Path, typer.Argument(
     metavar="FILE", help="A recording written by `qnash up` or `qnash coordinator`.",
     exists=True, dir_okay=False, show_default=False)]
@@ -36,14 +43,14 @@ def _find_run(cmd: str, run: str, connect, zenoh_config, fn):
     from qnash.bus import DEFAULT_ENDPOINT, BusError
 
     if connect or zenoh_config:
-        return _bus_errors(lambda: fn(connect))
+        return bus_errors(lambda: fn(connect))
     found = runfile.find(run)
     try:
         return fn([found or DEFAULT_ENDPOINT])
     except BusError:
-        _fail(f"qnash {cmd}: no run {run!r} found on this machine (no `qnash up` of it, and no "
-              f"router at {DEFAULT_ENDPOINT}); start one with `qnash up CONFIG`, or give "
-              "--connect ENDPOINT", 1)
+        fail(f"qnash {cmd}: no run {run!r} found on this machine (no `qnash up` of it, and no "
+             f"router at {DEFAULT_ENDPOINT}); start one with `qnash up CONFIG`, or give "
+             "--connect ENDPOINT", 1)
 
 
 def _trace(cmd: str, path: Path):
@@ -52,32 +59,31 @@ def _trace(cmd: str, path: Path):
     try:
         return Trace(path)
     except TraceError as e:
-        _fail(f"qnash {cmd}: {e}")
+        fail(f"qnash {cmd}: {e}")
     except MemoryError:
         _too_large(cmd, path)
 
 
 def _too_large(cmd: str, path) -> None:
-    _fail(f"qnash {cmd}: " + (f"{path}: " if path is not None else "") + "asks for more memory "
-          "than this machine has (a damaged or altered recording, or one too large to read here)")
+    fail(f"qnash {cmd}: " + (f"{path}: " if path is not None else "") + "asks for more memory "
+         "than this machine has (a damaged or altered recording, or one too large to read here)")
 
 
 def _or_fail(cmd: str, fn, file=None):
     """A recording that lacks what the command needs is bad input: one line, exit 2."""
-    from qnash.traces.trace import TraceError
     from qnash.config import ConfigError
+    from qnash.traces.trace import TraceError
 
     try:
         return fn()
     except TraceError as e:
-        _fail(f"qnash {cmd}: {e}")
+        fail(f"qnash {cmd}: {e}")
     except ConfigError as e:  # e.g. a recorded round count beyond what any config may ask
-        _fail(f"qnash {cmd}: {file}: {e}")
+        fail(f"qnash {cmd}: {file}: {e}")
     except MemoryError:
         _too_large(cmd, file)
 
 
-@app.command()
 def info(file: McapArg, json: JsonOpt = False) -> None:
     """What a recording holds: config, rounds, DoS share, players, channels and message
     counts, the final error and the duration."""
@@ -113,7 +119,6 @@ def info(file: McapArg, json: JsonOpt = False) -> None:
         print(f"    {ch['topic']:<{width}}  {ch['encoding']:<7}  {ch['messages']}")
 
 
-@app.command()
 def replay(
     file: McapArg,
     verify: Annotated[bool, typer.Option(
@@ -132,7 +137,7 @@ def replay(
     topics: Annotated[Optional[list[str]], typer.Option(
         "--topics", help="Only messages whose key matches this Zenoh key expression, e.g. "
         "'qnash/*/coordinator/**' (repeatable).", show_default=False, metavar="PATTERN")] = None,
-    connect: ConnectOpt = None, zenoh_config: ZenohOpt = None, wait: WaitOpt = None,
+    connect: ConnectOpt = None, zenoh_config: ZenohOpt = None, wait: WaitRouterOpt = None,
     json: JsonOpt = False,
 ) -> None:
     """Republish FILE on Zenoh with its original timing scaled by --rate (like `ros2 bag
@@ -145,21 +150,22 @@ def replay(
                                 ("--connect", connect), ("--zenoh-config", zenoh_config),
                                 ("--wait", wait)) if v is not None and v is not False]
         if given:
-            _fail(f"qnash replay: --verify publishes nothing; drop {', '.join(given)}")
+            fail(f"qnash replay: --verify publishes nothing; drop {', '.join(given)}")
         return _verify(trace, file, json)
     rate = 1.0 if rate is None else rate
     if not rate > 0:
-        _fail(f"qnash replay: --rate must be > 0, got {rate:g}")
+        fail(f"qnash replay: --rate must be > 0, got {rate:g}")
     if start_offset is not None and start_offset < 0:
-        _fail(f"qnash replay: --start-offset must be >= 0, got {start_offset:g}")
-    from qnash.traces.replay import patterns, replay as play, serve_config
+        fail(f"qnash replay: --start-offset must be >= 0, got {start_offset:g}")
     from qnash.bus import open_session
+    from qnash.traces.replay import patterns, serve_config
+    from qnash.traces.replay import replay as play
 
     try:
         keys = patterns(trace, topics)
     except ValueError as e:
-        _fail(f"qnash replay: {e}")
-    signal.signal(signal.SIGTERM, _interrupt)  # a loop ends cleanly on SIGTERM, as on Ctrl-C
+        fail(f"qnash replay: {e}")
+    signal.signal(signal.SIGTERM, interrupt)  # a loop ends cleanly on SIGTERM, as on Ctrl-C
 
     def run(connect):
         with open_session(connect=connect, user_config=zenoh_config, wait_s=_wait(wait)) as session:
@@ -171,7 +177,8 @@ def replay(
             finally:
                 if served is not None:
                     served.undeclare()
-    res = _or_fail("replay", lambda: _find_run("replay", trace.run, connect, zenoh_config, run))
+    res = _find_run("replay", trace.run, connect, zenoh_config,
+                    lambda c: _or_fail("replay", lambda: run(c)))
     if json:
         return output.emit_json(res)
     print(f"replayed {res['messages']} messages in {res['wall_s']:.3g} s "
@@ -179,9 +186,9 @@ def replay(
 
 
 def _verify(trace, file: Path, json: bool) -> None:
+    from qnash.config import ConfigError
     from qnash.traces.trace import TraceError
     from qnash.traces.verify import NotVerified, verify
-    from qnash.config import ConfigError
 
     try:
         res = verify(trace)
@@ -190,7 +197,7 @@ def _verify(trace, file: Path, json: bool) -> None:
             output.emit_json({"verified": False, "reason": str(e), "round": getattr(e, "k", None),
                               "player": getattr(e, "player", None),
                               "field": getattr(e, "field", None)})
-        _fail(f"qnash replay: {file}: not verified: {e}", 1)
+        fail(f"qnash replay: {file}: not verified: {e}", 1)
     except MemoryError:
         _too_large("replay", file)
     if json:
@@ -202,7 +209,6 @@ def _verify(trace, file: Path, json: bool) -> None:
           "state messages bit for bit)")
 
 
-@app.command()
 def report(
     file: McapArg,
     out: Annotated[Path, typer.Option("--out", "-o", help="Directory for the figures and "
@@ -216,14 +222,14 @@ def report(
     versus unquantized (the same config and deliveries re-run with exact values), its data
     in fig4.csv."""
     if out.exists() and not out.is_dir():
-        _fail(f"qnash report: --out {out}: exists and is not a directory")
+        fail(f"qnash report: --out {out}: exists and is not a directory")
     from qnash.traces.report import report as write
 
     trace = _trace("report", file)
     try:
         res = _or_fail("report", lambda: write(trace, out), file)
     except OSError as e:
-        _fail(f"qnash report: --out {out}: {e.strerror}")
+        fail(f"qnash report: --out {out}: {e.strerror}")
     if json:
         return output.emit_json(res)
     print(f"report of {file}: {res['rounds']} rounds, ||x - x*|| = {res['error_final']:.6g} "
@@ -234,7 +240,6 @@ def report(
         print(f"  warning: {res['stops']}")
 
 
-@app.command()
 def recover(
     file: McapArg,
     o: Annotated[Path, typer.Option("-o", "--out", help="The valid MCAP to write.",
@@ -250,9 +255,9 @@ def recover(
     try:
         res = rewrite(file, o)
     except ValueError as e:  # TraceError included
-        _fail(f"qnash recover: {e}")
+        fail(f"qnash recover: {e}")
     except OSError as e:
-        _fail(f"qnash recover: -o {o}: {e.strerror}")
+        fail(f"qnash recover: -o {o}: {e.strerror}")
     except MemoryError:
         _too_large("recover", file)
     if json:
@@ -263,15 +268,14 @@ def recover(
               + (f", rounds 0..{last}" if last is not None else "")
               + (" (the source was already complete)" if res["complete"] else "") + f" -> {o}")
     if res["lost"]:  # damaged parts skipped: what is in OUT is all there is
-        _fail(f"qnash recover: {res['lost']}", 1)
+        fail(f"qnash recover: {res['lost']}", 1)
     if res["note"]:
         print(f"qnash recover: {res['note']}", file=sys.stderr)
 
 
-@app.command()
 def monitor(
     connect: ConnectOpt = None, run: RunOpt = "default", zenoh_config: ZenohOpt = None,
-    wait: WaitOpt = None,
+    wait: WaitRouterOpt = None,
     once: Annotated[bool, typer.Option("--once", help="Watch for --for seconds, print one "
                                        "snapshot and exit (no live view).")] = False,
     json: JsonOpt = False,
@@ -283,10 +287,10 @@ def monitor(
 ) -> None:
     """A live view of a running (or replayed) emulation: round, DoS state, ||x - x*||, theta,
     rounds/s and each player's saturations. --json prints one snapshot (implies --once)."""
-    from qnash.traces.monitor import View, Watch, table
     from qnash.bus import open_session
+    from qnash.traces.monitor import View, Watch, table
 
-    signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGTERM, interrupt)
 
     def watch(connect):
         with open_session(connect=connect, user_config=zenoh_config, wait_s=_wait(wait)) as s:
@@ -294,10 +298,13 @@ def monitor(
                 return w.once(for_s, timeout) if once or json else w.live()
     snap = _find_run("monitor", run, connect, zenoh_config, watch)
     if snap is None:
-        _fail(f"qnash monitor: nothing from run {run!r} within {timeout:g} s", 1)
+        fail(f"qnash monitor: nothing from run {run!r} within {timeout:g} s", 1)
     if json:
         return output.emit_json(snap)
     if once:
         from rich.console import Console
 
         Console().print(table(snap))
+
+
+COMMANDS = (info, replay, report, recover, monitor)  # in this order in `qnash --help`

@@ -4,16 +4,20 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
+from qnash.errors import BAD_INPUT, QnashError
 from qnash.jammer.dos import Schedule
 from qnash.players import Algorithm, Game, Graph
 
 
-class ConfigError(ValueError):
+class ConfigError(QnashError, ValueError, exit_code=BAD_INPUT):
     """A bad config: str() is one line naming the key and the problem."""
 
 
@@ -23,7 +27,7 @@ class Diverged(ConfigError):
     (and --rounds), so the same config diverges again, wherever it runs."""
 
     @classmethod
-    def at(cls, k: int, i: int, s) -> "Diverged":
+    def at(cls, k: int, i: int, s: Sequence[float] | NDArray[np.float64]) -> "Diverged":
         """After round k, player i (0-based, as Players.nonfinite() names it) holds the state
         s (its row: x_i at i, y_ij elsewhere), not all finite."""
         j = next(j for j, v in enumerate(s) if not math.isfinite(v))
@@ -57,14 +61,14 @@ class Config:
     schedule: Schedule
     Delta: float
     rounds: int
-    dos: dict  # the [dos] table as given (kind, seed, ...)
+    dos: dict[str, Any]  # the [dos] table as given (kind, seed, ...)
     text: str  # the TOML source, served to players and recorded
 
     @property
     def n(self) -> int:
         return self.game.n
 
-    def jammed(self, rounds: int | None = None) -> np.ndarray:
+    def jammed(self, rounds: int | None = None) -> NDArray[np.bool_]:
         rounds = self.rounds if rounds is None else rounds
         if rounds > MAX_ROUNDS:  # --rounds, which bypasses [run].rounds
             raise ConfigError(f"{rounds} rounds: at most {MAX_ROUNDS}, as for [run].rounds")
@@ -112,31 +116,35 @@ def parse(text: str, where: str = "config") -> Config:
 
 
 class _Table:
-    def __init__(self, data, name, where):
+    data: dict[str, Any]  # the TOML table, {} if absent
+
+    def __init__(self, data: object, name: str, where: str) -> None:
         if data is not None and not isinstance(data, dict):
             raise ConfigError(f"{where}: [{name}] must be a table")
         self.data, self.name, self.where = data or {}, name, where
 
-    def err(self, key, msg):
+    def err(self, key: str, msg: str) -> ConfigError:
         return ConfigError(f"{self.where}: [{self.name}].{key}: {msg}")
 
-    def check_keys(self):
+    def check_keys(self) -> None:
         for k in self.data:
             if k not in SECTIONS[self.name]:
                 raise self.err(k, f"unknown key (allowed: {', '.join(sorted(SECTIONS[self.name]))})")
 
-    def get(self, key, default=...):
+    def get(self, key: str, default: Any = ...) -> Any:
         if key in self.data:
             return self.data[key]
         if default is ...:
             raise self.err(key, "missing")
         return default
 
-    def number(self, key, default=..., positive=False, minimum=None, maximum=None,
-               magnitude=None) -> float:
+    def number(self, key: str, default: Any = ..., positive: bool = False,
+               minimum: float | None = None, maximum: float | None = None,
+               magnitude: float | None = None) -> float:
         return _number(self, key, self.get(key, default), positive, minimum, maximum, magnitude)
 
-    def integer(self, key, default=..., minimum=None, maximum=None) -> int:
+    def integer(self, key: str, default: Any = ..., minimum: int | None = None,
+                maximum: int | None = None) -> int:
         v = self.get(key, default)
         if isinstance(v, bool) or not isinstance(v, int):
             raise self.err(key, f"expected an integer, got {v!r}")
@@ -146,13 +154,14 @@ class _Table:
             raise self.err(key, f"must be <= {maximum}, got {v!r}")
         return v
 
-    def string(self, key, choices, default=...) -> str:
-        v = self.get(key, default)
+    def string(self, key: str, choices: tuple[str, ...], default: Any = ...) -> str:
+        v: str = self.get(key, default)  # else not returned: it must be one of choices
         if v not in choices:
             raise self.err(key, f"expected one of {', '.join(map(repr, choices))}, got {v!r}")
         return v
 
-    def vector(self, key, n=None, default=..., **bounds) -> np.ndarray:
+    def vector(self, key: str, n: int | None = None, default: Any = ...,
+               **bounds: Any) -> NDArray[np.float64]:
         """A list of numbers, each as number() checks it (bounds: its keywords)."""
         v = self.get(key, default)
         if not isinstance(v, list) or not v or not all(
@@ -164,7 +173,8 @@ class _Table:
         return np.array([_number(self, f"{key}[{j}]", e, **bounds) for j, e in enumerate(v)])
 
 
-def _number(t: _Table, key, v, positive=False, minimum=None, maximum=None, magnitude=None) -> float:
+def _number(t: _Table, key: str, v: Any, positive: bool = False, minimum: float | None = None,
+            maximum: float | None = None, magnitude: float | None = None) -> float:
     """v as a float, else a ConfigError naming key: finite, > 0 if positive, within
     [minimum, maximum], |v| <= magnitude."""
     if isinstance(v, bool) or not isinstance(v, (int, float)):
@@ -182,7 +192,7 @@ def _number(t: _Table, key, v, positive=False, minimum=None, maximum=None, magni
     return float(v)
 
 
-def _short(v) -> str:
+def _short(v: object) -> str:
     """repr(v), cut to one readable line."""
     r = repr(v)
     return r if len(r) <= 80 else r[:77] + "..."
@@ -190,7 +200,7 @@ def _short(v) -> str:
 
 def _game(t: _Table) -> Game:
     kind = t.string("kind", ("hvac", "quadratic"))
-    big = {"magnitude": MAX_GAME}
+    big: dict[str, Any] = {"magnitude": MAX_GAME}
     if kind == "hvac":
         rho = t.vector("rho", positive=True, **big)
         n = _players(t, "rho", len(rho))
@@ -221,7 +231,7 @@ def _players(t: _Table, key: str, n: int) -> int:
     return n
 
 
-def _row(t, i, r):
+def _row(t: _Table, i: int, r: list[Any]) -> list[float]:
     if not all(isinstance(e, (int, float)) and not isinstance(e, bool) for e in r):
         raise t.err("M", f"expected numbers, got {_short(r)}")
     return [_number(t, f"M[{i}][{j}]", e, magnitude=MAX_GAME) for j, e in enumerate(r)]
@@ -294,7 +304,7 @@ def _schedule(t: _Table, run_horizon: float) -> Schedule:
         return Schedule.from_intervals([[_number(t, f"intervals[{q}][{j}]", v, minimum=0,
                                                  maximum=MAX_TIME_S) for j, v in enumerate(e)]
                                         for q, e in enumerate(iv)])
-    secs = {"maximum": MAX_TIME_S}
+    secs: dict[str, Any] = {"maximum": MAX_TIME_S}
     horizon = t.number("horizon_s", run_horizon, positive=True, **secs)
     if kind == "periodic":
         period = t.number("period_s", positive=True, **secs)

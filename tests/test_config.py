@@ -18,6 +18,7 @@ def test_missing_key(write_config):
     _fails(write_config({"delta = 0.001": ""}), "[algorithm].delta", "missing")
 
 
+@pytest.mark.slow
 def test_wrong_type(write_config):
     _fails(write_config({"rounds = 20000": 'rounds = "many"'}), "[run].rounds", "integer")
     _fails(write_config({"p0 = 0.1": "p0 = [0.1]"}), "[game].p0", "number")
@@ -37,6 +38,7 @@ def test_non_monotone_game(write_config):
     _fails(write_config({"p0 = 0.1": "p0 = -2.0"}), "[game]", "Assumption 2")
 
 
+@pytest.mark.slow
 def test_quadratic_game_must_be_monotone(write_config, tmp_path):
     text = (CONFIGS / "paper-nodos.toml").read_text()
     start, end = text.index("[game]"), text.index("[graph]")
@@ -49,6 +51,7 @@ def test_quadratic_game_must_be_monotone(write_config, tmp_path):
     assert run_cli("simulate", p, "--rounds", 100).returncode == 0
 
 
+@pytest.mark.slow
 def test_wrong_length_and_bad_toml(write_config, tmp_path):
     _fails(write_config({"xd = [5.0, 10.0, 15.0, 20.0, 25.0]": "xd = [5.0, 10.0]"}), "[game].xd",
            "expected 5 numbers")

@@ -42,6 +42,7 @@ def test_a_file_that_is_not_an_mcap(cmd, tmp_path):
     one_line_exit_2(cmd[0], tmp_path / "nothing.mcap", *cmd[1:], says="does not exist")
 
 
+@pytest.mark.slow
 def test_an_mcap_that_is_not_a_qnash_recording(tmp_path):
     from mcap.writer import Writer
 
@@ -56,6 +57,7 @@ def test_an_mcap_that_is_not_a_qnash_recording(tmp_path):
     assert p.returncode == 1 and "not verified: the recording has no config" in p.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("flags, says", [
     (["--rate", "0"], "--rate must be > 0"),
     (["--rate", "-2"], "--rate must be > 0"),
@@ -70,6 +72,7 @@ def test_replay_bad_flags(realtime, flags, says):
     one_line_exit_2("replay", realtime, *flags, says=says)
 
 
+@pytest.mark.slow
 def test_recover_will_not_overwrite_its_input(realtime):
     one_line_exit_2("recover", realtime, "-o", realtime, says="would overwrite the recording")
 
@@ -81,6 +84,7 @@ def test_monitor_bad_flags(flags, says):
     one_line_exit_2("monitor", *flags, says=says)
 
 
+@pytest.mark.slow
 def test_a_damaged_chunk_in_a_finished_file(realtime, tmp_path):
     from mcap.reader import make_reader
 

@@ -1,0 +1,133 @@
+"""What the `qnash` command modules share: typer options, the modes, and errors as exit codes.
+
+qnash.cli defines the app and its run commands and registers qnash.cli_trace's commands on
+it; both import this module, which imports neither (no cycle).
+
+Errors: a `QnashError` (qnash.errors) that reaches the command line is one line on stderr,
+`qnash: ...`, and exit code `e.exit_code` (`errors_to_exit`, `bus_errors`, and `main`'s last
+resort); anything else is a bug and shows as one, a traceback.
+"""
+
+from __future__ import annotations
+
+import enum
+import sys
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated, NoReturn, Optional
+
+import typer
+
+from .config import ConfigError
+from .errors import BAD_INPUT, QnashError
+
+
+class Mode(str, enum.Enum):
+    """How the coordinator ticks: rounds back to back, or every Delta wall-clock seconds.
+    Compares equal to its value (`Mode.realtime == "realtime"`); str() is the value."""
+
+    lockstep = "lockstep"
+    realtime = "realtime"
+
+    def __str__(self) -> str:
+        return self.value
+
+
+class OnMissing(str, enum.Enum):
+    """What the coordinator does when a player or the jammer leaves during the run."""
+
+    wait = "wait"
+    stop = "stop"
+
+    def __str__(self) -> str:
+        return self.value
+
+
+# -- errors as exit codes
+
+def one_line(e: QnashError) -> str:
+    """What a QnashError says after `qnash: ` (a config's error says that it is one)."""
+    return f"config error: {e}" if isinstance(e, ConfigError) else str(e)
+
+
+@contextmanager
+def errors_to_exit(prefix: str = "qnash"):
+    """A QnashError raised inside (a `with` block, or a function it decorates) becomes one
+    line on stderr, `PREFIX: ...`, and `typer.Exit(e.exit_code)`; anything else passes."""
+    try:
+        yield
+    except QnashError as e:
+        sys.stderr.write(f"{prefix}: {one_line(e)}\n")
+        sys.stderr.flush()
+        raise typer.Exit(e.exit_code) from None
+
+
+def bus_errors(fn):
+    """fn(), with bus and run failures (a QnashError: BusError, Refused, NoCoordinator,
+    PlayerError, JammerError, CoordinatorError, ...) one line and their exit code. Zenoh's
+    own errors reach here as BusError (qnash.bus.open_session); any other exception is a bug
+    and shows as one."""
+    with errors_to_exit():
+        return fn()
+
+
+def fail(line: str, code: int = BAD_INPUT) -> NoReturn:
+    """One line on stderr and exit with code (default 2: bad input)."""
+    sys.stderr.write(line + "\n")
+    sys.exit(code)
+
+
+def interrupt(signum, frame):
+    """A signal handler: SIGTERM ends a command as Ctrl-C does (a recording is finished)."""
+    raise KeyboardInterrupt
+
+
+# -- options shared by qnash.cli and qnash.cli_trace
+
+def zenoh_config_file(path: Optional[Path]) -> Optional[Path]:
+    """A --zenoh-config that Zenoh cannot load is a usage error (one line, exit 2), found
+    before any retrying."""
+    if path is None:
+        return None
+    import re
+
+    import zenoh
+
+    try:
+        from qnash.bus import load_config
+
+        load_config(path)
+    except zenoh.ZError as e:
+        msg = re.sub(r" at \S+\.rs:\d+\.?$", "", str(e).strip())  # Zenoh's source location
+        where = re.search(r"--> (\d+):(\d+)", msg)
+        field = re.search(r'msg: "(.*?)(?:, expected one of .*)?", location: Some\(Location '
+                          r'\{ line: (\d+), column: (\d+)', msg)
+        if where and "=" in msg:  # a JSON5 syntax error: "line L, column C: expected ..."
+            msg = f"line {where[1]}, column {where[2]}: {msg.rsplit('=', 1)[1]}"
+        elif field:  # e.g. an unknown key
+            msg = f"line {field[2]}, column {field[3]}: {field[1]}"
+        raise typer.BadParameter(f"{path}: not a Zenoh config ({' '.join(msg.split())})") from None
+    return path
+
+
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print exactly one JSON object on stdout.")]
+RunOpt = Annotated[str, typer.Option("--run", envvar="QNASH_RUN",
+                                      help="Run name: the key prefix qnash/RUN/ on the bus.")]
+ConnectOpt = Annotated[Optional[list[str]], typer.Option(
+    "--connect", help="Zenoh endpoint of the router, e.g. tcp/10.0.0.1:7447 (repeatable; "
+    "default tcp/127.0.0.1:7447).", show_default=False)]
+ZenohOpt = Annotated[Optional[Path], typer.Option(
+    "--zenoh-config", help="Your own Zenoh JSON5 config (TLS, authentication, endpoints, "
+    "...); --connect/--listen still apply on top.", exists=True, dir_okay=False,
+    show_default=False, callback=zenoh_config_file)]
+
+# Three different --wait options, three names. (The coordinator's, for every player and
+# the jammer, is written out on `qnash coordinator` itself.)
+WaitCoordinatorOpt = Annotated[float, typer.Option(
+    "--wait", min=0, help="Seconds to keep retrying the router and the coordinator at start "
+    "(then exit code 1).")]
+"""player, jammer: how long to wait for the router and the run's coordinator (its config)."""
+WaitRouterOpt = Annotated[Optional[float], typer.Option(
+    "--wait", min=0, help="Seconds to keep retrying the router at start (no coordinator "
+    "needed).  [default: 5]", show_default=False, metavar="S")]
+"""replay, monitor: how long to wait for a Zenoh router only (None: 5 s)."""

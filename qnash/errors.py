@@ -1,0 +1,32 @@
+"""The one base of qnash's own errors, and what each means as an exit code.
+
+Every error the project raises on purpose (a bad config, a refused file, a run that failed)
+is a `QnashError`: str() is one line saying what is wrong, and `exit_code` is the code the
+command line exits with when it reaches it (qnash.cli_common turns it into one line on
+stderr, `qnash: ...`). Anything else that escapes is a bug, and shows as one (a traceback).
+
+A subclass sets its code on its class line, so that it stays one line:
+
+    class ConfigError(QnashError, ValueError, exit_code=BAD_INPUT): ...
+
+This module imports nothing of qnash: any module can import it.
+"""
+
+from __future__ import annotations
+
+OK = 0
+FAILED = 1      # the run failed, or what it wrote is incomplete; a recording not verified
+BAD_INPUT = 2   # a bad config, flag or file; a file refused; credentials refused; a role taken
+GONE = 3        # the coordinator is gone (players and the jammer: qnash.bus.watch_coordinator)
+INTERRUPTED = 130  # Ctrl-C, SIGTERM
+
+
+class QnashError(Exception):
+    """One of qnash's own errors: str() is one line; the CLI exits with `exit_code`."""
+
+    exit_code: int = FAILED
+
+    def __init_subclass__(cls, exit_code: int | None = None, **kw: object) -> None:
+        super().__init_subclass__(**kw)
+        if exit_code is not None:
+            cls.exit_code = exit_code
