@@ -13,8 +13,8 @@ import threading
 from pathlib import Path
 
 from qnash.config import Config
-from qnash.memory import MemoryNet
 from qnash.jammer.medium import run_jammer
+from qnash.memory import MemoryNet
 from qnash.players.process import run_player
 
 from .process import run_coordinator

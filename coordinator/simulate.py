@@ -12,9 +12,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from qnash.players import Players
 from qnash.config import Config, Diverged
 from qnash.jammer.delivery import decision
+from qnash.players import Players
 from qnash.wire import DELIVERED
 
 from .summary import summary

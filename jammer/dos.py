@@ -3,18 +3,20 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 
 @dataclass(frozen=True)
 class Schedule:
-    h: np.ndarray  # off/on transition instants h_q (s), increasing
-    tau: np.ndarray  # lengths tau_q (s)
+    h: NDArray[np.float64]  # off/on transition instants h_q (s), increasing
+    tau: NDArray[np.float64]  # lengths tau_q (s)
 
     @classmethod
-    def from_intervals(cls, intervals) -> "Schedule":
+    def from_intervals(cls, intervals: Iterable[Sequence[float]]) -> "Schedule":
         iv = sorted((float(a), float(b)) for a, b in intervals)
         return cls(np.array([a for a, _ in iv]), np.array([b for _, b in iv]))
 
@@ -41,7 +43,7 @@ class Schedule:
         h = np.cumsum(off) + np.concatenate([[0.0], np.cumsum(on)[:-1]])
         return cls(h, on)
 
-    def jammed(self, rounds: int, Delta: float) -> np.ndarray:
+    def jammed(self, rounds: int, Delta: float) -> NDArray[np.bool_]:
         """jammed[k] is True iff k*Delta lies in some H_q.
 
         Instants are compared with a tolerance of 1e-9 Delta, so that [0.1, 0.05] jams rounds
@@ -103,9 +105,11 @@ def stats(schedule: Schedule, horizon_s: float, Delta: float) -> Stats:
     return Stats(horizon_s, n, xi, tau_D, inv_T, eta, kappa, res, res < 1)
 
 
-def _merge(h, end):
+def _merge(h: NDArray[np.float64],
+           end: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Union of [h_q, end_q) as disjoint sorted intervals."""
-    starts, ends = [], []
+    starts: list[float] = []
+    ends: list[float] = []
     for a, b in sorted(zip(h, end)):
         if starts and a <= ends[-1]:
             ends[-1] = max(ends[-1], b)
@@ -115,7 +119,7 @@ def _merge(h, end):
     return np.array(starts), np.array(ends)
 
 
-def _union_length(h, end) -> float:
+def _union_length(h: NDArray[np.float64], end: NDArray[np.float64]) -> float:
     if not len(h):
         return 0.0
     s, e = _merge(h, end)

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from .game import Game
 from .graph import Graph
@@ -21,21 +23,21 @@ class Design:
     H_norm: float  # ||H||, H = I - h (L (x) I + A0)
     mu: float
     l: float
-    Hbar: list
+    Hbar: list[list[float]]
     rho_Hbar: float
     gamma1: float
-    gamma1_range: tuple  # (rho(Hbar), 1)
+    gamma1_range: tuple[float, float]  # (rho(Hbar), 1)
     gamma: float  # rho(Hbar)/gamma1
     C_gamma: float  # sup_k ||(Hbar/gamma1)^k|| / gamma^k
     C: float  # eq. (44)
     half_range_x: float  # right side of (36): (2R+1)/2 must be at least this
     half_range_y: float  # right side of (37)
-    R_x_bound: int  # smallest R satisfying (36)
-    R_y_bound: int  # smallest R satisfying (37)
+    R_x_bound: int | None  # smallest R satisfying (36)
+    R_y_bound: int | None  # smallest R satisfying (37)
     R: int
-    warnings: list = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
 
-    def json(self) -> dict:
+    def json(self) -> dict[str, Any]:
         keys = ("n", "h_bound", "H_norm", "mu", "l", "rho_Hbar", "gamma1", "C", "R_x_bound",
                 "R_y_bound", "warnings", "gamma", "C_gamma", "half_range_x", "half_range_y", "R")
         return {k: getattr(self, k) for k in keys} | {"gamma1_range": list(self.gamma1_range)}
@@ -84,14 +86,14 @@ def design(game: Game, graph: Graph, algo: Algorithm) -> Design:
                      f"(2R+1)/2 = {(2 * algo.R + 1) / 2:g} < {half:.6g} (eq. ({36 if name == 'x' else 37})); "
                      f"saturation is possible")
 
-    def Rmin(half):
+    def Rmin(half: float) -> int | None:
         return math.ceil(half - 0.5) if math.isfinite(half) else None
 
     return Design(N, h_bound, H_norm, mu, l, Hbar.tolist(), rho, g1, (rho, 1.0), gamma, C_gamma,
                   C, hx, hy, Rmin(hx), Rmin(hy), algo.R, w)
 
 
-def _norms(graph: Graph, h: float) -> tuple[float, float, float]:
+def _norms(graph: Graph, h: float) -> tuple[float, ...]:
     """||H||, ||S||, ||G||: S = L (x) I + A0 (A0 = diag(a_ij) at entry (i, j) of the stacked y),
     H = I - h S, G = I + h S."""
     N, A = graph.n, graph.A
@@ -108,7 +110,7 @@ def _norms(graph: Graph, h: float) -> tuple[float, float, float]:
     return tuple(float(np.abs(v).max()) for v in (1 - h * lam, lam, 1 + h * lam))
 
 
-def _C_gamma(A: np.ndarray, gamma: float, kmax: int = 5000) -> float:
+def _C_gamma(A: NDArray[np.float64], gamma: float, kmax: int = 5000) -> float:
     """sup_k ||A^k|| / gamma^k, k = 0..kmax (Hbar is symmetric, so this is 1 in practice)."""
     best, P = 1.0, np.eye(len(A))
     if gamma <= 0 or gamma >= 1:

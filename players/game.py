@@ -3,24 +3,26 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 
 @dataclass(frozen=True)
 class Game:
     """A game whose pseudo-gradient (eq. (2)) is P(x) = M x + b; row i is df_i/dx_i."""
 
-    M: np.ndarray
-    b: np.ndarray
-    x0: np.ndarray
+    M: NDArray[np.float64]
+    b: NDArray[np.float64]
+    x0: NDArray[np.float64]
 
     @property
     def n(self) -> int:
         return len(self.b)
 
     @property
-    def x_star(self) -> np.ndarray:
+    def x_star(self) -> NDArray[np.floating[Any]]:
         """The unique NE: P(x*) = 0."""
         return np.linalg.solve(self.M, -self.b)
 
@@ -35,7 +37,7 @@ class Game:
         return float(np.linalg.norm(self.M, 2))
 
     @classmethod
-    def hvac(cls, rho, xd, p0: float, q0: float, x0) -> "Game":
+    def hvac(cls, rho: ArrayLike, xd: ArrayLike, p0: float, q0: float, x0: ArrayLike) -> "Game":
         """f_i = rho_i (x_i - xd_i)^2 + (p0 sum_j x_j + q0) x_i  (Section V).
 
         df_i/dx_i = 2 rho_i (x_i - xd_i) + p0 sum_j x_j + p0 x_i + q0.
@@ -47,5 +49,5 @@ class Game:
         return cls(M, b, np.asarray(x0, float))
 
     @classmethod
-    def quadratic(cls, M, b, x0) -> "Game":
+    def quadratic(cls, M: ArrayLike, b: ArrayLike, x0: ArrayLike) -> "Game":
         return cls(np.asarray(M, float), np.asarray(b, float), np.asarray(x0, float))

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 
 @dataclass(frozen=True)
 class Graph:
-    A: np.ndarray  # adjacency a_ij, symmetric, zero diagonal
+    A: NDArray[np.float64]  # adjacency a_ij, symmetric, zero diagonal
 
     @property
     def n(self) -> int:
@@ -24,7 +26,7 @@ class Graph:
         return int((self.A > 0).sum(axis=1).max())
 
     @property
-    def laplacian(self) -> np.ndarray:
+    def laplacian(self) -> NDArray[np.float64]:
         return np.diag(self.A.sum(axis=1)) - self.A
 
     def is_connected(self) -> bool:
@@ -37,7 +39,8 @@ class Graph:
         return len(seen) == self.n
 
     @classmethod
-    def from_edges(cls, n: int, edges, weights=None) -> "Graph":
+    def from_edges(cls, n: int, edges: Iterable[tuple[int, int]],
+                   weights: Sequence[float] | NDArray[np.float64] | None = None) -> "Graph":
         """edges: 0-based pairs."""
         A = np.zeros((n, n))
         for e, (i, j) in enumerate(edges):

@@ -16,10 +16,11 @@ of itself is its own action.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from .game import Game
 from .graph import Graph
@@ -39,6 +40,9 @@ class Algorithm:
 class Players:
     """Players `ids` of the game, one per row.
 
+    The paper's equations one by one: players/reference.py; this is the same computation
+    fused into buffers (bit for bit: tests/test_reference.py).
+
     A round is a fixed sequence of ufunc calls into buffers allocated here, outputs passed
     positionally: at ~10^5 rounds/s, allocations, fancy indexing, broadcasting and keyword
     parsing would cost more than the arithmetic. The layout lets one call serve every row
@@ -57,7 +61,7 @@ class Players:
     in the equations, except where the swap is faster: IEEE products are commutative.
     """
 
-    def __init__(self, game: Game, graph: Graph, algo: Algorithm, ids):
+    def __init__(self, game: Game, graph: Graph, algo: Algorithm, ids: Iterable[int]) -> None:
         n, self.algo = graph.n, algo
         self.n = n
         self.ids = np.asarray(list(ids), dtype=np.int64)
@@ -126,28 +130,28 @@ class Players:
         self._terms = tuple(self._diff[1:])
 
     @property
-    def x(self) -> np.ndarray:
+    def x(self) -> NDArray[np.float64]:
         return self.s.take(self._own)
 
     @property
-    def theta(self) -> np.ndarray:
+    def theta(self) -> NDArray[np.float64]:
         return np.full(len(self.ids), self._theta)
 
     @property
-    def successes(self) -> np.ndarray:
+    def successes(self) -> NDArray[np.int64]:
         return np.full(len(self.ids), self._successes, dtype=np.int64)
 
     @property
-    def saturations(self) -> np.ndarray:
-        return self._enc.sat.sum(axis=1).astype(np.int64)
+    def saturations(self) -> NDArray[np.int64]:
+        return self._enc.sat.sum(axis=1).astype(np.int64)  # type: ignore[no-any-return]
 
     @property
-    def max_abs_q_x(self) -> np.ndarray:
+    def max_abs_q_x(self) -> NDArray[np.int64]:
         return self._maxq.take(self._own).astype(np.int64)
 
     @property
-    def max_abs_q_y(self) -> np.ndarray:
-        return (self._maxq * self._ymask).max(axis=1).astype(np.int64)
+    def max_abs_q_y(self) -> NDArray[np.int64]:
+        return (self._maxq * self._ymask).max(axis=1).astype(np.int64)  # type: ignore[no-any-return]
 
     def nonfinite(self) -> int | None:
         """The id of the first held player whose state (x_i, y_ij) is not finite, else None:
@@ -159,7 +163,7 @@ class Players:
             return None
         return int(self.ids[np.flatnonzero(~ok.all(axis=1))[0]])
 
-    def encode(self, k: int) -> np.ndarray:
+    def encode(self, k: int) -> NDArray[np.int64]:
         """The integers each held player transmits at round k, shape (P, N), read-only.
 
         Q(k) = Q_R((s(k) - zhat(k-1)) / theta(k-1))  (eqs. (7b), (8b)); round 0 carries zeros.
@@ -184,7 +188,7 @@ class Players:
         np.copyto(qf, q)
         return q
 
-    def step(self, k: int, received) -> None:
+    def step(self, k: int, received: Mapping[int, ArrayLike] | ArrayLike | None) -> None:
         """Apply Algorithm 1 at round k.
 
         received: None when nothing arrived (DoS, detected by absence), else each
@@ -228,7 +232,7 @@ class Players:
         np.subtract(s, u0, s)
         np.subtract(s, u1, s)
 
-    def _inbox(self, received) -> np.ndarray:
+    def _inbox(self, received: Mapping[int, ArrayLike] | ArrayLike) -> NDArray[np.float64]:
         if isinstance(received, Mapping):
             inbox = np.zeros((self.n, self.n), dtype=np.int64)
             for l, q in received.items():

@@ -12,6 +12,7 @@ players.Players does every round; `index` and `saturated` are the same arithmeti
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 
 class Encoder:
@@ -21,10 +22,10 @@ class Encoder:
     exact integer counts) has grown by 1 where b is saturated.
     """
 
-    def __init__(self, shape: tuple[int, ...]):
+    def __init__(self, shape: tuple[int, ...]) -> None:
         self.a, self.z, self.sat = np.empty(shape), np.empty(shape), np.zeros(shape)
 
-    def __call__(self, b: np.ndarray) -> None:
+    def __call__(self, b: NDArray[np.float64]) -> None:
         raise NotImplementedError
 
 
@@ -37,7 +38,7 @@ class _RoundingEncoder(Encoder):
     R + 1/2, and f + round-up and sat + saturated are one addition.
     """
 
-    def __init__(self, shape: tuple[int, ...], R: np.ndarray, limit: float):
+    def __init__(self, shape: tuple[int, ...], R: NDArray[np.float64], limit: float) -> None:
         self._X = np.empty((2, *shape))  # [a - f, a]
         self._Y = np.zeros((2, *shape))  # [f, then |q_R(b)|; saturation count]
         self._T = np.empty((2, *shape))  # thresholds, as same-shape operands (cheaper)
@@ -46,7 +47,7 @@ class _RoundingEncoder(Encoder):
         self._R = R
         self.a, self.z, self.sat = self._X[1], self._Y[0], self._Y[1]
 
-    def __call__(self, b: np.ndarray) -> None:
+    def __call__(self, b: NDArray[np.float64]) -> None:
         a, z = self.a, self.z
         np.abs(b, a)
         np.floor(a, z)
@@ -59,12 +60,12 @@ class _RoundingEncoder(Encoder):
 class _HalfEncoder(Encoder):
     """|index(b)| = (|b| >= 1/2) (a NaN compares False: 0); saturated: |b| > limit."""
 
-    def __init__(self, shape: tuple[int, ...], limit: float):
+    def __init__(self, shape: tuple[int, ...], limit: float) -> None:
         super().__init__(shape)
         self._limit = limit
         self._over = np.empty(shape, dtype=bool)
 
-    def __call__(self, b: np.ndarray) -> None:
+    def __call__(self, b: NDArray[np.float64]) -> None:
         np.abs(b, self.a)
         np.greater_equal(self.a, 0.5, self.z)
         np.add(self.sat, np.greater(self.a, self._limit, self._over), self.sat)
@@ -76,7 +77,7 @@ class Quantizer:
     name = "uniform"
     step = 1.0
 
-    def __init__(self, R: int):
+    def __init__(self, R: int) -> None:
         self.R = int(R)
         # saturated: the quantization error exceeds 1/2, i.e. |b| > (2R+1)/2
         self.limit = self.R + 0.5
@@ -85,12 +86,12 @@ class Quantizer:
         # R as a 0-d array: a cheaper ufunc operand than a Python int
         return _RoundingEncoder(shape, np.array(float(self.R)), self.limit)
 
-    def index(self, b: np.ndarray) -> np.ndarray:
+    def index(self, b: NDArray[np.float64]) -> NDArray[np.int64]:
         enc = self.encoder(np.shape(b))
         enc(b)
         return np.copysign(enc.z, b).astype(np.int64)
 
-    def saturated(self, b: np.ndarray) -> np.ndarray:
+    def saturated(self, b: NDArray[np.float64]) -> NDArray[np.bool_]:
         """Inputs whose quantization error exceeds the level's half-width: |b| > limit."""
         return np.abs(b) > self.limit
 
@@ -101,7 +102,7 @@ class HalfQuantizer(Quantizer):
     name = "half"
     step = 0.5
 
-    def __init__(self, R: int):
+    def __init__(self, R: int) -> None:
         super().__init__(R)
         self.limit = 1.0  # levels 0 and +-1/2: the error exceeds 1/2 beyond |b| = 1
 
@@ -109,7 +110,7 @@ class HalfQuantizer(Quantizer):
         return _HalfEncoder(shape, self.limit)
 
 
-def q_R(b, R: int) -> np.ndarray:
+def q_R(b: ArrayLike, R: int) -> NDArray[np.int64]:
     """Eq. (4) elementwise, as integers."""
     return Quantizer(R).index(np.asarray(b, dtype=float))
 

@@ -12,7 +12,7 @@ _here = _os.path.dirname(__file__)
 _root = _os.path.dirname(_here)
 if not _os.path.isdir(_os.path.join(_here, "players")) and _os.path.isfile(
         _os.path.join(_root, "players", "__init__.py")):
-    # Only for these four names: the parent of a source tree is not a place to import from.
+    # Only these four names: the parent of a source tree is not a place to import from.
     import importlib.machinery as _machinery
     import sys as _sys
 
@@ -29,4 +29,4 @@ if not _os.path.isdir(_os.path.join(_here, "players")) and _os.path.isfile(
             return _machinery.PathFinder.find_spec(name, [_root])
 
     if not any(f is _Roles or getattr(f, "__name__", "") == "_Roles" for f in _sys.meta_path):
-        _sys.meta_path.append(_Roles)
+        _sys.meta_path.insert(0, _Roles)  # before an installed qnash's finder: this tree's roles

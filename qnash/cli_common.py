@@ -20,17 +20,7 @@ import typer
 
 from .config import ConfigError
 from .errors import BAD_INPUT, QnashError
-
-
-class Mode(str, enum.Enum):
-    """How the coordinator ticks: rounds back to back, or every Delta wall-clock seconds.
-    Compares equal to its value (`Mode.realtime == "realtime"`); str() is the value."""
-
-    lockstep = "lockstep"
-    realtime = "realtime"
-
-    def __str__(self) -> str:
-        return self.value
+from .wire import Mode  # noqa: F401  (a mode travels in the config reply: its home is the wire)
 
 
 class OnMissing(str, enum.Enum):

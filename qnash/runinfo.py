@@ -6,7 +6,8 @@ from dataclasses import dataclass
 
 from . import wire
 from .config import Config
-from .transport import NoCoordinator, fetch as _fetch, query  # noqa: F401  (their home)
+from .transport import NoCoordinator, query  # noqa: F401  (their home)
+from .transport import fetch as _fetch
 
 
 @dataclass(frozen=True)

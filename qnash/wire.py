@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable, Collection, Sequence
+from enum import Enum
 from typing import (
     TYPE_CHECKING,
     Any,
@@ -183,7 +184,18 @@ def _int(v: object) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
-MODES = ("lockstep", "realtime")
+class Mode(str, Enum):
+    """How the coordinator ticks: rounds back to back, or every Delta wall-clock seconds.
+    Compares equal to its value (`Mode.realtime == "realtime"`); str() is the value."""
+
+    lockstep = "lockstep"
+    realtime = "realtime"
+
+    def __str__(self) -> str:
+        return self.value
+
+
+MODES = tuple(m.value for m in Mode)
 
 
 def run_info(toml: str, rounds: int, mode: str) -> bytes:

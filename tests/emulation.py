@@ -37,7 +37,7 @@ def messages(path: Path):
     """(topic, message encoding, data) of every message in a recording."""
     with open(path, "rb") as f:
         r = make_reader(f)
-        for schema, channel, message in r.iter_messages(log_time_order=False):
+        for _schema, channel, message in r.iter_messages(log_time_order=False):
             yield channel.topic, channel.message_encoding, message.data
 
 
@@ -118,9 +118,9 @@ class Cluster:
         router (--listen) and there is no router of its own."""
         import zenoh
 
-        from qnash.coordinator.up import free_port
         from qnash import wire
         from qnash.bus import open_session
+        from qnash.coordinator.up import free_port
 
         self.dir, self.endpoint = tmp_path, f"tcp/127.0.0.1:{free_port()}"
         self.out = tmp_path / "run.mcap"

@@ -22,7 +22,6 @@ import sys
 import threading
 import time
 
-
 # --- the delaying proxy ---------------------------------------------------------------
 
 async def _pump(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, delay: float,

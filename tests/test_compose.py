@@ -22,7 +22,7 @@ CONFIG = "configs/paper-nodos.toml"
 ROUNDS = 2000
 CANNOT_RUN = 77  # docker.sh's exit code for "this machine cannot run it"
 
-pytestmark = pytest.mark.docker
+pytestmark = [pytest.mark.docker, pytest.mark.slow]
 
 
 def not_here(reason: str) -> None:

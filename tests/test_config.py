@@ -61,6 +61,7 @@ def test_wrong_length_and_bad_toml(write_config, tmp_path):
     _fails(tmp_path / "absent.toml", "absent.toml", "cannot read")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cmd", ["design", "schedule", "simulate"])
 def test_bad_flag_is_one_line_exit_2(cmd):
     r = run_cli(cmd, CONFIGS / "paper.toml", "--bogus")

@@ -12,13 +12,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from qnash import output
+from qnash.config import MAX_PLAYERS, MAX_ROUNDS, ConfigError, Diverged, load, parse
 from qnash.coordinator.simulate import simulate
 from qnash.jammer.dos import stats
 from qnash.players import Players
 from qnash.players import design as design_mod
 from qnash.players.design import design
-from qnash import output
-from qnash.config import MAX_PLAYERS, MAX_ROUNDS, ConfigError, Diverged, load, parse
 from tests.conftest import CONFIGS, run_cli
 
 NAMED = re.compile(r"\[(game|graph|dos|algorithm|run)\](\.\w+(\[\d+\])*)?: ")
@@ -106,6 +106,7 @@ ISSUE = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ISSUE)
 def test_the_issues_configs_are_one_line_exit_2(tmp_path, case):
     make, needle = ISSUE[case]
@@ -211,6 +212,7 @@ def test_the_norms_by_blocks_equal_the_norms_by_svd(monkeypatch):
     assert blocks == pytest.approx(svd, rel=1e-12)
 
 
+@pytest.mark.slow
 def test_rounds_beyond_the_bound_by_flag(tmp_path):
     for cmd in ("simulate", "schedule", "up", "coordinator"):  # refused as a bad flag
         r = run_cli(cmd, CONFIGS / "paper-nodos.toml", "--rounds", MAX_ROUNDS + 1, "--json")
@@ -233,6 +235,7 @@ def _first_nonfinite(cfg, rounds):
     return None
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("change", [{"delta": 5.0}, {"delta": 1.2}, {"delta": 1e6, "h": 1e6}])
 def test_a_diverging_run_names_the_first_round_and_player(tmp_path, change):
     doc = _with(base(dos="periodic"), "algorithm", **change)
@@ -334,12 +337,14 @@ def _check(text: str) -> tuple[str, int]:
     return "ran", rounds
 
 
+@pytest.mark.slow
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(configs())
 def test_extreme_configs_in_process(text):
     _check(text)
 
 
+@pytest.mark.slow
 @settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(configs())
 def test_extreme_configs_through_the_cli(tmp_path_factory, text):
@@ -360,6 +365,7 @@ def test_extreme_configs_through_the_cli(tmp_path_factory, text):
                 assert None not in out["x_final"] and out["theta_final"] is not None
 
 
+@pytest.mark.slow
 def test_a_diverging_emulation_stops_in_one_line_as_simulate_does(tmp_path):
     """The same config under `qnash up`: the player whose state is first non-finite stops
     with the line simulate prints (same round, same player), and so does the run; nothing

@@ -28,6 +28,9 @@ from qnash.traces.trace import Trace
 from tests.conftest import CONFIGS, cli_json, run_cli
 from tests.trace_recordings import messages
 
+# every test here runs the CLI four times or damages a real recording: not in `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
+
 COMMANDS = {"info": lambda out: ["info"], "verify": lambda out: ["replay", "--verify"],
             "report": lambda out: ["report", "--out", out / "report"],
             "recover": lambda out: ["recover", "-o", out / "recovered.mcap"]}
@@ -387,7 +390,7 @@ def test_a_summary_with_a_key_renamed_or_of_another_type(short, tmp_path):
     keys = list(json.loads(Trace(short).metadata["qnash.summary"]["json"])) + ["lost"]
     for key in keys:
         for how in ("renamed", "a string"):
-            def change(s: dict) -> dict:
+            def change(s: dict, how: str = how, key: str = key) -> dict:
                 if how == "renamed":
                     return {("X" + k if k == key else k): v for k, v in s.items()}
                 return {**s, key: "x"}

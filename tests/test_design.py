@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from qnash.players.design import design
 from qnash.config import load
+from qnash.players.design import design
 from tests.conftest import CONFIGS, cli_json
 
 
@@ -25,6 +25,7 @@ def test_x_star_of_the_hvac_game():
     assert np.round(cfg.game.x_star, 4).tolist() == [2.0147, 6.7766, 11.5385, 16.3004, 21.0623]
 
 
+@pytest.mark.slow
 def test_warnings_for_r1_and_bad_gamma1(write_config):
     d = cli_json("design", CONFIGS / "paper-r1.toml")
     assert any("R = 1 is below Theorem 1's sufficient bound for x" in w for w in d["warnings"])

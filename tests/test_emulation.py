@@ -8,13 +8,26 @@ import msgpack
 import numpy as np
 import pytest
 
+from qnash.config import load
 from qnash.coordinator.simulate import simulate as simulate_in_process
 from qnash.jammer.medium import STRETCH
-from qnash.config import load
-from qnash.wire import kind_of, tx_key
+from qnash.wire import topic_kind, tx_key
 from tests.conftest import CONFIGS, ROOT
-from tests.emulation import (QNASH, alive, assert_same_result, children, decisions, messages,
-                             simulate, summary_of, up, wait_for)
+from tests.emulation import (
+    QNASH,
+    alive,
+    assert_same_result,
+    children,
+    decisions,
+    messages,
+    simulate,
+    summary_of,
+    up,
+    wait_for,
+)
+
+# every test here runs qnash up or its roles as real processes: not in `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
 
 
 def test_lockstep_nodos_equals_simulate(tmp_path):
@@ -38,7 +51,7 @@ def test_lockstep_paper_equals_simulate_and_wire_carries_only_bounded_integers(t
         assert type(v) is int and -R <= v <= R, v
 
     for topic, enc, data in messages(out):
-        kind = kind_of(topic)
+        kind = topic_kind(topic)[0]
         if kind == "tx":
             assert enc == "msgpack"
             i, k, q = msgpack.unpackb(data)
@@ -49,7 +62,7 @@ def test_lockstep_paper_equals_simulate_and_wire_carries_only_bounded_integers(t
             tx_rounds.add(k)
         elif kind == "rx":
             k, bundle = msgpack.unpackb(data)
-            for l, q in bundle or []:
+            for _l, q in bundle or []:
                 for v in q:
                     ints(v)
             seen["rx"] += 1
@@ -94,9 +107,9 @@ def test_sigint_stops_every_process(tmp_path):
 
 
 def test_player_with_an_id_outside_the_run_fails_clearly(tmp_path):
-    from tests.emulation import start, stop
     from qnash.config import load as _load  # noqa: F401
     from qnash.coordinator.up import free_port
+    from tests.emulation import start, stop
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     router = start("router", "--listen", ep, stderr=subprocess.DEVNULL)

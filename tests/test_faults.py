@@ -5,12 +5,23 @@ from __future__ import annotations
 import re
 import time
 
+import pytest
 
 from qnash.coordinator.simulate import simulate as simulate_in_process
 from qnash.players.process import BATCH
 from tests.conftest import CONFIGS, run_cli
-from tests.emulation import (assert_same_result, dropped_whole, load, simulate, start, verify,
-                             wait_for)
+from tests.emulation import (
+    assert_same_result,
+    dropped_whole,
+    load,
+    simulate,
+    start,
+    verify,
+    wait_for,
+)
+
+# every test here kills and restarts real processes of a run: not in `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
 
 NODOS = CONFIGS / "paper-nodos.toml"
 

@@ -24,13 +24,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from qnash import wire
+from qnash.config import load, parse
 from qnash.coordinator.node import CoordinatorNode
 from qnash.coordinator.recorder import Recorder
 from qnash.coordinator.simulate import simulate as simulate_in_process
 from qnash.jammer.medium import Medium
 from qnash.players.process import PlayerNode
-from qnash import wire
-from qnash.config import load, parse
 from tests.conftest import CONFIGS
 from tests.emulation import messages
 

@@ -11,8 +11,19 @@ import pytest
 
 from qnash.coordinator.simulate import simulate as simulate_in_process
 from tests.conftest import CONFIGS
-from tests.emulation import (Cluster, assert_same_result, assert_whole, dropped_whole, load,
-                             simulate, verify, wait_for)
+from tests.emulation import (
+    Cluster,
+    assert_same_result,
+    assert_whole,
+    dropped_whole,
+    load,
+    simulate,
+    verify,
+    wait_for,
+)
+
+# every test here hangs real processes of a run: not in `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
 
 NODOS = CONFIGS / "paper-nodos.toml"
 

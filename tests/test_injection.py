@@ -16,14 +16,26 @@ import subprocess
 import time
 
 import msgpack
+import pytest
 import zenoh
 
 from qnash import wire
 from qnash.bus import open_session
 from qnash.config import load
 from tests.conftest import CONFIGS
-from tests.emulation import (assert_same_result, messages, simulate, start, stop, summary_of,
-                             verify, wait_for)
+from tests.emulation import (
+    assert_same_result,
+    messages,
+    simulate,
+    start,
+    stop,
+    summary_of,
+    verify,
+    wait_for,
+)
+
+# every test here injects into a real qnash up: not in `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
 
 NODOS = CONFIGS / "paper-nodos.toml"
 ROUNDS = 3000

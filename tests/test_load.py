@@ -5,8 +5,13 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import pytest
+
 from bench.simulate import ring_config
 from tests.emulation import Cluster, assert_same_result, simulate, verify, wait_for
+
+# 20 real players for 10^4 rounds: not in `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
 
 N, ROUNDS = 20, 10000
 

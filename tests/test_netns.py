@@ -16,8 +16,10 @@ import pytest
 
 from qnash.coordinator.simulate import simulate as simulate_in_process
 from tests.conftest import CONFIGS, ROOT
-from tests.emulation import (assert_same_result, decisions, load, simulate, stop, verify,
-                             wait_for)
+from tests.emulation import assert_same_result, decisions, load, simulate, stop, verify, wait_for
+
+# every test here runs real processes in network namespaces: not in `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
 
 SUBNET = "10.199.7"  # inside namespaces this test creates, nowhere else
 

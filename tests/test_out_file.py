@@ -7,6 +7,8 @@ from __future__ import annotations
 import shutil
 import time
 
+import pytest
+
 from qnash.coordinator.up import free_port
 from tests.conftest import CONFIGS, run_cli
 from tests.emulation import verify
@@ -22,6 +24,7 @@ def one_line(p) -> str:
     return lines[0]
 
 
+@pytest.mark.slow
 def test_up_refuses_an_existing_out_file_unless_forced(tmp_path):
     x = tmp_path / "x.mcap"
     precious = b"a file the user cares about\n" * 100

@@ -80,6 +80,7 @@ class Heard:
 
 # -- --zenoh-config ------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_zenoh_config_endpoints_from_the_file_alone(tmp_path):
     """`qnash router --zenoh-config` listens where the file says (no --listen), and a client
     command reaches it through a file that alone names the endpoint (no --connect)."""
@@ -223,6 +224,7 @@ def acl_router(tmp_path):
     stop([router])
 
 
+@pytest.mark.slow
 def test_no_or_wrong_credentials_cannot_connect(acl_router):
     ep, files = acl_router
     password = json.loads(files["player2"].read_text())["transport"]["auth"]["usrpwd"]["password"]
@@ -237,6 +239,7 @@ def test_no_or_wrong_credentials_cannot_connect(acl_router):
         pass
 
 
+@pytest.mark.slow
 def test_each_user_publishes_only_its_own_keys(acl_router):
     ep, files = acl_router
     with session(files["observer"]) as obs, session(files["coordinator"]) as coord:
@@ -261,6 +264,7 @@ def test_each_user_publishes_only_its_own_keys(acl_router):
                 s.close()
 
 
+@pytest.mark.slow
 def test_players_hear_only_their_own_keys(acl_router):
     _, files = acl_router
     with session(files["player2"]) as p2, session(files["player1"]) as p1, \
@@ -289,6 +293,7 @@ def test_players_hear_only_their_own_keys(acl_router):
         own.sub.undeclare()
 
 
+@pytest.mark.slow
 def test_only_owners_declare_tokens_and_queryables(acl_router):
     _, files = acl_router
     with session(files["observer"]) as obs, session(files["player2"]) as p2, \
@@ -334,6 +339,7 @@ def test_only_owners_declare_tokens_and_queryables(acl_router):
 
 # -- real runs ---------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_up_secure_equals_simulate_and_leaves_nothing_behind(tmp_path):
     import os
 
@@ -350,6 +356,7 @@ def test_up_secure_equals_simulate_and_leaves_nothing_behind(tmp_path):
     assert set(res["exit_codes"].values()) == {0}
 
 
+@pytest.mark.slow
 def test_up_secure_stops_an_impostor_with_player_2s_credentials(tmp_path):
     """While a run goes, a session logged in as player 2 forges player 3's integers, the
     medium's delivery to player 3 and the coordinator's stop ticks. Zenoh drops them all:
@@ -422,6 +429,7 @@ def test_up_secure_stops_an_impostor_with_player_2s_credentials(tmp_path):
     assert res["decisions"] == {"delivered": rounds, "jammed": 0, "incomplete": 0}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("topology", ["router", "coordinator-is-router"])
 def test_hand_started_secure_deployment_equals_simulate(tmp_path, topology):
     """`qnash secure`'s files, each process given only its own file (endpoints from the
@@ -452,6 +460,7 @@ def test_hand_started_secure_deployment_equals_simulate(tmp_path, topology):
     assert_same_result(json.loads(out.strip().splitlines()[-1]), simulate(NODOS, rounds))
 
 
+@pytest.mark.slow
 def test_a_wrong_password_is_said_at_once_as_such_in_one_line(acl_router, tmp_path):
     """Not retried for the whole --wait and reported as a connection failure: exit 2."""
     _, files = acl_router
@@ -469,6 +478,7 @@ def test_a_wrong_password_is_said_at_once_as_such_in_one_line(acl_router, tmp_pa
         "unknown user/password in the --zenoh-config file"]
 
 
+@pytest.mark.slow
 def test_listening_beyond_loopback_without_access_control_warns(tmp_path):
     port = free_endpoint().rsplit(":", 1)[1]
     p = start("router", "--listen", f"tcp/0.0.0.0:{port}", stderr=subprocess.PIPE)
@@ -492,6 +502,7 @@ def test_listening_beyond_loopback_without_access_control_warns(tmp_path):
         assert "warning" not in q.stderr.read().decode(), args
 
 
+@pytest.mark.slow
 def test_qnash_up_secure_keeps_no_secret_on_disk_even_when_killed(tmp_path):
     """The credentials live in memory files that die with the run: nothing in the
     temporary directory while it runs, nothing after `up` is SIGKILLed."""

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
+from qnash.config import load
 from qnash.coordinator.simulate import simulate
 from qnash.players import Players
-from qnash.config import load
 from tests.conftest import CONFIGS, cli_json
 
 SIMULATE_KEYS = {"rounds", "successful_rounds", "x_final", "x_star", "error_final", "theta_final",
@@ -20,6 +20,7 @@ def test_paper_nodos_converges_to_the_ne():
     assert r["bits_per_round"] == 5 * 5 * 19
 
 
+@pytest.mark.slow
 def test_paper_under_98_percent_dos():
     cfg = load(CONFIGS / "paper.toml")
     r = cli_json("simulate", CONFIGS / "paper.toml")
@@ -36,6 +37,7 @@ def test_paper_under_98_percent_dos():
     assert s["jammed_rounds"] == int(jammed.sum())
 
 
+@pytest.mark.slow
 def test_paper_r1_still_converges():
     r = simulate(load(CONFIGS / "paper-r1.toml"))
     assert r["error_final"] < 0.05
@@ -52,6 +54,7 @@ def test_half_quantizer_saturates(write_config):
     assert r["x_final"] != simulate(load(CONFIGS / "paper-nodos.toml"), 5000)["x_final"]
 
 
+@pytest.mark.slow
 def test_jamming_every_round_freezes_x(write_config):
     p = write_config({'kind = "none"': 'kind = "intervals"\nintervals = [[0.0, 1e9]]'})
     s = cli_json("schedule", p)

@@ -207,6 +207,7 @@ def assert_verifies(mcap: Path, rounds: int | None = None) -> None:
 
 # -- the emulation at a terminal ------------------------------------------------------------
 
+@pytest.mark.slow
 def test_up_at_a_terminal(tmp_path):
     """The README's first command, as a new user types it."""
     out = tmp_path / "a.mcap"
@@ -219,6 +220,7 @@ def test_up_at_a_terminal(tmp_path):
     assert_verifies(out, 1500)
 
 
+@pytest.mark.slow
 def test_up_json_at_a_terminal(tmp_path):
     out = tmp_path / "j.mcap"
     rc, text = at_terminal(qnash("up", CONFIG, "--rounds", 1500, "--out", out, "--json"), 300)
@@ -232,6 +234,7 @@ def test_up_json_at_a_terminal(tmp_path):
     assert_verifies(out, 1500)
 
 
+@pytest.mark.slow
 def test_coordinator_with_progress_at_a_terminal(tmp_path):
     """A run started by hand: router, jammer and players in the background, the coordinator
     (with its progress bar) in the person's terminal."""
@@ -279,6 +282,7 @@ def recording(tmp_path_factory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_replay_verify_at_a_terminal(recording):
     rc, text = at_terminal(qnash("replay", recording, "--verify"), 300)
     assert_clean(rc, text)
@@ -286,6 +290,7 @@ def test_replay_verify_at_a_terminal(recording):
     assert len(lines) == 1 and lines[0].startswith("verified 300 rounds ("), text
 
 
+@pytest.mark.slow
 def test_report_at_a_terminal(recording, tmp_path):
     rc, text = at_terminal(qnash("report", recording, "--out", tmp_path / "rep"), 300)
     assert_clean(rc, text)
@@ -295,6 +300,7 @@ def test_report_at_a_terminal(recording, tmp_path):
     assert any(ln.strip().endswith("fig1.png") for ln in lines), text
 
 
+@pytest.mark.slow
 def test_info_at_a_terminal(recording):
     rc, text = at_terminal(qnash("info", recording), 120)
     assert_clean(rc, text)
@@ -306,6 +312,7 @@ def test_info_at_a_terminal(recording):
 
 # -- monitor --------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_monitor_with_no_flags_finds_a_running_up(tmp_path):
     """`qnash up` in one terminal, `qnash monitor --once` in another: no --connect needed."""
     from qnash import runfile

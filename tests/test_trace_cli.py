@@ -35,7 +35,8 @@ def one_line_exit_2(*args, says: str):
     assert len(lines) == 1 and says in lines[0], (args, p.stderr)
 
 
-@pytest.mark.parametrize("cmd", [["info"], ["replay", "--verify"], ["report", "--out", "x"],
+@pytest.mark.parametrize("cmd", [["info"], ["replay", "--verify"],
+                                 pytest.param(["report", "--out", "x"], marks=pytest.mark.slow),
                                  ["recover", "-o", "x.mcap"]])
 def test_a_file_that_is_not_an_mcap(cmd, tmp_path):
     one_line_exit_2(cmd[0], ROOT / "README.md", *cmd[1:], says="README.md: not an MCAP file")

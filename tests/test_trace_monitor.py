@@ -4,9 +4,14 @@ import signal
 import subprocess
 from pathlib import Path
 
+import pytest
+
 from qnash.coordinator.up import free_port
 from tests.conftest import CONFIGS, ROOT, cli_json, run_cli
 from tests.emulation import QNASH, children, wait_for
+
+# every test here watches a real run: not in `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
 
 
 def router_endpoint(up_pid: int) -> str | None:

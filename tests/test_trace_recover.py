@@ -11,15 +11,18 @@ import pytest
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 
-from qnash.traces.recover import rewrite
-from qnash.traces.trace import topic_kind
+from qnash import wire
 from qnash.coordinator.up import free_port
 from qnash.jammer.medium import STRETCH
 from qnash.players.process import BATCH
-from qnash import wire
+from qnash.traces.recover import rewrite
+from qnash.traces.trace import topic_kind
 from tests.conftest import CONFIGS, cli_json, run_cli
 from tests.emulation import start, stop, wait_for
 from tests.trace_recordings import RUNS, messages, official_reader_check, recording, round_of
+
+# every test here reads a real run killed mid-way: not in `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +53,7 @@ TX = {("tx", i) for i in range(1, 6)}
 
 def rounds_in_order(path):
     """(k, (kind, player), delivered?) of each tx, rx, state and decision, in the order written."""
-    for topic, kind, i, t, data in messages(path):
+    for _topic, kind, i, _t, data in messages(path):
         if kind in KINDS:
             yield (round_of(kind, data), (kind, i),
                    kind == "round" and msgpack.unpackb(data)[1] == wire.DELIVERED)

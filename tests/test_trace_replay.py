@@ -7,12 +7,15 @@ import time
 
 import pytest
 
-from qnash.coordinator.up import free_port
 from qnash import wire
 from qnash.bus import open_session
+from qnash.coordinator.up import free_port
 from tests.conftest import cli_json, run_cli
 from tests.emulation import start, stop, wait_for
 from tests.trace_recordings import messages, recording
+
+# every test here replays a real recording to a real router: not in `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")

@@ -5,9 +5,9 @@ import struct
 import numpy as np
 import pytest
 
+from qnash.config import load
 from qnash.coordinator.simulate import simulate
 from qnash.players.unquantized import unquantized
-from qnash.config import load
 from tests.conftest import CONFIGS, cli_json, run_cli
 from tests.trace_recordings import recording
 
@@ -36,6 +36,7 @@ def fig4(path) -> np.ndarray:
     return d
 
 
+@pytest.mark.slow
 def test_report_writes_the_figures_and_report_md(paper, tmp_path):
     path, res = paper
     out = tmp_path / "report"
@@ -59,6 +60,7 @@ def test_report_writes_the_figures_and_report_md(paper, tmp_path):
     assert np.all(np.diff(d[:, 2]) <= 0) and np.all(np.diff(d[:, 3]) <= 0)
 
 
+@pytest.mark.slow
 def test_fig4_shows_both_curves_decreasing_for_paper_nodos(nodos, tmp_path):
     path, res = nodos
     cli_json("report", path, "--out", tmp_path)
@@ -71,6 +73,7 @@ def test_fig4_shows_both_curves_decreasing_for_paper_nodos(nodos, tmp_path):
     assert unquantized_[-1] <= quantized[-1] < 2 * unquantized_[-1]
 
 
+@pytest.mark.slow
 def test_report_into_a_file_is_refused(paper, tmp_path):
     f = tmp_path / "file"
     f.write_text("")

@@ -5,12 +5,15 @@ import json
 import msgpack
 import pytest
 
+from qnash import wire
 from qnash.traces.recover import rewrite
 from qnash.traces.trace import topic_kind
-from qnash import wire
 from tests.conftest import cli_json, run_cli
 from tests.emulation import decisions
 from tests.trace_recordings import messages, official_reader_check, recording
+
+# every test here reads real recordings (qnash up runs): not in `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")

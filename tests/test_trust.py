@@ -14,8 +14,18 @@ import msgpack
 import pytest
 
 from tests.conftest import CONFIGS, run_cli
-from tests.emulation import (alive, assert_same_result, assert_whole, simulate, start,
-                             verify, wait_for)
+from tests.emulation import (
+    alive,
+    assert_same_result,
+    assert_whole,
+    simulate,
+    start,
+    verify,
+    wait_for,
+)
+
+# every test here runs real processes end to end: not in `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
 
 NODOS, PAPER = CONFIGS / "paper-nodos.toml", CONFIGS / "paper.toml"
 

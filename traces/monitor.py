@@ -15,9 +15,9 @@ import numpy as np
 import zenoh
 from rich.table import Table
 
-from qnash.wire import BATCH
 from qnash import wire
 from qnash.config import ConfigError, parse
+from qnash.wire import BATCH
 
 
 class View:

@@ -16,8 +16,17 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
-from mcap.records import (Attachment, Channel, DataEnd, Footer, Header, Message, MessageIndex,
-                          Metadata, Schema)
+from mcap.records import (
+    Attachment,
+    Channel,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    MessageIndex,
+    Metadata,
+    Schema,
+)
 from mcap.writer import CompressionType, Writer
 
 from qnash import wire

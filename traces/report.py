@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from qnash.players.unquantized import unquantized
 from qnash import wire
-from qnash.output import _fmt
-
 from qnash.coordinator.summary import bits_per_round
+from qnash.output import _fmt
+from qnash.players.unquantized import unquantized
+
 from .trace import Trace, TraceError
 
 FIGSIZE, DPI = (8.0, 6.0), 100  # every PNG is 800 x 600 pixels

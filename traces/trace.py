@@ -30,17 +30,31 @@ import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile
 from mcap.opcode import Opcode
-from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkIndex, DataEnd,
-                          Footer, Header, Message, MessageIndex, Metadata, MetadataIndex, Schema,
-                          Statistics, SummaryOffset)
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 from mcap.stream_reader import breakup_chunk, get_chunk_data_stream
 from mcap.summary import Summary
 
 from qnash import wire
-from qnash.wire import topic_kind  # noqa: F401  (the one parser of keys; recover's too)
 from qnash.config import Config, ConfigError, parse
 from qnash.errors import BAD_INPUT, QnashError
 from qnash.recording import CONFIG, DOS, REPAIR, SUMMARY  # noqa: F401  (readers import them here)
+from qnash.wire import topic_kind  # noqa: F401  (the one parser of keys; recover's too)
 
 MAGIC = b"\x89MCAP0\r\n"
 KINDS = ("tick", "tx", "rx", "round", "state")

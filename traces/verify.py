@@ -12,14 +12,14 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 
+from qnash import wire
+from qnash.config import Config
+from qnash.coordinator.summary import bits_per_round, describe_lost, summary
+from qnash.errors import QnashError
 from qnash.jammer.delivery import decision, deliveries
 from qnash.players import Players
 from qnash.wire import BATCH, STRETCH
-from qnash import wire
-from qnash.config import Config
-from qnash.errors import QnashError
 
-from qnash.coordinator.summary import bits_per_round, describe_lost, summary
 from .trace import CONFIG, DOS, REPAIR, Msg, Trace, TraceError
 
 # How many rounds a message may trail its round in the file (lockstep grants 256 ahead).
