@@ -36,7 +36,7 @@ from qnash.recording import REPAIR
 
 from .history import History
 from .recorder import Recorder
-from .summary import describe_lost, summary
+from .summary import EPSILONS, describe_lost, error, summary
 
 LATE_WARN = 0.01  # real time: a warning when more rounds than this share are late
 FINAL_WAIT = 5.0  # s: every round closed but a final state missing: ask for it after this
@@ -65,6 +65,14 @@ class Figures(TypedDict):
     max_abs_q_x: int
     max_abs_q_y: int
     saturations: int
+    q_x_min: int
+    q_x_max: int
+    q_y_min: int
+    q_y_max: int
+    saturations_delivered: int
+
+
+NONE_YET = (int(np.iinfo(np.int64).max), int(np.iinfo(np.int64).min))  # an empty [min, max]
 
 
 class Phase(str, Enum):
@@ -102,6 +110,10 @@ class CoordinatorNode:
         self.decisions: NDArray[np.int8] = np.full(rounds, -1, dtype=np.int8)
         self.state_seen: NDArray[np.bool_] = np.zeros((n, rounds), dtype=bool)
         self.finals: dict[int, wire.State] = {}
+        # ||x - x*|| per round, for first_round_below: x of rounds not yet whole
+        self._partial: dict[int, list[float]] = {}
+        self._missing_x: dict[int, int] = {}
+        self.first_round_below: dict[str, int | None] = {e: None for e in EPSILONS}
         self.recent: dict[int, bytes] = {}  # last round -> the medium's bundle that closed it
         self.closed = -1  # the last round the medium closed
         self.contiguous = -1  # every round up to this one is recorded
@@ -274,12 +286,28 @@ class CoordinatorNode:
                 self._drop(topic, wire.DUPLICATE, f"state of round {k} again")
             else:
                 self.state_seen[i - 1, k] = True
+                self._error_at(i, k, st["x"])
                 self.state_t = now
                 if self.repairing:
                     self.repaired[i] = self.repaired.get(i, 0) + 1
                 self.rec.record(topic, "state", wire.state_record(st))
                 if k == self.rounds - 1:
                     self.finals[i] = st
+
+    def _error_at(self, i: int, k: int, x: float) -> None:
+        """Round k's x, player by player; once whole, ||x - x*|| against the thresholds of
+        first_round_below (whatever order the states come in: a minimum)."""
+        row = self._partial.setdefault(k, [math.nan] * self.n)
+        row[i - 1] = x
+        self._missing_x[k] = self._missing_x.get(k, self.n) - 1
+        if self._missing_x[k]:
+            return
+        del self._partial[k], self._missing_x[k]
+        e = error(row, self.cfg.game.x_star)
+        for eps in EPSILONS:
+            first = self.first_round_below[eps]
+            if e <= float(eps) and (first is None or k < first):
+                self.first_round_below[eps] = k
 
     def _changed(self, role: str, here: bool, now: float) -> Out:
         who = role.replace("/", " ")
@@ -407,7 +435,9 @@ class CoordinatorNode:
         # a final state still missing after asking again: its figures are unknown (NaN,
         # null in JSON), and `lost` says so
         nan: Figures = {"x": math.nan, "theta": math.nan, "successes": 0, "max_abs_q_x": 0,
-                        "max_abs_q_y": 0, "saturations": 0}
+                        "max_abs_q_y": 0, "saturations": 0, "q_x_min": NONE_YET[0],
+                        "q_x_max": NONE_YET[1], "q_y_min": NONE_YET[0], "q_y_max": NONE_YET[1],
+                        "saturations_delivered": 0}
         f = [self.finals.get(i, nan) for i in range(1, self.n + 1)]
         theta = {st["theta"] for st in self.finals.values()}
         if len(theta) > 1:
@@ -415,7 +445,11 @@ class CoordinatorNode:
         res = summary(self.cfg, self.rounds, [st["x"] for st in f],
                       theta.pop() if theta else math.nan,
                       max(st["successes"] for st in f), [st["max_abs_q_x"] for st in f],
-                      [st["max_abs_q_y"] for st in f], [st["saturations"] for st in f], wall)
+                      [st["max_abs_q_y"] for st in f], [st["saturations"] for st in f], wall,
+                      q_x=[[st["q_x_min"], st["q_x_max"]] for st in f],
+                      q_y=[[st["q_y_min"], st["q_y_max"]] for st in f],
+                      saturations_delivered=[st["saturations_delivered"] for st in f],
+                      first_round_below=dict(self.first_round_below))
         res["mode"] = self.mode
         res["decisions"] = wire.tally(self.decisions)
         res["messages"] = dict(self.rec.counts)

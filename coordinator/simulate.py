@@ -17,9 +17,18 @@ from qnash.jammer.delivery import decision
 from qnash.players import Players
 from qnash.wire import DELIVERED
 
-from .summary import summary
+from .summary import first_below, summary
 
 CHECK_EVERY = 1024  # rounds between checks that the state is finite (Players.nonfinite: ~3 us)
+
+
+def runs(jammed: np.ndarray) -> list[tuple[int, int, bool]]:
+    """The schedule as runs of rounds alike: (first, end, jammed), in order."""
+    if not len(jammed):
+        return []
+    cut = (np.flatnonzero(np.diff(jammed.astype(np.int8))) + 1).tolist()
+    edges = [0, *cut, len(jammed)]
+    return [(a, b, bool(jammed[a])) for a, b in zip(edges, edges[1:])]
 
 
 def simulate(cfg: Config, rounds: int | None = None, jammed: np.ndarray | None = None,
@@ -29,26 +38,50 @@ def simulate(cfg: Config, rounds: int | None = None, jammed: np.ndarray | None =
     jammed = np.asarray(cfg.jammed(rounds) if jammed is None else jammed, dtype=bool)
     if len(jammed) < rounds:
         raise ValueError(f"{len(jammed)} jammed flags for {rounds} rounds")
+    jammed = jammed[:rounds]
     team = Players(cfg.game, cfg.graph, cfg.algo, range(cfg.n))
-    encode, step = team.encode, team.step
+    encode, step, s, own = team.encode, team.step, team.s, team._own
+    # x after every delivered round (it holds through a jammed one): first_round_below
+    X = np.empty((int((~jammed).sum()) + 1, cfg.n))
+    ks: list[int] = []
+    if rounds and jammed[0]:
+        ks.append(0)
+        X[0] = team.x
     t0 = time.perf_counter()
+    told = 0
     # inf and NaN are caught below (the state is absorbing: once not finite, never finite
     # again); theta -> 0 makes Q_R saturate, with overflow warnings: both are no news
     with np.errstate(all="ignore"):
-        for k0 in range(0, rounds, CHECK_EVERY):
-            k1 = min(k0 + CHECK_EVERY, rounds)
-            # Python bools: cheaper to test
-            for k, jam in zip(range(k0, k1), jammed[k0:k1].tolist()):
-                q = encode(k)
-                # in one process every message is in: delivered unless jammed
-                step(k, q if decision(jam, True) == DELIVERED else None)
-                if progress is not None and (k + 1) % every == 0:
-                    progress(k + 1)
-            if team.nonfinite() is not None:
-                raise _diverged(cfg, jammed, k0, k1)
+        for a, b, jam in runs(jammed):
+            # in one process every message is in: a round is delivered unless jammed
+            if decision(jam, True) != DELIVERED:
+                team.hold(a, b - a)  # nothing moves: one encode, its saturations b - a times
+            else:
+                for k0 in range(a, b, CHECK_EVERY):
+                    k1 = min(k0 + CHECK_EVERY, b)
+                    j = len(ks)
+                    for k in range(k0, k1):
+                        step(k, encode(k))
+                        s.take(own, None, X[j])
+                        j += 1
+                    ks.extend(range(k0, k1))
+                    if team.nonfinite() is not None:
+                        raise _diverged(cfg, jammed, k0, k1)
+            if progress is not None and b - told >= every:
+                progress(b)
+                told = b
     wall = time.perf_counter() - t0
+    return team_summary(cfg, rounds, team, wall, first_below(zip(ks, X), cfg.game.x_star))
+
+
+def team_summary(cfg: Config, rounds: int, team: Players, wall: float,
+                 first_round_below: dict[str, int | None] | None) -> dict:
+    """The summary of a run all of whose players are `team` (simulate, verify)."""
     return summary(cfg, rounds, team.x, team.theta[0], int(team.successes[0]),
-                   team.max_abs_q_x, team.max_abs_q_y, team.saturations, wall)
+                   team.max_abs_q_x, team.max_abs_q_y, team.saturations, wall,
+                   q_x=team.q_x_range, q_y=team.q_y_range,
+                   saturations_delivered=team.saturations_delivered,
+                   first_round_below=first_round_below)
 
 
 def _diverged(cfg: Config, jammed: np.ndarray, k0: int, k1: int) -> Diverged:

@@ -14,8 +14,42 @@ def bits_per_round(cfg: Config) -> int:
     return cfg.n * cfg.n * math.ceil(math.log2(2 * cfg.algo.R + 1))
 
 
+# first_round_below's thresholds on ||x - x*||
+EPSILONS = ("1", "0.1", "0.01", "0.001")
+
+
+def error(x, x_star) -> float:
+    """||x - x*||, the same bits wherever it is computed (x_i - x*_i as float64, then hypot:
+    no overflow where x is finite)."""
+    return math.hypot(*(float(a) - float(b) for a, b in zip(x, x_star)))
+
+
+def first_below(rows, x_star) -> dict[str, int | None]:
+    """rows: (k, x after round k) in ascending k, each holding until the next: the first
+    round k after which ||x - x*|| <= eps, per eps (None: never)."""
+    out: dict[str, int | None] = {e: None for e in EPSILONS}
+    todo = list(EPSILONS)
+    for k, x in rows:
+        e = error(x, x_star)
+        while todo and e <= float(todo[0]):
+            out[todo.pop(0)] = int(k)
+        if not todo:
+            break
+    return out
+
+
+def _range(r) -> list[int] | None:
+    """Per player [min, max] -> the run's [min, max] (None: nothing was delivered)."""
+    r = np.asarray(r, dtype=np.int64).reshape(-1, 2)
+    lo, hi = int(r[:, 0].min()), int(r[:, 1].max())
+    return None if lo > hi else [lo, hi]
+
+
 def summary(cfg: Config, rounds: int, x, theta: float, successes: int, max_q_x, max_q_y,
-            saturations, wall_s: float) -> dict:
+            saturations, wall_s: float, q_x=None, q_y=None, saturations_delivered=None,
+            first_round_below=None) -> dict:
+    """q_x, q_y: per player [min, max] of the signed Q it delivered; first_round_below: from
+    first_below()."""
     x = np.asarray(x, dtype=float)
     x_star = cfg.game.x_star
     return {
@@ -28,6 +62,11 @@ def summary(cfg: Config, rounds: int, x, theta: float, successes: int, max_q_x, 
         "max_abs_q_x": int(np.max(max_q_x)),
         "max_abs_q_y": int(np.max(max_q_y)),
         "saturations": [int(v) for v in saturations],
+        "q_x_range": None if q_x is None else _range(q_x),
+        "q_y_range": None if q_y is None else _range(q_y),
+        "saturations_delivered": None if saturations_delivered is None
+        else [int(v) for v in saturations_delivered],
+        "first_round_below": first_round_below,
         "bits_per_round": bits_per_round(cfg),
         "seed": cfg.dos.get("seed"),
         "wall_s": wall_s,

@@ -109,6 +109,13 @@ class Players:
         self._successes = 0
         self._enc = self.q_R.encoder((P, n))  # |b|, |Q| and the saturation counts, per entry
         self._maxq = np.zeros((P, n))  # max |Q| so far, per entry
+        # what was delivered (rounds k >= 1; round 0 carries zeros): the signed range of Q per
+        # entry (2 ufuncs per delivered round, ~1 us of a ~20 us simulator round); and the
+        # saturations of encodings nobody received (counted in the jammed rounds, which cost
+        # little, so that a delivered round pays nothing for saturations_delivered)
+        self._qmin = np.full((P, n), np.iinfo(np.int64).max)
+        self._qmax = np.full((P, n), np.iinfo(np.int64).min)
+        self._satj = np.zeros((P, n))
         self._q = np.zeros((P, n), dtype=np.int64)
         # a batch of all players, in id order, is its own inbox: step(k, encode(k)) needs no copy
         self._whole = P == n and bool((self.ids == np.arange(n)).all())
@@ -153,6 +160,33 @@ class Players:
     def max_abs_q_y(self) -> NDArray[np.int64]:
         return (self._maxq * self._ymask).max(axis=1).astype(np.int64)  # type: ignore[no-any-return]
 
+    @property
+    def q_x_range(self) -> NDArray[np.int64]:
+        """Per player, [min, max] of the signed Q_i it delivered (min > max: none yet)."""
+        return np.stack([self._qmin.take(self._own), self._qmax.take(self._own)], axis=1)
+
+    @property
+    def q_y_range(self) -> NDArray[np.int64]:
+        """Per player, [min, max] of the signed Q_ij (j != i) it delivered."""
+        y = self._ymask.astype(bool)
+        lo = np.where(y, self._qmin, np.iinfo(np.int64).max).min(axis=1, initial=np.iinfo(np.int64).max)
+        hi = np.where(y, self._qmax, np.iinfo(np.int64).min).max(axis=1, initial=np.iinfo(np.int64).min)
+        return np.stack([lo, hi], axis=1)
+
+    @property
+    def saturations_delivered(self) -> NDArray[np.int64]:
+        """Per player, saturated entries among its delivered messages (`saturations` counts
+        every encoding, also the repeats of a jammed stretch, which nobody receives)."""
+        return (self._enc.sat - self._satj).sum(axis=1).astype(np.int64)  # type: ignore[no-any-return]
+
+    def report(self, p: int) -> tuple[float, float, int, int, int, int, int, int, int, int, int]:
+        """Row p's state as a state message carries it (wire.STATE_FIELDS after id and k)."""
+        qx, qy = self.q_x_range[p], self.q_y_range[p]
+        return (float(self.x[p]), float(self._theta), int(self._successes),
+                int(self.max_abs_q_x[p]), int(self.max_abs_q_y[p]), int(self.saturations[p]),
+                int(qx[0]), int(qx[1]), int(qy[0]), int(qy[1]),
+                int(self.saturations_delivered[p]))
+
     def nonfinite(self) -> int | None:
         """The id of the first held player whose state (x_i, y_ij) is not finite, else None:
         the run diverged, for good (inf and NaN never turn finite again). The decoders stay
@@ -188,6 +222,28 @@ class Players:
         np.copyto(qf, q)
         return q
 
+    def hold(self, k: int, count: int) -> None:
+        """Rounds k .. k+count-1 in H_q (DoS): encode(j) then step(j, None) for each, in one
+        go. Nothing moves in a jammed round (theta, the state and the decoders hold), so
+        every encode after the first gives the same Q and counts the same saturations: one
+        encode, its saturations counted count times (exact: integer-valued floats)."""
+        if count <= 0:
+            return
+        if k == 0:  # round 0 carries zeros and encodes nothing
+            self.encode(0)
+            self.step(0, None)
+            k, count = 1, count - 1
+            if count == 0:
+                return
+        sat = self._enc.sat
+        before = sat.copy()
+        self.encode(k)
+        added = sat - before
+        if count > 1:
+            sat += added * (count - 1)
+        self._satj += added * count  # none of these encodings is received
+        self.k = k + count
+
     def step(self, k: int, received: Mapping[int, ArrayLike] | ArrayLike | None) -> None:
         """Apply Algorithm 1 at round k.
 
@@ -199,6 +255,8 @@ class Players:
             raise ValueError(f"step({k}) called at round {self.k}")
         self.k = k + 1
         if received is None:
+            if k >= 1:  # nobody receives this round's encoding: nor its saturations
+                np.add(self._satj, self._enc.over, self._satj)
             return  # k in H_q: theta holds (gamma2 = 1), decoders hold, u = 0, sigma = 0
         if self._whole and received is self._q:
             inbox = self._qf_flat
@@ -207,6 +265,9 @@ class Players:
         zhats, decoders, Psum_n, u0, u1 = self._views
         E, s, u, diff, cons = self._E, self.s, self._u, self._diff, self._cons
         if k >= 1:
+            q = self._q  # what the held rows sent, delivered
+            np.minimum(self._qmin, q, out=self._qmin)
+            np.maximum(self._qmax, q, out=self._qmax)
             # Decoders: zhat(k) = zhat(k-1) + theta(k-1) Q(k)   (eqs. (7a), (8a))
             msg = inbox.take(self._src, 0, self._msg, "clip")
             self._th[()] = self._theta * self.q_R.step

@@ -162,9 +162,7 @@ class PlayerNode:
             raise Diverged.at(k, self.i - 1, me.s[0])
         self.sent = None
         if report:
-            self._states.append(wire.state_entry(k, me.x[0], me.theta[0], me.successes[0],
-                                                 me.max_abs_q_x[0], me.max_abs_q_y[0],
-                                                 me.saturations[0]))
+            self._states.append(wire.state_entry(k, *me.report(0)))
 
     def _flush(self, force: bool = False) -> list[tuple[str, bytes]]:
         now = time.monotonic()

@@ -18,12 +18,13 @@ from numpy.typing import ArrayLike, NDArray
 class Encoder:
     """Buffers for quantizing arrays of one shape, again and again, without allocating.
 
-    After `enc(b)`: enc.a = |b|, enc.z = |index(b)| as floats, and enc.sat (floats holding
-    exact integer counts) has grown by 1 where b is saturated.
+    After `enc(b)`: enc.a = |b|, enc.z = |index(b)| as floats, enc.sat (floats holding
+    exact integer counts) has grown by 1 where b is saturated, and enc.over says where.
     """
 
     def __init__(self, shape: tuple[int, ...]) -> None:
         self.a, self.z, self.sat = np.empty(shape), np.empty(shape), np.zeros(shape)
+        self.over: NDArray[np.bool_] = np.zeros(shape, dtype=bool)
 
     def __call__(self, b: NDArray[np.float64]) -> None:
         raise NotImplementedError
@@ -46,6 +47,7 @@ class _RoundingEncoder(Encoder):
         self._C = np.empty((2, *shape), dtype=bool)
         self._R = R
         self.a, self.z, self.sat = self._X[1], self._Y[0], self._Y[1]
+        self.over = self._C[1]
 
     def __call__(self, b: NDArray[np.float64]) -> None:
         a, z = self.a, self.z
@@ -63,12 +65,11 @@ class _HalfEncoder(Encoder):
     def __init__(self, shape: tuple[int, ...], limit: float) -> None:
         super().__init__(shape)
         self._limit = limit
-        self._over = np.empty(shape, dtype=bool)
 
     def __call__(self, b: NDArray[np.float64]) -> None:
         np.abs(b, self.a)
         np.greater_equal(self.a, 0.5, self.z)
-        np.add(self.sat, np.greater(self.a, self._limit, self._over), self.sat)
+        np.add(self.sat, np.greater(self.a, self._limit, self.over), self.sat)
 
 
 class Quantizer:

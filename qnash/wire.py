@@ -22,7 +22,8 @@ FIFO subscriber (ordered per sender, and no Python callback on the hot path):
                                    as incomplete; the exact bytes the medium got and sent
   qnash/RUN/coordinator/state/I    player I -> coordinator, batches of its state after
                                    rounds k: [I, [[k, x_i, theta, successes, max|Q_x|,
-                                   max|Q_y|, saturations], ...]]
+                                   max|Q_y|, saturations, min Q_x, max Q_x, min Q_y,
+                                   max Q_y, saturations delivered], ...]] (STATE_FIELDS)
   qnash/RUN/coordinator/drops/WHO  a process's dropped messages: [[key, reason, count], ...]
   qnash/RUN/coordinator/history/I  queryable (coordinator): what the medium sent player I so
                                    far, to rebuild its state on a restart
@@ -318,11 +319,18 @@ def decode_bundle(data: bytes, n: int) -> tuple[int, int, list[bytes | None], li
     return m[0], m[1], m[2], m[3], count
 
 
-STATE_FIELDS = ("id", "k", "x", "theta", "successes", "max_abs_q_x", "max_abs_q_y", "saturations")
+STATE_FIELDS = ("id", "k", "x", "theta", "successes", "max_abs_q_x", "max_abs_q_y",
+                "saturations", "q_x_min", "q_x_max", "q_y_min", "q_y_max",
+                "saturations_delivered")
+# the float fields; every other one is an integer
+_FLOATS = (2, 3)
+_INTS = tuple(j for j in range(len(STATE_FIELDS)) if j not in _FLOATS)
 
 
 class State(TypedDict):
-    """A player's state after round k, as decode_state(s) give it: the STATE_FIELDS."""
+    """A player's state after round k, as decode_state(s) give it: the STATE_FIELDS.
+    q_*_min/max: the signed range of what it delivered (min > max: nothing yet);
+    saturations counts every encoding, saturations_delivered those that were delivered."""
 
     id: int
     k: int
@@ -332,21 +340,34 @@ class State(TypedDict):
     max_abs_q_x: int
     max_abs_q_y: int
     saturations: int
+    q_x_min: int
+    q_x_max: int
+    q_y_min: int
+    q_y_max: int
+    saturations_delivered: int
 
 
-# a state in a batch (state_entry): [k, x, theta, successes, max|Q_x|, max|Q_y|, saturations]
+# a state in a batch (state_entry): the STATE_FIELDS after the id
 StateEntry: TypeAlias = list[int | float]
 
 
-def state(i: int, k: int, x: SupportsFloat, theta: SupportsFloat, successes: SupportsInt,
-          mqx: SupportsInt, mqy: SupportsInt, sat: SupportsInt) -> bytes:
-    return pack([i, k, float(x), float(theta), int(successes), int(mqx), int(mqy), int(sat)])
+def _values(k: int, x: SupportsFloat, theta: SupportsFloat,
+            rest: Sequence[SupportsInt]) -> StateEntry:
+    if len(rest) != len(STATE_FIELDS) - 4:
+        raise ValueError(f"a state has {len(STATE_FIELDS)} fields")
+    return [int(k), float(x), float(theta), *(int(v) for v in rest)]
+
+
+def state(i: int, k: int, x: SupportsFloat, theta: SupportsFloat, *rest: SupportsInt) -> bytes:
+    """One state message: [I, k, x, theta, successes, ...] (STATE_FIELDS), e.g.
+    state(i, k, *players.report(p))."""
+    return pack([int(i), *_values(k, x, theta, rest)])
 
 
 def _is_state(m: object) -> TypeGuard[list[Any]]:
     return (isinstance(m, list) and len(m) == len(STATE_FIELDS)
-            and all(_int(m[j]) for j in (0, 1, 4, 5, 6, 7))
-            and all(isinstance(m[j], float) for j in (2, 3)))
+            and all(_int(m[j]) for j in _INTS)
+            and all(isinstance(m[j], float) for j in _FLOATS))
 
 
 def decode_state(data: bytes) -> State:
@@ -375,9 +396,10 @@ def decode_state_record(data: bytes) -> dict[str, Any]:
     return st
 
 
-def state_entry(k: int, x: SupportsFloat, theta: SupportsFloat, successes: SupportsInt,
-                mqx: SupportsInt, mqy: SupportsInt, sat: SupportsInt) -> StateEntry:
-    return [k, float(x), float(theta), int(successes), int(mqx), int(mqy), int(sat)]
+def state_entry(k: int, x: SupportsFloat, theta: SupportsFloat, *rest: SupportsInt) -> StateEntry:
+    """One entry of a batch: the STATE_FIELDS after the id, e.g.
+    state_entry(k, *players.report(p))."""
+    return _values(k, x, theta, rest)
 
 
 def states(i: int, entries: list[StateEntry]) -> bytes:
@@ -396,8 +418,7 @@ def decode_states(data: bytes) -> list[State]:
     for e in m[1]:
         full = [m[0], *e] if isinstance(e, list) else None
         if not _is_state(full):
-            raise WireError("state: entry must be [k, x, theta, successes, max|Q_x|, "
-                            "max|Q_y|, saturations]")
+            raise WireError("state: entry must be [" + ", ".join(STATE_FIELDS[1:]) + "]")
         out.append(cast(State, dict(zip(STATE_FIELDS, full))))
     return out
 

@@ -29,7 +29,8 @@ def up(config, rounds, out: Path, *flags) -> dict:
 def assert_same_result(a: dict, b: dict) -> None:
     """Bit for bit: ==, not approx."""
     for k in ("x_final", "theta_final", "successful_rounds", "saturations", "max_abs_q_x",
-              "max_abs_q_y"):
+              "max_abs_q_y", "q_x_range", "q_y_range", "saturations_delivered",
+              "first_round_below"):
         assert a[k] == b[k], (k, a[k], b[k])
 
 

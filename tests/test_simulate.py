@@ -1,7 +1,9 @@
+import re
+
 import numpy as np
 import pytest
 
-from qnash.config import load
+from qnash.config import load, parse
 from qnash.coordinator.simulate import simulate
 from qnash.players import Players
 from tests.conftest import CONFIGS, cli_json
@@ -132,3 +134,50 @@ def test_bit_identical_when_the_run_blows_up(write_config, change):
         assert p.s[0].tobytes() == team.s[i].tobytes()
         assert p.Z[0].tobytes() == team.Z[i].tobytes()
     assert not np.isfinite(team.s).all() or team.theta[0] == 0.0
+
+
+def test_delivered_figures_where_the_answer_is_known_by_hand():
+    """theta0 tiny: every encoding saturates (|Q| = R = 1 everywhere but where b = 0); the
+    first 20 rounds after round 0 jammed, then delivered ones: saturations counts every
+    encoding, saturations_delivered only the delivered ones; the signed ranges are [-1, 1]
+    or inside; first_round_below names rounds after which the error is below each eps."""
+    text = (CONFIGS / "paper-nodos.toml").read_text()
+    text = re.sub(r"theta0 = [^\n]+", "theta0 = 1e-9", text)
+    text = re.sub(r"\nR = [^\n]+", "\nR = 1", text)
+    cfg = parse(text, "tiny-theta")
+    jammed = np.zeros(40, dtype=bool)
+    jammed[1:21] = True
+    r = simulate(cfg, 40, jammed=jammed)
+    team = Players(cfg.game, cfg.graph, cfg.algo, range(cfg.n))
+    per_round_sat = []
+    for k in range(40):
+        before = team.saturations.copy()
+        q = team.encode(k)
+        team.step(k, None if jammed[k] else q)
+        per_round_sat.append(team.saturations - before)
+    delivered = [k for k in range(1, 40) if not jammed[k]]
+    assert r["saturations"] == sum(per_round_sat).tolist()
+    assert r["saturations_delivered"] == sum(per_round_sat[k] for k in delivered).tolist()
+    assert r["saturations"] != r["saturations_delivered"]  # the jammed rounds' are counted
+    assert sum(r["saturations"]) - sum(r["saturations_delivered"]) == sum(
+        per_round_sat[k].sum() for k in range(1, 21))
+    lo, hi = r["q_x_range"]
+    assert -1 <= lo <= hi <= 1 and r["q_y_range"][0] >= -1 and r["q_y_range"][1] <= 1
+    x_star = cfg.game.x_star
+    err = {}
+    team = Players(cfg.game, cfg.graph, cfg.algo, range(cfg.n))
+    for k in range(40):
+        q = team.encode(k)
+        team.step(k, None if jammed[k] else q)
+        err[k] = float(np.linalg.norm(team.x - x_star))
+    for eps, k in r["first_round_below"].items():
+        hits = [j for j in range(40) if err[j] <= float(eps)]
+        assert k == (hits[0] if hits else None), (eps, k, hits[:3])
+
+
+def test_first_round_below_on_the_paper_game():
+    r = simulate(load(CONFIGS / "paper-nodos.toml"), 6000)
+    f = r["first_round_below"]
+    assert list(f) == ["1", "0.1", "0.01", "0.001"]
+    assert 0 < f["1"] < f["0.1"] < f["0.01"] < f["0.001"] < 6000
+    assert r["q_x_range"] == [-1, 1] and r["q_y_range"][0] < 0 < r["q_y_range"][1]

@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 
 from qnash import wire
 from qnash.config import Config
-from qnash.coordinator.summary import bits_per_round, describe_lost, summary
+from qnash.coordinator.simulate import team_summary
+from qnash.coordinator.summary import bits_per_round, describe_lost, first_below
 from qnash.errors import QnashError
 from qnash.jammer.delivery import decision, deliveries
 from qnash.players import Players
@@ -25,7 +26,8 @@ from .trace import CONFIG, DOS, REPAIR, Msg, Trace, TraceError
 # How many rounds a message may trail its round in the file (lockstep grants 256 ahead).
 LAG = 4096
 SUMMARY_FIELDS = ("rounds", "successful_rounds", "x_final", "x_star", "error_final", "theta_final",
-                  "max_abs_q_x", "max_abs_q_y", "saturations", "bits_per_round", "seed")
+                  "max_abs_q_x", "max_abs_q_y", "saturations", "bits_per_round", "seed",
+                  "q_x_range", "q_y_range", "saturations_delivered", "first_round_below")
 
 
 class NotVerified(QnashError):
@@ -99,6 +101,7 @@ def _replay(trace: Trace, cfg: Config) -> dict:
     nbrs = [[l + 1 for l in cfg.graph.neighbours(i)] for i in range(n)]
     counts = {"tx": 0, "rx": 0, "state": 0, "round": 0}
     verified, rounds_in = 0, _rounds(trace, cfg)
+    rows: list = []
     for k, r in rounds_in:
         if k >= rounds:
             raise NotVerified(f"recorded, but the run has {rounds} rounds", k)
@@ -125,6 +128,8 @@ def _replay(trace: Trace, cfg: Config) -> dict:
             rx = dict(enumerate(sent, start=1))
             _compare(k, "rx", r.rx, rx, gaps)
             team.step(k, q if delivered else None)
+            if delivered or k == 0:  # x moves only then: first_round_below's rows
+                rows.append((k, team.x))
             _compare(k, "state", r.state, {i: _state(team, i, k) for i in range(1, n + 1)}, gaps)
         if gaps:
             what, who = gaps[0]
@@ -140,7 +145,7 @@ def _replay(trace: Trace, cfg: Config) -> dict:
         if verified < rounds:
             raise NotVerified(f"the recording ends after round {verified - 1}; the run had "
                               f"{rounds} rounds", verified)
-        _check_summary(trace, cfg, team, rounds)
+        _check_summary(trace, cfg, team, rounds, rows)
     return {"rounds": verified, "of": rounds, "complete": finished, "messages": counts}
 
 
@@ -259,8 +264,7 @@ def _round_of(m: Msg, n: int, R: int) -> tuple[int, int | None]:
 
 def _state(team: Players, i: int, k: int) -> bytes:
     p = i - 1
-    st = wire.state(i, k, team.x[p], team.theta[p], team.successes[p], team.max_abs_q_x[p],
-                    team.max_abs_q_y[p], team.saturations[p])
+    st = wire.state(i, k, *team.report(p))
     return wire.state_record(wire.decode_state(st))  # as the recorder writes it
 
 
@@ -338,10 +342,9 @@ def _tail(k: int, rounds_in) -> None:
             raise NotVerified(f"recorded, but round {k} is incomplete", j)
 
 
-def _check_summary(trace: Trace, cfg: Config, team: Players, rounds: int) -> None:
+def _check_summary(trace: Trace, cfg: Config, team: Players, rounds: int, rows) -> None:
     s = trace.summary
-    ref = summary(cfg, rounds, team.x, team.theta[0], int(team.successes[0]), team.max_abs_q_x,
-                  team.max_abs_q_y, team.saturations, 1.0)
+    ref = team_summary(cfg, rounds, team, 1.0, first_below(rows, cfg.game.x_star))
     for key in SUMMARY_FIELDS:
         if s.get(key) != ref[key]:
             raise NotVerified(f"summary: {key} is {s.get(key)} in the recording, {ref[key]} in the "

@@ -1,0 +1,90 @@
+"""A simulation recorded like an emulation: `qnash simulate CONFIG --out FILE.mcap`.
+
+The simulator plays every player in one Players, round by round, and writes what a lockstep
+emulation's coordinator records: the config and DoS metadata, per round each player's tx
+(the exact wire bytes), what the medium sent each (rx), the medium's decision (round), the
+players' states (JSON), and the summary last. A jammed stretch is closed as the lockstep
+medium closes it: one notice for up to STRETCH rounds, so only its first round's tx exist.
+The payload sequences on every tx, rx, round and state channel are the emulation's (tested);
+only timestamps differ, and there are no ticks (the clock is the loop). So `info`, `report`
+and `replay --verify` work on a simulation, and the bit-identity claim is checkable by
+anyone on any config: record both, compare.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from qnash import wire
+from qnash.config import Config
+from qnash.jammer.delivery import decision, deliveries
+from qnash.output import clean
+from qnash.players import Players
+from qnash.recording import SUMMARY
+
+from .recorder import Recorder
+from .simulate import CHECK_EVERY, _diverged, team_summary
+from .summary import first_below
+
+
+def record(cfg: Config, rounds: int, out: Path, run: str = "default",
+           progress: Callable[[int], None] | None = None, every: int = 2000) -> dict:
+    """Simulate `rounds` rounds into the MCAP `out`; the summary (with "mcap")."""
+    n = cfg.n
+    jammed = cfg.jammed(rounds)
+    free = np.append(np.flatnonzero(~jammed), rounds)  # the next round not jammed, from k
+    nbrs = [[l + 1 for l in cfg.graph.neighbours(i)] for i in range(n)]
+    tx_keys = [wire.tx_key(run, i) for i in range(1, n + 1)]
+    rx_keys = [wire.rx_key(run, i) for i in range(1, n + 1)]
+    state_keys = [wire.state_key(run, i) for i in range(1, n + 1)]
+    round_key = wire.round_key(run)
+    team = Players(cfg.game, cfg.graph, cfg.algo, range(n))
+    decisions = np.full(rounds, -1, dtype=np.int8)
+    rows: list = []
+    rec = Recorder(out, cfg, rounds, "lockstep", run)
+    t0 = time.perf_counter()
+    told = 0
+    try:
+        with np.errstate(all="ignore"):
+            k = 0
+            while k < rounds:
+                # a lockstep medium closes a jammed stretch at once: one notice, one round's tx
+                count = min(wire.STRETCH, int(free[np.searchsorted(free, k)]) - k) \
+                    if jammed[k] else 1
+                code = decision(bool(jammed[k]), True)
+                for j in range(k, k + count):
+                    q = team.encode(j)
+                    sent = {i: q[i - 1].tolist() for i in range(1, n + 1)}
+                    if j == k:
+                        for i in range(1, n + 1):
+                            rec.record(tx_keys[i - 1], "tx", wire.tx(i, j, sent[i]))
+                    delivered = code == wire.DELIVERED
+                    for key, r in zip(rx_keys, deliveries(j, sent if delivered else None, nbrs)):
+                        rec.record(key, "rx", r)
+                    rec.record(round_key, "round", wire.round_(j, code))
+                    team.step(j, q if delivered else None)
+                    if delivered or j == 0:
+                        rows.append((j, team.x))
+                    for i in range(1, n + 1):
+                        st = wire.decode_state(wire.state(i, j, *team.report(i - 1)))
+                        rec.record(state_keys[i - 1], "state", wire.state_record(st))
+                decisions[k:k + count] = code
+                if k // CHECK_EVERY != (k + count) // CHECK_EVERY and team.nonfinite() is not None:
+                    raise _diverged(cfg, jammed, 0, k + count)
+                k += count
+                if progress is not None and k - told >= every:
+                    progress(k)
+                    told = k
+        res = team_summary(cfg, rounds, team, time.perf_counter() - t0,
+                           first_below(rows, cfg.game.x_star))
+        res.update(mode="lockstep", simulated=True, decisions=wire.tally(decisions),
+                   messages=dict(rec.counts), dropped={}, mcap=str(out))
+        rec.metadata(SUMMARY, {"json": json.dumps(clean(res))})
+    finally:
+        rec.close()
+    return res
