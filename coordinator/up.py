@@ -17,6 +17,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from qnash.errors import QnashError
@@ -54,7 +55,8 @@ def _die_with(parent: int):
 class Up:
     def __init__(self, config: Path, n: int, mode: str, rounds: int | None, out: Path, run: str,
                  extra: list[str] = (), zenoh_configs: dict[str, Path] | None = None,
-                 endpoint: str | None = None, fds: dict[str, list[int]] | None = None):
+                 endpoint: str | None = None, fds: dict[str, list[int]] | None = None,
+                 sets: Sequence[str] = ()):
         # 7447 when free, so that `qnash monitor` finds the run with no flags
         self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port(7447)}"
         self.run = run
@@ -74,7 +76,10 @@ class Up:
         self.argv["coordinator"] = (q + ["coordinator", str(config), *bus, "--out", str(out),
                                          f"--{mode}", "--progress", "--force",
                                          "--summary-file", str(self.summary_file)]
-                                    + (["--rounds", str(rounds)] if rounds else []) + list(extra))
+                                    + (["--rounds", str(rounds)] if rounds else [])
+                                    # the same overrides: the effective config is the
+                                    # coordinator's to serve (the others fetch it) and record
+                                    + [f"--set={s}" for s in sets] + list(extra))
         self.argv["jammer"] = q + ["jammer", *bus]
         for i in range(1, n + 1):
             self.argv[f"player{i}"] = q + ["player", "--id", str(i), *bus]
@@ -195,10 +200,11 @@ class Up:
 
 def up(config: Path, n: int, mode: str, rounds: int | None, out: Path, run: str = "default",
        extra: list[str] = (), zenoh_configs: dict[str, Path] | None = None,
-       endpoint: str | None = None, fds: dict[str, list[int]] | None = None
-       ) -> tuple[int, dict | None, str]:
-    """Returns (exit code, summary or None, a one-line reason when it failed)."""
-    u = Up(config, n, mode, rounds, out, run, extra, zenoh_configs, endpoint, fds)
+       endpoint: str | None = None, fds: dict[str, list[int]] | None = None,
+       sets: Sequence[str] = ()) -> tuple[int, dict | None, str]:
+    """Returns (exit code, summary or None, a one-line reason when it failed). sets: the
+    config's --set overrides (SECTION.KEY=VALUE), passed to the coordinator."""
+    u = Up(config, n, mode, rounds, out, run, extra, zenoh_configs, endpoint, fds, sets)
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     failed = None
     try:

@@ -16,6 +16,7 @@ from .cli_common import (
     Mode,
     OnMissing,
     RunOpt,
+    SetOpt,
     WaitCoordinatorOpt,
     ZenohOpt,
     bus_errors,
@@ -41,23 +42,32 @@ RoundsOpt = Annotated[Optional[int], typer.Option("--rounds", min=1, max=MAX_ROU
                                                   help="Rounds to run (default: [run].rounds).")]
 
 
-def _load(path: Path) -> Config:
-    return load(path)
+def _load(path: Path, sets: Optional[list[str]] = None) -> Config:
+    """CONFIG with its --set overrides (a bad one: a ConfigError, one line, exit code 2)."""
+    return load(path, sets or ())
 
 
 @app.command()
-def design(config: ConfigArg, json: JsonOpt = False) -> None:
-    """Lemma 2, Lemma 3 and Theorem 1 for CONFIG: h bound, ||H||, rho(Hbar), C, R bounds."""
+def design(config: ConfigArg, json: JsonOpt = False, sets: SetOpt = None) -> None:
+    """Lemma 2, Lemma 3 and Theorem 1 for CONFIG: h bound, ||H||, rho(Hbar), C, R bounds;
+    and rho(A), the rate of the unquantized closed loop (5)-(6), which gamma1 must exceed."""
+    from qnash.players.design import CLOSED_LOOP_MAX_N
     from qnash.players.design import design as run
 
-    cfg = _load(config)
+    cfg = _load(config, sets)
     d = run(cfg.game, cfg.graph, cfg.algo)
     if json:
         return output.emit_json(d.json())
+    rcl, na = d.rho_closed_loop, f"not computed (N > {CLOSED_LOOP_MAX_N})"
     output.emit_table(f"design of {config} (N = {d.n})", [
         ("Lemma 2 bound on h", d.h_bound), ("h", cfg.algo.h), ("||H||", d.H_norm),
-        ("mu (Assumption 2)", d.mu), ("l (Assumption 1)", d.l), ("rho(Hbar)", d.rho_Hbar),
-        ("admissible gamma1", f"({d.rho_Hbar:.6f}, 1)"), ("gamma1", d.gamma1),
+        ("mu (Assumption 2)", d.mu), ("l (Assumption 1)", d.l),
+        ("rho(Hbar): Lemma 3's bound", d.rho_Hbar),
+        ("admissible gamma1 (Lemma 3)", f"({d.rho_Hbar:.6f}, 1)"),
+        ("rho(A): the closed loop itself", na if rcl is None else rcl),
+        ("gamma1 the closed loop needs", na if rcl is None else "none (rho(A) >= 1)"
+         if rcl >= 1 else f"({rcl:.6f}, 1): theta shrinks no faster than x - x*"),
+        ("gamma1", d.gamma1),
         ("gamma = rho(Hbar)/gamma1", d.gamma), ("C_gamma", d.C_gamma), ("C (eq. 44)", d.C),
         ("(2R+1)/2 for x >= (36)", d.half_range_x), ("(2R+1)/2 for y >= (37)", d.half_range_y),
         ("smallest R for x", d.R_x_bound), ("smallest R for y", d.R_y_bound), ("R", d.R),
@@ -65,11 +75,12 @@ def design(config: ConfigArg, json: JsonOpt = False) -> None:
 
 
 @app.command()
-def schedule(config: ConfigArg, json: JsonOpt = False, rounds: RoundsOpt = None) -> None:
+def schedule(config: ConfigArg, json: JsonOpt = False, rounds: RoundsOpt = None,
+             sets: SetOpt = None) -> None:
     """The DoS schedule of CONFIG: n(0,t), |Xi(0,t)|, tau_D, T, eta, kappa, resilience."""
     from qnash.jammer.dos import stats
 
-    cfg = _load(config)
+    cfg = _load(config, sets)
     k = rounds or cfg.rounds
     jammed = cfg.jammed(k)
     s = stats(cfg.schedule, k * cfg.Delta, cfg.Delta)
@@ -90,16 +101,35 @@ def schedule(config: ConfigArg, json: JsonOpt = False, rounds: RoundsOpt = None)
 
 
 @app.command()
-def simulate(config: ConfigArg, rounds: RoundsOpt = None, json: JsonOpt = False) -> None:
+def simulate(config: ConfigArg, rounds: RoundsOpt = None, json: JsonOpt = False,
+             sets: SetOpt = None,
+             out: Annotated[Optional[Path], typer.Option(
+                 "--out", help="Also record the run into this MCAP, as a lockstep emulation's "
+                 "coordinator would (tx, rx, round and state channels, the same payloads): "
+                 "`info`, `report` and `replay --verify` read it. Slower: every message is "
+                 "written.")] = None,
+             force: Annotated[bool, typer.Option("--force", help="Overwrite an existing "
+                                                 "--out file.")] = False) -> None:
     """Run CONFIG in one process (all players over the in-memory medium)."""
     from qnash.coordinator.simulate import simulate as run
 
     from .progress import Progress
 
-    cfg = _load(config)
+    cfg = _load(config, sets)
     k = rounds or cfg.rounds
-    with Progress("simulate", k) as bar:
-        res = run(cfg, k, progress=bar.update)
+    if out is not None:
+        from qnash.coordinator.recorder import RecorderError
+        from qnash.coordinator.simrecord import record
+
+        _check_out("simulate", out, config, force)
+        with Progress("simulate", k) as bar:
+            try:
+                res = record(cfg, k, out, progress=bar.update)
+            except RecorderError as e:
+                fail(f"qnash simulate: {e}", 1)
+    else:
+        with Progress("simulate", k) as bar:
+            res = run(cfg, k, progress=bar.update)
     if json:
         return output.emit_json(res)
     _print_summary(f"simulate {config}", res)
@@ -255,6 +285,7 @@ def coordinator(
         "--summary-file", help="Also write the summary JSON to this file at the end (whole "
         "or not at all; `qnash up` reads it from here).", dir_okay=False,
         show_default=False)] = None,
+    sets: SetOpt = None,
 ) -> None:
     """The clock and the recorder: serve CONFIG, wait for all players and the jammer, tick,
     record every message and state into MCAP, then tell everyone to stop. Exit code 1 when
@@ -267,7 +298,7 @@ def coordinator(
 
     from .progress import Progress
 
-    cfg = _load(config)
+    cfg = _load(config, sets)
     k = rounds or cfg.rounds
     mode = Mode.realtime if realtime else Mode.lockstep
     out = out or Path("runs") / f"{run}.mcap"
@@ -308,6 +339,7 @@ def up(
         "(observer.json5 lets `qnash monitor --zenoh-config` watch).", file_okay=False,
         show_default=False)] = None,
     force: ForceOpt = False,
+    sets: SetOpt = None,
 ) -> None:
     """The whole emulation on this machine: a Zenoh router, the coordinator, the jammer and N
     players, each its own OS process. The router listens on tcp/127.0.0.1:7447 when that is
@@ -321,7 +353,7 @@ def up(
     from qnash.coordinator.up import free_port
     from qnash.coordinator.up import up as run_up
 
-    cfg = _load(config)
+    cfg = _load(config, sets)
     out = out or Path("runs") / f"{config.stem}.mcap"
     _check_out("up", out, config, force)
     if secure_dir and not secure:
@@ -347,7 +379,7 @@ def up(
               file=sys.stderr, flush=True)
     mode = Mode.realtime if realtime else Mode.lockstep
     rc, res, why = run_up(config, cfg.n, mode.value, rounds, out,
-                          zenoh_configs=files, endpoint=endpoint, fds=fds)
+                          zenoh_configs=files, endpoint=endpoint, fds=fds, sets=sets or ())
     if res is not None:
         if json:
             output.emit_json(res)

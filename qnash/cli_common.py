@@ -18,7 +18,7 @@ from typing import Annotated, NoReturn, Optional
 
 import typer
 
-from .config import ConfigError
+from .config import ConfigError, parse_set
 from .errors import BAD_INPUT, QnashError
 from .wire import Mode  # noqa: F401  (a mode travels in the config reply: its home is the wire)
 
@@ -99,6 +99,27 @@ def zenoh_config_file(path: Optional[Path]) -> Optional[Path]:
         raise typer.BadParameter(f"{path}: not a Zenoh config ({' '.join(msg.split())})") from None
     return path
 
+
+def set_options(values: Optional[list[str]]) -> list[str]:
+    """--set's syntax (SECTION.KEY=VALUE), checked as the command line is read: a usage
+    error, one line and exit code 2. Whether the key exists and the value fits is the
+    config's to say (qnash.config.parse, which the commands give these strings)."""
+    for given in values or ():
+        try:
+            parse_set(given)
+        except ConfigError as e:
+            raise typer.BadParameter(str(e).removeprefix("--set ")) from None
+    return list(values or ())
+
+
+SetOpt = Annotated[Optional[list[str]], typer.Option(
+    "--set", metavar="SECTION.KEY=VALUE", callback=set_options, show_default=False,
+    help="Override one key of the config (repeatable, in order; the last of a key wins). "
+    "VALUE is a TOML value: --set algorithm.R=1, --set 'algorithm.quantizer=\"half\"', "
+    "--set 'dos.intervals=[[0, 5]]'; a bare word that is not TOML is a string: --set "
+    "dos.kind=periodic. Checked as the file's keys are; the effective config is what runs, "
+    "is served to the players and is recorded.")]
+"""design, schedule, simulate, up, coordinator: overrides of the CONFIG's keys."""
 
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print exactly one JSON object on stdout.")]
 RunOpt = Annotated[str, typer.Option("--run", envvar="QNASH_RUN",
