@@ -14,6 +14,7 @@ from .graph import Graph
 from .player import Algorithm
 
 SVD_MAX_N = 10  # up to this N, the norms by SVDs of the N^2 x N^2 operators (~0.05 s), as ever
+CLOSED_LOOP_MAX_N = 20  # up to this N, rho(A) by the eigenvalues of the N^2 x N^2 A (~0.2 s)
 
 
 @dataclass
@@ -25,6 +26,7 @@ class Design:
     l: float
     Hbar: list[list[float]]
     rho_Hbar: float
+    rho_closed_loop: float | None  # rho(A), closed_loop(); None: not computed (N > 20)
     gamma1: float
     gamma1_range: tuple[float, float]  # (rho(Hbar), 1)
     gamma: float  # rho(Hbar)/gamma1
@@ -38,8 +40,9 @@ class Design:
     warnings: list[str] = field(default_factory=list)
 
     def json(self) -> dict[str, Any]:
-        keys = ("n", "h_bound", "H_norm", "mu", "l", "rho_Hbar", "gamma1", "C", "R_x_bound",
-                "R_y_bound", "warnings", "gamma", "C_gamma", "half_range_x", "half_range_y", "R")
+        keys = ("n", "h_bound", "H_norm", "mu", "l", "rho_Hbar", "rho_closed_loop", "gamma1", "C",
+                "R_x_bound", "R_y_bound", "warnings", "gamma", "C_gamma", "half_range_x",
+                "half_range_y", "R")
         return {k: getattr(self, k) for k in keys} | {"gamma1_range": list(self.gamma1_range)}
 
 
@@ -68,16 +71,42 @@ def design(game: Game, graph: Graph, algo: Algorithm) -> Design:
     hx = N / (2 * g1) + (1 + math.sqrt(N)) * delta * l * C  # (36)
     hy = N * G_norm / (2 * g1) + h * A0_norm * N / (2 * g1) + h * S_norm * C  # (37)
 
+    rcl = rho_closed_loop(game, graph, algo) if N <= CLOSED_LOOP_MAX_N else None
+    # rho(A) decides where the paper's sufficient conditions say nothing (README: design)
     w = []
     if h >= h_bound:
-        w.append(f"h = {h:g} exceeds Lemma 2's sufficient bound {_frac(h_bound)}; "
-                 + (f"||H|| = {H_norm:.3f} < 1 all the same" if H_norm < 1
-                    else f"||H|| = {H_norm:.3f} >= 1: the consensus of (6) diverges"))
-    if rho >= 1:
-        w.append(f"rho(Hbar) = {rho:.6f} >= 1: delta = {delta:g} is too large for Lemma 3 "
-                 f"(see Appendix C); no gamma1 < 1 is admissible")
-    elif not rho < g1 < 1:
-        w.append(f"gamma1 = {g1:g} is outside Lemma 3's admissible range ({rho:.6f}, 1)")
+        head = f"h = {h:g} exceeds Lemma 2's sufficient bound {_frac(h_bound)}"
+        if H_norm < 1:
+            w.append(f"{head}; ||H|| = {H_norm:.3f} < 1 all the same")
+        else:
+            verdict = (f"rho(A), not computed for N > {CLOSED_LOOP_MAX_N}" if rcl is None
+                       else f"rho(A) = {rcl:.6f} < 1: the unquantized iteration (5)-(6) "
+                       f"converges all the same" if rcl < 1 else "rho(A) >= 1 (below)")
+            w.append(f"{head} and ||H|| = {H_norm:.3f} >= 1: Lemma 3 does not apply (||H|| < 1 "
+                     f"is the paper's sufficient condition, not a necessary one: H counts "
+                     f"y_jj among the consensus states, and y_jj is x_j here); what decides is "
+                     f"the closed loop, {verdict}")
+    if rcl is not None and rcl >= 1:
+        w.append(f"rho(A) = {rcl:.6f} >= 1: the unquantized closed loop (5)-(6) does not "
+                 f"converge from a generic state, whatever gamma1 and R (a run from y(0) = 0 "
+                 f"can, where the graph's symmetry leaves y's modes with |lambda| >= 1 "
+                 f"unexcited: the ring with h = 0.5, the complete graph with h = 0.44)")
+    # gamma1 > rho(A): theta shrinks no faster than the closed loop converges
+    why = (f"delta = {delta:g} is too large for Lemma 3 (see Appendix C)" if H_norm < 1
+           else "with ||H|| >= 1 no delta satisfies Lemma 3")
+    lemma3 = (f"rho(Hbar) = {rho:.6f} >= 1: {why}; no gamma1 < 1 is admissible" if rho >= 1 else
+              f"gamma1 = {g1:g} is outside Lemma 3's admissible range ({rho:.6f}, 1)"
+              if not rho < g1 < 1 else "")
+    if rcl is not None and g1 <= rcl < 1:
+        w.append((f"{lemma3}; " if lemma3 else "") + f"gamma1 = {g1:g} <= rho(A) = {rcl:.6f}, "
+                 f"the closed loop's own rate: theta shrinks faster than x - x*, (x - x*)/theta "
+                 f"grows like (rho(A)/gamma1)^k and any finite R saturates in the end (in "
+                 f"exact arithmetic)")
+    elif lemma3:
+        w.append(lemma3 + ("" if rcl is None or rcl >= 1 else
+                           f"; gamma1 > rho(A) = {rcl:.6f} all the same, the closed loop's own "
+                           f"rate: (x - x*)/theta stays bounded and some finite R suffices "
+                           f"(Theorem 1 gives none)"))
     for name, half in (("x", hx), ("y", hy)):
         if not math.isfinite(half):
             w.append(f"Theorem 1 gives no finite quantizer range for {name} (gamma >= 1)")
@@ -89,8 +118,53 @@ def design(game: Game, graph: Graph, algo: Algorithm) -> Design:
     def Rmin(half: float) -> int | None:
         return math.ceil(half - 0.5) if math.isfinite(half) else None
 
-    return Design(N, h_bound, H_norm, mu, l, Hbar.tolist(), rho, g1, (rho, 1.0), gamma, C_gamma,
-                  C, hx, hy, Rmin(hx), Rmin(hy), algo.R, w)
+    return Design(N, h_bound, H_norm, mu, l, Hbar.tolist(), rho, rcl, g1, (rho, 1.0), gamma,
+                  C_gamma, C, hx, hy, Rmin(hx), Rmin(hy), algo.R, w)
+
+
+def closed_loop(game: Game, graph: Graph,
+                algo: Algorithm) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A and c of the unquantized closed loop, DoS-free: z(k+1) = A z(k) + c.
+
+    The loop is players/unquantized.py's step: Algorithm 1 with exact decoders (x_hat = x,
+    y_hat = y) on a delivered round. z = Y.reshape(-1), z[i N + j] = Y[i, j]: Y[i, i] = x_i,
+    Y[i, j] = y_ij (j != i); y_jj is not a state, (6a)'s l = j term reads x_j (as Players and
+    players/reference.py do). Row by row, for the affine P_i = b_i + sum_j M_ij Y_ij:
+
+      (5)   x_i(k+1)  = x_i - delta (b_i + sum_j M_ij Y_ij)
+      (6a)  y_ij(k+1) = y_ij - h (sum_l a_il (Y_ij - Y_lj) + a_ij (Y_ij - x_j))
+                      = y_ij - h ((L (x) I + A0) z - A0 (1_N (x) x))_ij
+
+    With T (N x N^2) taking x out of z (x = T z, T[j, j N + j] = 1), E = T^T T (the x rows),
+    K z = (M o Y) 1 (K[i, i N + j] = M_ij) and the paper's S = L (x) I_N + A0,
+    A0 = diag(a_11 .. a_1N, a_21 .. a_NN):
+
+      A = T^T (T - delta K) + (I - E) (I - h (S - A0 (1_N (x) I_N) T)),   c = -delta T^T b.
+
+    Leader x_j enters y_ij twice (a_ij through l = j and a_ij itself): the y block of column j
+    is I - h (L_-j + diag(a_ij, i != j)), L_-j the Laplacian without row and column j: a
+    principal submatrix of the paper's S block j, so its eigenvalues lie within that block's
+    range (Cauchy interlacing) and its norm is at most ||H||, often below 1 when ||H|| is not.
+    """
+    N, a = game.n, graph.A
+    I = np.eye(N * N)
+    T = np.zeros((N, N * N))
+    T[np.arange(N), np.arange(N) * (N + 1)] = 1.0
+    K = (np.eye(N)[:, :, None] * game.M[:, None, :]).reshape(N, N * N)
+    A0 = np.diag(a.reshape(-1))
+    S = np.kron(graph.laplacian, np.eye(N)) + A0
+    lead = A0 @ np.kron(np.ones((N, 1)), np.eye(N)) @ T  # z -> A0 (1_N (x) x)
+    A: NDArray[np.float64] = T.T @ (T - algo.delta * K) + (I - T.T @ T) @ (
+        I - algo.h * (S - lead))
+    c: NDArray[np.float64] = -algo.delta * (T.T @ game.b)
+    return A, c
+
+
+def rho_closed_loop(game: Game, graph: Graph, algo: Algorithm) -> float:
+    """rho(A): the unquantized closed loop converges from every state iff it is < 1, at
+    this rate per delivered round. rho(Hbar) >= rho(A): Lemma 3's proof bounds the same loop
+    through norms ((28)-(34) hold for it, its y blocks having norm <= ||H||)."""
+    return float(np.abs(np.linalg.eigvals(closed_loop(game, graph, algo)[0])).max())
 
 
 def _norms(graph: Graph, h: float) -> tuple[float, ...]:

@@ -6,11 +6,36 @@ instead of their decoded estimates: no encoders, no theta, no saturation.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
+import numpy.typing as npt
 
 from .game import Game
 from .graph import Graph
 from .player import Algorithm
+
+Floats = npt.NDArray[np.float64]
+
+
+def stepper(game: Game, graph: Graph, algo: Algorithm) -> Callable[[Floats], Floats]:
+    """One delivered round (k not in H_q) of (5)-(6) with exact values: Y(k) -> Y(k+1).
+
+    Y[i] is player i's vector: Y[i, i] = x_i, Y[i, j] = y_ij, the layout of players.Players.
+    For an affine game this is z(k+1) = A z(k) + c on z = Y.reshape(-1): players.design's
+    closed_loop() builds A and c from these lines (tests/test_design.py checks they agree).
+    """
+    A, L = graph.A, graph.laplacian
+    own = np.eye(game.n, dtype=bool)
+
+    def step(Y: Floats) -> Floats:
+        grad = game.b + (game.M * Y).sum(axis=1)  # df_i/dx_i(x_i, y_-i), eq. (5)
+        # sum_l a_il (y_ij - y_lj) + a_ij (y_ij - x_j)   (eq. (6a), exact values)
+        cons = L @ Y + A * (Y - np.diag(Y)[None, :])
+        new: Floats = np.where(own, Y - algo.delta * grad[:, None], Y - algo.h * cons)
+        return new
+
+    return step
 
 
 def unquantized(game: Game, graph: Graph, algo: Algorithm, delivered: np.ndarray) -> np.ndarray:
@@ -19,17 +44,14 @@ def unquantized(game: Game, graph: Graph, algo: Algorithm, delivered: np.ndarray
     Y[i] is player i's vector: Y[i, i] = x_i, Y[i, j] = y_ij, the layout of players.Players.
     """
     n = game.n
-    A, L = graph.A, graph.laplacian
     own = np.eye(n, dtype=bool)
+    step = stepper(game, graph, algo)
     Y = np.zeros((n, n))
     Y[own] = game.x0
     xs = np.empty((len(delivered) + 1, n))
     xs[0] = game.x0
     for k, ok in enumerate(delivered):
         if ok:  # k not in H_q; under DoS u = 0 and sigma = 0: everything holds
-            grad = game.b + (game.M * Y).sum(axis=1)  # df_i/dx_i(x_i, y_-i), eq. (5)
-            # sum_l a_il (y_ij - y_lj) + a_ij (y_ij - x_j)   (eq. (6a), exact values)
-            cons = L @ Y + A * (Y - np.diag(Y)[None, :])
-            Y = np.where(own, Y - algo.delta * grad[:, None], Y - algo.h * cons)
+            Y = step(Y)
         xs[k + 1] = Y[own]
     return xs

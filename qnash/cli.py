@@ -24,7 +24,7 @@ from .cli_common import (
     interrupt,
     one_line,
 )
-from .config import MAX_ROUNDS, Config, load
+from .config import MAX_ROUNDS, Config, ConfigError, load
 from .errors import INTERRUPTED, QnashError
 
 app = typer.Typer(
@@ -134,6 +134,75 @@ def simulate(config: ConfigArg, rounds: RoundsOpt = None, json: JsonOpt = False,
         return output.emit_json(res)
     _print_summary(f"simulate {config}", res)
 
+
+
+@app.command()
+def sweep(config: ConfigArg,
+          grid: Annotated[list[str], typer.Option(
+              "--grid", help="KEY=V1,V2,... (TOML values, as --set takes them) or "
+              "KEY=START:STOP:STEP (STOP included). Repeatable: the cartesian product.")],
+          out: Annotated[Path, typer.Option("--out", help="The rows: FILE.csv, flushed as each "
+                                            "point finishes (or FILE.parquet, with pyarrow).")],
+          zipped: Annotated[bool, typer.Option("--zip", help="Pair the grids element-wise "
+                                               "instead of their product.")] = False,
+          seeds: Annotated[Optional[int], typer.Option(
+              "--seeds", min=1, max=10_000, help="Run each point with dos.seed = 0..N-1 "
+              "(where its schedule is random).")] = None,
+          workers: Annotated[Optional[int], typer.Option(
+              "--workers", min=1, max=1024, help="Local worker processes (default: this "
+              "machine's cores).")] = None,
+          dask: Annotated[Optional[str], typer.Option(
+              "--dask", help="Send the points to this Dask distributed scheduler "
+              "(tcp://HOST:8786; pip install 'qnash[dask]'; its workers need qnash).")] = None,
+          plot_dir: Annotated[Optional[Path], typer.Option(
+              "--plot", help="Draw error_final against one swept key, or a heatmap of two "
+              "(with Theorem 1's boundary for DoS keys): DIR/error_final.png and the CSV "
+              "it was drawn from.")] = None,
+          rounds: RoundsOpt = None, json: JsonOpt = False, sets: SetOpt = None,
+          force: ForceOpt = False) -> None:
+    """Simulate CONFIG at every point of a grid of overrides; one row per run.
+
+    Each point is a `simulate` of CONFIG with the point's values set as --set would set
+    them (a bad value is a row with `error`; the sweep goes on and exits 1 at the end).
+    Ctrl-C keeps the rows done so far and exits 130."""
+    import time
+
+    from qnash.coordinator import sweep as sw
+
+    from .progress import Progress
+
+    base = _load(config, sets)
+    try:
+        grids = [sw.parse_grid(g) for g in grid]
+        pts = sw.points(grids, zipped)
+    except ConfigError as e:
+        fail(f"qnash sweep: {e}")
+    ts = sw.tasks(base.text, str(config), pts, seeds, rounds, base)
+    _check_out("sweep", out, config, force)
+    t0 = time.monotonic()
+    n = workers or os.cpu_count() or 1
+    try:
+        with Progress("sweep", len(ts), min_total=1) as bar:
+            rows = sw.sweep(ts, out, sw.columns(grids), n, dask, progress=bar.update)
+    except KeyboardInterrupt:
+        sys.stderr.write(f"qnash sweep: interrupted; the rows done so far are in {out}\n")
+        raise typer.Exit(130) from None
+    except ConfigError as e:
+        fail(f"qnash sweep: {e}")
+    failed = [r for r in rows if r.get("error")]
+    drawn = sw.plot(rows, grids, plot_dir) if plot_dir else []
+    res = {"points": len(pts), "runs": len(ts), "rows": len(rows), "failed": len(failed),
+           "diverged": sum(1 for r in rows if r.get("diverged")), "out": str(out),
+           "plot": [str(p) for p in drawn], "wall_s": time.monotonic() - t0,
+           "where": dask or f"{n} local worker(s)"}
+    if json:
+        output.emit_json(res)
+    else:
+        output.emit_table(f"sweep {config}", [(k, v) for k, v in res.items()])
+    if failed:
+        sys.stderr.write(f"qnash sweep: {len(failed)} of {len(ts)} run(s) failed (their "
+                         f"`error` column says why; first: {failed[0]['error']})\n")
+        raise typer.Exit(1)
 
 ModeOpt = Annotated[bool, typer.Option("--realtime/--lockstep", help="Tick every Delta "
                                        "wall-clock seconds, or run rounds back to back (default).")]

@@ -1,0 +1,327 @@
+"""Sweeps: `simulate` over a grid of overrides, on this machine's cores or a Dask cluster.
+
+A point is a set of overrides of one config (the `--set` machinery of qnash.config, so a
+point is validated exactly like a file); each point is one simulate (never the emulation)
+and one row: its index, the swept values, the seed, every summary field but the timings
+(a row is a pure function of the config, so a local and a Dask sweep give the same rows),
+and the schedule's Theorem 1 figures. A point whose overrides make a bad config is a row
+with `error`; a run that diverges is a row too (`diverged`, its error_final inf): that is
+a finding, not a failure.
+"""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import json
+import math
+import signal
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from decimal import Decimal, InvalidOperation
+from pathlib import Path
+from typing import Any
+
+from qnash.config import Config, ConfigError, Diverged, Override, parse, parse_set
+
+# the summary fields of a row, in order (wall_s and rounds_per_s are left out: timings)
+SUMMARY = ("rounds", "successful_rounds", "error_final", "x_final", "x_star", "theta_final",
+           "first_round_below", "max_abs_q_x", "max_abs_q_y", "q_x_range", "q_y_range",
+           "saturations", "saturations_delivered", "bits_per_round")
+SCHEDULE = ("jammed_rounds", "transitions", "resilience", "within_bound")
+
+
+class SweepError(ConfigError):
+    """A bad --grid, --zip or --seeds: one line, exit 2."""
+
+
+@dataclass(frozen=True)
+class Grid:
+    key: str
+    values: tuple[Any, ...]
+    given: str
+
+
+def _split(text: str) -> list[str]:
+    """V1,V2,... split at the commas outside brackets, braces and quotes."""
+    out, depth, quote, cur = [], 0, "", ""
+    for ch in text:
+        if quote:
+            quote = "" if ch == quote else quote
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            out.append(cur)
+            cur = ""
+            continue
+        cur += ch
+    return [*out, cur]
+
+
+def _range(spec: str, given: str) -> list[str]:
+    """START:STOP:STEP, STOP included when the steps land on it (decimal arithmetic: 0.1
+    steps give 0.3, not 0.30000000000000004)."""
+    try:
+        start, stop, step = (Decimal(p.strip()) for p in spec.split(":"))
+    except (ValueError, InvalidOperation):
+        raise SweepError(f"--grid {given}: START:STOP:STEP must be three numbers") from None
+    if step == 0 or (stop - start) / step < 0:
+        raise SweepError(f"--grid {given}: STEP must go from START towards STOP")
+    count = int((stop - start) / step) + 1
+    if count > 100_000:
+        raise SweepError(f"--grid {given}: {count} values; at most 100000")
+    return [str(start + i * step) for i in range(count)]
+
+
+def parse_grid(given: str) -> Grid:
+    """KEY=V1,V2,... (each a TOML value, as --set takes it) or KEY=START:STOP:STEP."""
+    key, eq, spec = given.partition("=")
+    if not eq or not key.strip() or not spec.strip():
+        raise SweepError(f"--grid {given!r}: expected KEY=V1,V2,... or KEY=START:STOP:STEP")
+    raw = _range(spec, given) if spec.count(":") == 2 and "[" not in spec else _split(spec)
+    values = tuple(parse_set(f"{key.strip()}={v.strip()}").value for v in raw)
+    return Grid(key.strip(), values, given)
+
+
+def points(grids: Sequence[Grid], zipped: bool = False) -> list[dict[str, Any]]:
+    """The cartesian product of the grids, or with zipped their element-wise pairing."""
+    if len({g.key for g in grids}) < len(grids):
+        raise SweepError("--grid: a key is given twice")
+    if zipped:
+        if len({len(g.values) for g in grids}) > 1:
+            raise SweepError("--zip: the grids must have as many values each, got "
+                             + ", ".join(f"{g.key}: {len(g.values)}" for g in grids))
+        combos: Iterable[tuple[Any, ...]] = zip(*(g.values for g in grids))
+    else:
+        combos = itertools.product(*(g.values for g in grids))
+    return [dict(zip((g.key for g in grids), c)) for c in combos]
+
+
+@dataclass(frozen=True)
+class Task:
+    """One row to compute: everything a worker needs (picklable, small)."""
+    index: int
+    text: str
+    where: str
+    point: tuple[tuple[str, Any], ...]
+    seed: int | None
+    rounds: int | None
+
+
+def tasks(text: str, where: str, pts: Sequence[dict[str, Any]], seeds: int | None,
+          rounds: int | None, base: Config) -> list[Task]:
+    """With seeds, each point runs with dos.seed = 0..seeds-1 where its schedule is random
+    (the point's own dos.kind, after its overrides)."""
+    out = []
+    for p in pts:
+        kind = p.get("dos.kind", base.dos.get("kind", "none"))
+        for seed in (range(seeds) if seeds and kind == "random" else [None]):
+            out.append(Task(len(out), text, where, tuple(p.items()), seed, rounds))
+    return out
+
+
+def run(task: Task) -> dict[str, Any]:
+    """One row (a worker's job: imports here, so a Dask worker needs qnash and nothing else)."""
+    import numpy as np
+
+    from qnash.jammer.dos import stats
+
+    from .simulate import simulate
+
+    row: dict[str, Any] = {"point": task.index, **dict(task.point), "seed": task.seed}
+    sets = [Override(tuple(k.split(".")), v, f"{k}={v!r}") for k, v in task.point]
+    if task.seed is not None:
+        sets.append(Override(("dos", "seed"), task.seed, f"dos.seed={task.seed}"))
+    try:
+        cfg = parse(task.text, task.where, sets)
+    except ConfigError as e:
+        return {**row, "error": str(e)}
+    rounds = task.rounds or cfg.rounds
+    row["seed"] = cfg.dos.get("seed")
+    s = stats(cfg.schedule, rounds * cfg.Delta, cfg.Delta)
+    row.update(jammed_rounds=int(cfg.jammed(rounds).sum()), transitions=s.transitions,
+               resilience=s.resilience, within_bound=s.within_bound)
+    try:
+        with np.errstate(all="ignore"):
+            res = simulate(cfg, rounds)
+    except Diverged as e:
+        return {**row, "rounds": rounds, "error_final": math.inf, "diverged": str(e)}
+    row.update({k: res[k] for k in SUMMARY})
+    return row
+
+
+def columns(grids: Sequence[Grid]) -> list[str]:
+    return ["point", *(g.key for g in grids), "seed", *SUMMARY, *SCHEDULE, "diverged", "error"]
+
+
+def cell(v: Any) -> Any:
+    """A CSV cell: lists and dicts as JSON, None as empty."""
+    if v is None:
+        return ""
+    if isinstance(v, (list, dict)):
+        return json.dumps(v)
+    return v
+
+
+def _quiet() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+
+
+def local(ts: Sequence[Task], workers: int) -> Iterator[dict[str, Any]]:
+    """Rows as they finish, from a pool of worker processes (spawned: no thread of ours is
+    forked). On an exception in the consumer (Ctrl-C) the pool is terminated."""
+    import multiprocessing
+
+    if workers <= 1:
+        yield from map(run, ts)
+        return
+    pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_quiet)
+    try:
+        yield from pool.imap_unordered(run, ts)
+        pool.close()
+    except BaseException:
+        pool.terminate()
+        raise
+    finally:
+        pool.join()
+
+
+def on_dask(ts: Sequence[Task], address: str) -> Iterator[dict[str, Any]]:
+    """Rows as they finish, from an existing Dask distributed scheduler (qnash[dask])."""
+    try:
+        from distributed import Client, as_completed
+    except ImportError:
+        raise SweepError("--dask needs dask.distributed: pip install 'qnash[dask]'") from None
+    try:
+        client = Client(address, timeout="10s")
+    except (OSError, TimeoutError) as e:
+        raise SweepError(f"--dask {address}: no scheduler there ({e})") from None
+    futures = client.map(run, ts, pure=False)
+    try:
+        for fut in as_completed(futures):
+            yield fut.result()
+    except BaseException:
+        client.cancel(futures)
+        raise
+    finally:
+        client.close()
+
+
+class Rows:
+    """The rows file: CSV, one row flushed as each point finishes; .parquet (pyarrow) is
+    written at the end from rows kept meanwhile in FILE.partial.csv."""
+
+    def __init__(self, out: Path, cols: list[str]):
+        self.out, self.cols, self.rows = out, cols, []
+        self.parquet = out.suffix == ".parquet"
+        if self.parquet:
+            try:
+                import pyarrow  # noqa: F401
+            except ImportError:
+                raise SweepError(f"--out {out}: a .parquet file needs pyarrow "
+                                 "(pip install pyarrow); or give a .csv name") from None
+        self.csv_path = out.with_name(out.name + ".partial.csv") if self.parquet else out
+        self._f = open(self.csv_path, "w", newline="")
+        self._w = csv.DictWriter(self._f, cols, extrasaction="ignore")
+        self._w.writeheader()
+
+    def add(self, row: dict[str, Any]) -> None:
+        self.rows.append(row)
+        self._w.writerow({k: cell(row.get(k)) for k in self.cols})
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()
+        if self.parquet:
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+
+            table = pa.table({k: [cell(r.get(k)) if isinstance(r.get(k), (list, dict))
+                                  else r.get(k) for r in self.rows] for k in self.cols})
+            pq.write_table(table, self.out)
+            self.csv_path.unlink()
+
+
+def sweep(ts: Sequence[Task], out: Path, cols: list[str], workers: int,
+          dask: str | None = None, progress: Callable[[int], None] | None = None) -> list[dict]:
+    """Every task's row into `out`, in the order they finish; the rows."""
+    rows = Rows(out, cols)
+    try:
+        for n, row in enumerate(on_dask(ts, dask) if dask else local(ts, workers), start=1):
+            rows.add(row)
+            if progress is not None:
+                progress(n)
+    finally:
+        rows.close()
+    return rows.rows
+
+
+def plot(rows: Sequence[dict[str, Any]], grids: Sequence[Grid], where: Path) -> list[Path]:
+    """One swept key: error_final (log) against it (every seed a dot, the median a line).
+    Two: a heatmap of log10 error_final (median over seeds), with Theorem 1's boundary
+    (resilience = 1) drawn where both keys are DoS parameters. PNG, and the CSV it was
+    drawn from. Points that failed are left out."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    if not 1 <= len(grids) <= 2:
+        raise SweepError(f"--plot: draws one or two swept keys, not {len(grids)}")
+    where.mkdir(parents=True, exist_ok=True)
+    ok = [r for r in rows if not r.get("error")]
+    keys = [g.key for g in grids]
+    by: dict[tuple, list[dict]] = {}
+    for r in ok:
+        by.setdefault(tuple(r[k] for k in keys), []).append(r)
+
+    def med(rs: list[dict], f: str) -> float:
+        return float(np.median([float(r[f]) for r in rs]))
+    table = [{**dict(zip(keys, p)), "error_final_median": med(rs, "error_final"),
+              "resilience": med(rs, "resilience"), "runs": len(rs)} for p, rs in by.items()]
+    data = where / "sweep-plot.csv"
+    with open(data, "w", newline="") as f:
+        w = csv.DictWriter(f, [*keys, "error_final_median", "resilience", "runs"])
+        w.writeheader()
+        w.writerows(table)
+    fig, ax = plt.subplots(figsize=(6.4, 4.4), dpi=120)
+    if len(keys) == 1:
+        xs = [float(r[keys[0]]) for r in ok]
+        ax.scatter(xs, [max(float(r["error_final"]), 1e-300) for r in ok], s=10, alpha=0.5,
+                   label="each run")
+        line = sorted((float(t[keys[0]]), t["error_final_median"]) for t in table)
+        ax.plot(*zip(*line), "-o", ms=3, label="median") if line else None
+        ax.set_yscale("log")
+        ax.set_xlabel(keys[0])
+        ax.set_ylabel("‖x − x*‖ at the end")
+        ax.legend()
+    else:
+        a, b = (sorted({float(t[k]) for t in table}) for k in keys)
+        Z = np.full((len(b), len(a)), np.nan)
+        Rz = np.full((len(b), len(a)), np.nan)
+        for t in table:
+            j, i = a.index(float(t[keys[0]])), b.index(float(t[keys[1]]))
+            e = t["error_final_median"]
+            Z[i, j] = math.log10(e) if 0 < e < math.inf else (np.nan if e == 0 else 300)
+            Rz[i, j] = t["resilience"]
+        # float64's floor for x - x* is ~1e-13: below it the colours would say nothing
+        im = ax.pcolormesh(a, b, np.clip(Z, -13, 3), shading="nearest", cmap="viridis")
+        fig.colorbar(im, ax=ax, label="log10 ‖x − x*‖ at the end (median)")
+        if all(k.startswith("dos.") for k in keys) and len(a) > 1 and len(b) > 1:
+            cs = ax.contour(a, b, Rz, levels=[1.0], colors="red", linewidths=1.5)
+            ax.clabel(cs, fmt={1.0: "1/T + Δ/τ_D = 1"}, fontsize=7)
+            ax.plot([], [], color="red", label="Theorem 1's bound (converges to its left)")
+            ax.legend(loc="upper left", fontsize=7)
+        ax.set_xlabel(keys[0])
+        ax.set_ylabel(keys[1])
+    ax.set_title(f"{len(ok)} runs")
+    fig.tight_layout()
+    png = where / "error_final.png"
+    fig.savefig(png)
+    plt.close(fig)
+    return [png, data]
