@@ -56,22 +56,6 @@ class Gap(TypedDict):
     first_rounds: list[int]
 
 
-class Figures(TypedDict):
-    """A player's final figures, as in its wire.State (NaN and 0 when it never came)."""
-
-    x: float
-    theta: float
-    successes: int
-    max_abs_q_x: int
-    max_abs_q_y: int
-    saturations: int
-    q_x_min: int
-    q_x_max: int
-    q_y_min: int
-    q_y_max: int
-    saturations_delivered: int
-
-
 NONE_YET = (int(np.iinfo(np.int64).max), int(np.iinfo(np.int64).min))  # an empty [min, max]
 
 
@@ -434,11 +418,12 @@ class CoordinatorNode:
     def _summary(self, wall: float) -> dict[str, Any]:
         # a final state still missing after asking again: its figures are unknown (NaN,
         # null in JSON), and `lost` says so
-        nan: Figures = {"x": math.nan, "theta": math.nan, "successes": 0, "max_abs_q_x": 0,
-                        "max_abs_q_y": 0, "saturations": 0, "q_x_min": NONE_YET[0],
-                        "q_x_max": NONE_YET[1], "q_y_min": NONE_YET[0], "q_y_max": NONE_YET[1],
-                        "saturations_delivered": 0}
-        f = [self.finals.get(i, nan) for i in range(1, self.n + 1)]
+        def nan(i: int) -> wire.State:
+            return {"id": i, "k": -1, "x": math.nan, "theta": math.nan, "successes": 0,
+                    "max_abs_q_x": 0, "max_abs_q_y": 0, "saturations": 0,
+                    "q_x_min": NONE_YET[0], "q_x_max": NONE_YET[1], "q_y_min": NONE_YET[0],
+                    "q_y_max": NONE_YET[1], "saturations_delivered": 0}
+        f = [self.finals.get(i) or nan(i) for i in range(1, self.n + 1)]
         theta = {st["theta"] for st in self.finals.values()}
         if len(theta) > 1:
             raise CoordinatorError(f"theta is not synchronised across players: {sorted(theta)}")

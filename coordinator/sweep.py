@@ -69,11 +69,13 @@ def _range(spec: str, given: str) -> list[str]:
         start, stop, step = (Decimal(p.strip()) for p in spec.split(":"))
     except (ValueError, InvalidOperation):
         raise SweepError(f"--grid {given}: START:STOP:STEP must be three numbers") from None
+    if not all(d.is_finite() for d in (start, stop, step)):  # inf, nan: no count of steps
+        raise SweepError(f"--grid {given}: START:STOP:STEP must be three finite numbers")
     if step == 0 or (stop - start) / step < 0:
         raise SweepError(f"--grid {given}: STEP must go from START towards STOP")
+    if (stop - start) / step >= 100_000:  # before int(): 1e-300 steps would be 301 digits
+        raise SweepError(f"--grid {given}: more than 100000 values; at most 100000")
     count = int((stop - start) / step) + 1
-    if count > 100_000:
-        raise SweepError(f"--grid {given}: {count} values; at most 100000")
     return [str(start + i * step) for i in range(count)]
 
 
@@ -83,7 +85,10 @@ def parse_grid(given: str) -> Grid:
     if not eq or not key.strip() or not spec.strip():
         raise SweepError(f"--grid {given!r}: expected KEY=V1,V2,... or KEY=START:STOP:STEP")
     raw = _range(spec, given) if spec.count(":") == 2 and "[" not in spec else _split(spec)
-    values = tuple(parse_set(f"{key.strip()}={v.strip()}").value for v in raw)
+    try:
+        values = tuple(parse_set(f"{key.strip()}={v.strip()}").value for v in raw)
+    except ConfigError as e:  # parse_set's line names --set KEY=V: this one was --grid's
+        raise SweepError(f"--grid {given}: {str(e).removeprefix('--set ')}") from None
     return Grid(key.strip(), values, given)
 
 
@@ -124,6 +129,13 @@ def tasks(text: str, where: str, pts: Sequence[dict[str, Any]], seeds: int | Non
     return out
 
 
+def _toml(v: Any) -> str:
+    """A value as --set would take it (for the one line that names a bad point)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    return json.dumps(v) if isinstance(v, (str, list, dict)) else repr(v)
+
+
 def run(task: Task) -> dict[str, Any]:
     """One row (a worker's job: imports here, so a Dask worker needs qnash and nothing else)."""
     import numpy as np
@@ -133,7 +145,7 @@ def run(task: Task) -> dict[str, Any]:
     from .simulate import simulate
 
     row: dict[str, Any] = {"point": task.index, **dict(task.point), "seed": task.seed}
-    sets = [Override(tuple(k.split(".")), v, f"{k}={v!r}") for k, v in task.point]
+    sets = [Override(tuple(k.split(".")), v, f"{k}={_toml(v)}") for k, v in task.point]
     if task.seed is not None:
         sets.append(Override(("dos", "seed"), task.seed, f"dos.seed={task.seed}"))
     try:
@@ -191,15 +203,24 @@ def local(ts: Sequence[Task], workers: int) -> Iterator[dict[str, Any]]:
 
 
 def on_dask(ts: Sequence[Task], address: str) -> Iterator[dict[str, Any]]:
-    """Rows as they finish, from an existing Dask distributed scheduler (qnash[dask])."""
+    """Rows as they finish, from an existing Dask distributed scheduler (qnash[dask]).
+    Connects at the call (not a generator itself): no scheduler, no --out file made."""
     try:
-        from distributed import Client, as_completed
+        from distributed import Client
     except ImportError:
         raise SweepError("--dask needs dask.distributed: pip install 'qnash[dask]'") from None
     try:
         client = Client(address, timeout="10s")
     except (OSError, TimeoutError) as e:
         raise SweepError(f"--dask {address}: no scheduler there ({e})") from None
+    except ValueError as e:  # tcp://HOST without a port, a port that is no number
+        raise SweepError(f"--dask {address}: not a scheduler address ({e})") from None
+    return _dask_rows(client, ts)
+
+
+def _dask_rows(client: Any, ts: Sequence[Task]) -> Iterator[dict[str, Any]]:
+    from distributed import as_completed
+
     futures = client.map(run, ts, pure=False)
     try:
         for fut in as_completed(futures):
@@ -240,8 +261,15 @@ class Rows:
             import pyarrow as pa
             import pyarrow.parquet as pq
 
-            table = pa.table({k: [cell(r.get(k)) if isinstance(r.get(k), (list, dict))
-                                  else r.get(k) for r in self.rows] for k in self.cols})
+            def column(k: str) -> Any:
+                vs = [cell(r.get(k)) if isinstance(r.get(k), (list, dict)) else r.get(k)
+                      for r in self.rows]
+                try:
+                    return pa.array(vs)
+                except (pa.ArrowInvalid, pa.ArrowTypeError):  # mixed, say 0.4 and "x": text
+                    return pa.array([None if v is None else str(v) for v in vs])
+
+            table = pa.table({k: column(k) for k in self.cols})
             pq.write_table(table, self.out)
             self.csv_path.unlink()
 
@@ -249,13 +277,15 @@ class Rows:
 def sweep(ts: Sequence[Task], out: Path, cols: list[str], workers: int,
           dask: str | None = None, progress: Callable[[int], None] | None = None) -> list[dict]:
     """Every task's row into `out`, in the order they finish; the rows."""
+    found = on_dask(ts, dask) if dask else local(ts, workers)  # a bad --dask: before `out`
     rows = Rows(out, cols)
     try:
-        for n, row in enumerate(on_dask(ts, dask) if dask else local(ts, workers), start=1):
+        for n, row in enumerate(found, start=1):
             rows.add(row)
             if progress is not None:
                 progress(n)
     finally:
+        found.close()  # type: ignore[attr-defined]  # the pool or client, now (Ctrl-C)
         rows.close()
     return rows.rows
 

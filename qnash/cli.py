@@ -175,6 +175,10 @@ def sweep(config: ConfigArg,
     try:
         grids = [sw.parse_grid(g) for g in grid]
         pts = sw.points(grids, zipped)
+        if plot_dir is not None and not 1 <= len(grids) <= 2:
+            raise sw.SweepError(f"--plot draws one or two swept keys; {len(grids)} are swept")
+        if dask is not None and not dask.strip():
+            raise sw.SweepError("--dask: give the scheduler's address, e.g. tcp://HOST:8786")
     except ConfigError as e:
         fail(f"qnash sweep: {e}")
     ts = sw.tasks(base.text, str(config), pts, seeds, rounds, base)

@@ -15,6 +15,18 @@ def run_cli(*args, timeout=600, **kw) -> subprocess.CompletedProcess:
                           text=True, timeout=timeout, cwd=kw.pop("cwd", ROOT), **kw)
 
 
+def one_line_exit_2(r: subprocess.CompletedProcess, *needles: str) -> str:
+    """Bad input: exit code 2 and one line on stderr naming it (each needle in it), never a
+    traceback; the line."""
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert "Traceback" not in r.stderr
+    line = r.stderr.strip()
+    assert len(line.splitlines()) == 1, line
+    for n in needles:
+        assert n in line, line
+    return line
+
+
 def cli_json(*args, **kw) -> dict:
     p = run_cli(*args, "--json", **kw)
     assert p.returncode == 0, p.stderr

@@ -1,17 +1,11 @@
 import pytest
 
-from tests.conftest import CONFIGS, run_cli
+from tests.conftest import CONFIGS, one_line_exit_2, run_cli
 
 
 def _fails(p, *needles, cmd="simulate"):
     r = run_cli(cmd, p)
-    assert r.returncode == 2, (r.stdout, r.stderr)
-    assert "Traceback" not in r.stderr
-    line = r.stderr.strip()
-    assert len(line.splitlines()) == 1, line
-    for n in needles:
-        assert n in line, line
-    return line
+    return one_line_exit_2(r, *needles)
 
 
 def test_missing_key(write_config):

@@ -15,7 +15,7 @@ import pytest
 
 from qnash.cli import main
 from qnash.config import Config, ConfigError, Override, apply, load, parse, parse_set
-from tests.conftest import CONFIGS, cli_json, run_cli
+from tests.conftest import CONFIGS, cli_json, one_line_exit_2, run_cli
 
 NODOS = CONFIGS / "paper-nodos.toml"
 PAPER = CONFIGS / "paper.toml"
@@ -194,13 +194,7 @@ def test_help_explains_set(capsys, cmd):
 
 def _fails(cmd, *args, needles=(), config=NODOS):
     r = run_cli(cmd, config, *args)
-    assert r.returncode == 2, (r.stdout, r.stderr)
-    assert "Traceback" not in r.stderr
-    line = r.stderr.strip()
-    assert len(line.splitlines()) == 1, line
-    for n in needles:
-        assert n in line, line
-    return line
+    return one_line_exit_2(r, *needles)
 
 
 @pytest.mark.parametrize("cmd, given, needles", [
