@@ -189,7 +189,8 @@ def sweep(config: ConfigArg,
         with Progress("sweep", len(ts), min_total=1) as bar:
             rows = sw.sweep(ts, out, sw.columns(grids), n, dask, progress=bar.update)
     except KeyboardInterrupt:
-        sys.stderr.write(f"qnash sweep: interrupted; the rows done so far are in {out}\n")
+        sys.stderr.write(f"qnash sweep: interrupted; the rows done so far are in {out}\n"
+                         if out.exists() else "qnash sweep: interrupted before any run\n")
         raise typer.Exit(130) from None
     except ConfigError as e:
         fail(f"qnash sweep: {e}")
