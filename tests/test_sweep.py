@@ -10,16 +10,13 @@ from __future__ import annotations
 
 import csv
 import errno
-import fcntl
 import json
 import os
-import pty
 import select
 import signal
 import struct
 import subprocess
 import sys
-import termios
 import time
 from pathlib import Path
 
@@ -30,7 +27,7 @@ from qnash.coordinator import sweep as sw
 from qnash.coordinator.simulate import simulate
 from qnash.jammer.dos import stats
 from tests.conftest import CONFIGS, ROOT, run_cli
-from tests.test_terminal import COLS, ROWS, Screen, _env, _reap
+from tests.test_terminal import Screen, _reap, spawn
 
 NODOS = CONFIGS / "paper-nodos.toml"
 PAPER = CONFIGS / "paper.toml"
@@ -445,15 +442,7 @@ def test_ctrl_c_at_a_terminal(tmp_path):
     and its workers); the screen keeps one line."""
     out = tmp_path / "rows.csv"
     argv = [sys.executable, "-m", "qnash", "sweep", *map(str, LONG), "--out", str(out)]
-    env = _env(None)
-    pid, fd = pty.fork()
-    if pid == 0:  # the child: nothing here may return into pytest
-        try:
-            os.chdir(ROOT)
-            os.execvpe(argv[0], argv, env)
-        finally:
-            os._exit(127)
-    fcntl.ioctl(fd, termios.TIOCSWINSZ, struct.pack("HHHH", ROWS, COLS, 0, 0))
+    pid, fd = spawn(argv)
     chunks: list[bytes] = []
     pressed = status = None
     deadline = time.monotonic() + 120

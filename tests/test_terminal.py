@@ -122,12 +122,9 @@ def _env(env: dict | None) -> dict:
     return e
 
 
-def at_terminal(argv, timeout: float, cwd=ROOT, env: dict | None = None) -> tuple[int, Screen]:
-    """Run argv with a pseudo-terminal as its stdin, stdout and stderr (and controlling
-    terminal); (exit code, what it wrote with the ANSI escapes stripped, whose .lines are
-    what is left on the screen). Past `timeout`
-    seconds the child is interrupted, then killed (by pid), and the test fails with what
-    was on the screen so far."""
+def spawn(argv, cwd=ROOT, env: dict | None = None) -> tuple[int, int]:
+    """argv on a new pseudo-terminal of ROWS x COLS (its stdin, stdout, stderr and
+    controlling terminal): (pid, the terminal's master fd)."""
     argv = [str(a) for a in argv]
     env = _env(env)
     pid, fd = pty.fork()
@@ -138,6 +135,16 @@ def at_terminal(argv, timeout: float, cwd=ROOT, env: dict | None = None) -> tupl
         finally:
             os._exit(127)
     fcntl.ioctl(fd, termios.TIOCSWINSZ, struct.pack("HHHH", ROWS, COLS, 0, 0))
+    return pid, fd
+
+
+def at_terminal(argv, timeout: float, cwd=ROOT, env: dict | None = None) -> tuple[int, Screen]:
+    """Run argv with a pseudo-terminal as its stdin, stdout and stderr (and controlling
+    terminal); (exit code, what it wrote with the ANSI escapes stripped, whose .lines are
+    what is left on the screen). Past `timeout`
+    seconds the child is interrupted, then killed (by pid), and the test fails with what
+    was on the screen so far."""
+    pid, fd = spawn(argv, cwd, env)
     chunks: list[bytes] = []
     deadline = time.monotonic() + timeout
     status = None
