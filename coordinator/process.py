@@ -192,9 +192,13 @@ class Loop:
 
     def _handle(self, msg: tuple[str, bytes]) -> None:
         node = self.node
-        while self._ticked:
-            node.on_ticked(*self._ticked.popleft())
+        self._take_ticks()
         self._publish(node.on_message(msg[0], msg[1], time.monotonic()))
+
+    def _take_ticks(self) -> None:
+        """The ticker's ticks so far, to the node (before anything they may have caused)."""
+        while self._ticked:
+            self.node.on_ticked(*self._ticked.popleft())
 
     def _drain(self) -> None:
         """Take in everything that has arrived, so that an answer covers every round the
@@ -237,15 +241,13 @@ class Loop:
                     ticker = self._spawn(self._ticker)
                 if node.phase is not Phase.RUNNING and ticker is not None and ticker.is_alive():
                     ticker.join()  # its last tick closes the last deadline
-                    while self._ticked:
-                        node.on_ticked(*self._ticked.popleft())
+                    self._take_ticks()
                 if progress and node.phase is Phase.RUNNING and time.monotonic() - t_prog > 0.2:
                     progress(node.closed + 1)
                     t_prog = time.monotonic()
             if ticker is not None:
                 ticker.join()
-            while self._ticked:
-                node.on_ticked(*self._ticked.popleft())
+            self._take_ticks()
             node.lateness = list(self.lateness)
             return node.result()
         finally:

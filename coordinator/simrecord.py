@@ -70,9 +70,8 @@ def record(cfg: Config, rounds: int, out: Path, run: str = "default",
                     team.step(j, q if delivered else None)
                     if delivered or j == 0:
                         rows.append((j, team.x))
-                    for i in range(1, n + 1):
-                        st = wire.decode_state(wire.state(i, j, *team.report(i - 1)))
-                        rec.record(state_keys[i - 1], "state", wire.state_record(st))
+                    for i, values in enumerate(team.reports(), start=1):
+                        rec.record(state_keys[i - 1], "state", wire.state_json(i, j, *values))
                 decisions[k:k + count] = code
                 if k // CHECK_EVERY != (k + count) // CHECK_EVERY and team.nonfinite() is not None:
                     raise _diverged(cfg, jammed, 0, k + count)

@@ -57,7 +57,7 @@ def summary(cfg: Config, rounds: int, x, theta: float, successes: int, max_q_x, 
         "successful_rounds": successes,
         "x_final": [float(v) for v in x],
         "x_star": [float(v) for v in x_star],
-        "error_final": math.hypot(*(x - x_star)),  # no overflow where x is finite
+        "error_final": error(x, x_star),
         "theta_final": float(theta),
         "max_abs_q_x": int(np.max(max_q_x)),
         "max_abs_q_y": int(np.max(max_q_y)),

@@ -25,8 +25,7 @@ from qnash.bus import open_bus
 from qnash.config import Config
 from qnash.errors import QnashError
 from qnash.output import Lines
-from qnash.runinfo import fetch
-from qnash.transport import Bus, check_absent, query, watch_coordinator
+from qnash.transport import Bus, check_absent, fetch, query, watch_coordinator
 from qnash.wire import STRETCH
 
 from .delivery import decision, deliveries

@@ -146,13 +146,12 @@ def closed_loop(game: Game, graph: Graph,
     principal submatrix of the paper's S block j, so its eigenvalues lie within that block's
     range (Cauchy interlacing) and its norm is at most ||H||, often below 1 when ||H|| is not.
     """
-    N, a = game.n, graph.A
+    N = game.n
     I = np.eye(N * N)
     T = np.zeros((N, N * N))
     T[np.arange(N), np.arange(N) * (N + 1)] = 1.0
     K = (np.eye(N)[:, :, None] * game.M[:, None, :]).reshape(N, N * N)
-    A0 = np.diag(a.reshape(-1))
-    S = np.kron(graph.laplacian, np.eye(N)) + A0
+    S, A0 = _S(graph)
     lead = A0 @ np.kron(np.ones((N, 1)), np.eye(N)) @ T  # z -> A0 (1_N (x) x)
     A: NDArray[np.float64] = T.T @ (T - algo.delta * K) + (I - T.T @ T) @ (
         I - algo.h * (S - lead))
@@ -167,12 +166,18 @@ def rho_closed_loop(game: Game, graph: Graph, algo: Algorithm) -> float:
     return float(np.abs(np.linalg.eigvals(closed_loop(game, graph, algo)[0])).max())
 
 
+def _S(graph: Graph) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The paper's S = L (x) I_N + A0 and A0 = diag(a_11 .. a_1N, a_21 .. a_NN)."""
+    A0 = np.diag(graph.A.reshape(-1))
+    return np.kron(graph.laplacian, np.eye(graph.n)) + A0, A0
+
+
 def _norms(graph: Graph, h: float) -> tuple[float, ...]:
     """||H||, ||S||, ||G||: S = L (x) I + A0 (A0 = diag(a_ij) at entry (i, j) of the stacked y),
     H = I - h S, G = I + h S."""
     N, A = graph.n, graph.A
     if N <= SVD_MAX_N:
-        S = np.kron(graph.laplacian, np.eye(N)) + np.diag(A.reshape(-1))
+        S = _S(graph)[0]
         H = np.eye(N * N) - h * S
         G = np.eye(N * N) + h * S
         return tuple(float(np.linalg.norm(m, 2)) for m in (H, S, G))

@@ -179,13 +179,19 @@ class Players:
         every encoding, also the repeats of a jammed stretch, which nobody receives)."""
         return (self._enc.sat - self._satj).sum(axis=1).astype(np.int64)  # type: ignore[no-any-return]
 
+    def reports(self) -> list[tuple[float, float, int, int, int, int, int, int, int, int, int]]:
+        """Every row's state as a state message carries it (wire.STATE_FIELDS after id and
+        k), the per-player figures computed once for all rows."""
+        x, mqx, mqy, sat = self.x, self.max_abs_q_x, self.max_abs_q_y, self.saturations
+        qx, qy, satd = self.q_x_range, self.q_y_range, self.saturations_delivered
+        theta, successes = float(self._theta), int(self._successes)
+        return [(float(x[p]), theta, successes, int(mqx[p]), int(mqy[p]), int(sat[p]),
+                 int(qx[p, 0]), int(qx[p, 1]), int(qy[p, 0]), int(qy[p, 1]), int(satd[p]))
+                for p in range(len(self.ids))]
+
     def report(self, p: int) -> tuple[float, float, int, int, int, int, int, int, int, int, int]:
-        """Row p's state as a state message carries it (wire.STATE_FIELDS after id and k)."""
-        qx, qy = self.q_x_range[p], self.q_y_range[p]
-        return (float(self.x[p]), float(self._theta), int(self._successes),
-                int(self.max_abs_q_x[p]), int(self.max_abs_q_y[p]), int(self.saturations[p]),
-                int(qx[0]), int(qx[1]), int(qy[0]), int(qy[1]),
-                int(self.saturations_delivered[p]))
+        """Row p's state as a state message carries it (see reports)."""
+        return self.reports()[p]
 
     def nonfinite(self) -> int | None:
         """The id of the first held player whose state (x_i, y_ij) is not finite, else None:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import threading
 import time
+from dataclasses import dataclass
 from typing import Callable, Protocol
 
 from . import wire
@@ -94,15 +95,23 @@ class NoCoordinator(QnashError, RuntimeError):
     pass
 
 
-def fetch(bus: Bus, run: str, wait_s: float) -> tuple[Config, int, str]:
-    """Ask the coordinator for the run's config (config, rounds, mode), until it answers."""
+@dataclass(frozen=True)
+class RunInfo:
+    """What every process of a run learns from the coordinator's config queryable."""
+    cfg: Config
+    rounds: int
+    mode: str  # "lockstep" | "realtime"
+
+
+def fetch(bus: Bus, run: str, wait_s: float) -> RunInfo:
+    """Ask the coordinator for the run's config, retrying until it answers."""
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline:
         data = bus.ask(wire.key(run, "config"), timeout=1.0)
         if data is not None:
             try:
                 toml, rounds, mode = wire.decode_run(data)
-                return parse(toml, "the coordinator's config"), rounds, mode
+                return RunInfo(parse(toml, "the coordinator's config"), rounds, mode)
             except (wire.WireError, ConfigError) as e:
                 raise NoCoordinator(f"the coordinator of run {run!r} sent a bad config "
                                     f"({e})") from None

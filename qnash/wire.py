@@ -383,6 +383,14 @@ def state_record(st: State) -> bytes:
     return json.dumps(st).encode()
 
 
+def state_json(i: int, k: int, x: SupportsFloat, theta: SupportsFloat,
+               *rest: SupportsInt) -> bytes:
+    """What the recorder writes on receiving state(i, k, ...): the same bytes as
+    state_record(decode_state(state(i, k, ...))), without the round trip (the simulator's
+    recording and the verifier's expectation)."""
+    return state_record(cast(State, dict(zip(STATE_FIELDS, [int(i), *_values(k, x, theta, rest)]))))
+
+
 def decode_state_record(data: bytes) -> dict[str, Any]:
     """A recorded state: a dict of STATE_FIELDS (WireError otherwise). Only "id" and "k" are
     checked (ints): the others are whatever the JSON holds."""

@@ -74,8 +74,8 @@ def test_roles_on_a_memory_bus_fetch_query_and_refuse_a_second_holder():
     c, p = net.bus(), net.bus()
     cfg = load(CONFIGS / "paper-nodos.toml")
     c.answer(wire.key("r", "config"), wire.run_info(cfg.text, 7, "lockstep"))
-    got, rounds, mode = fetch(p, "r", 2.0)
-    assert (got.text, rounds, mode) == (cfg.text, 7, "lockstep")
+    info = fetch(p, "r", 2.0)
+    assert (info.cfg.text, info.rounds, info.mode) == (cfg.text, 7, "lockstep")
     c.answer(wire.last_key("r"), b"last")
     assert query(p, wire.last_key("r"), 2.0) == b"last"
     c.token(wire.key("r", "alive", "player", 2))

@@ -130,7 +130,7 @@ def _replay(trace: Trace, cfg: Config) -> dict:
             team.step(k, q if delivered else None)
             if delivered or k == 0:  # x moves only then: first_round_below's rows
                 rows.append((k, team.x))
-            _compare(k, "state", r.state, {i: _state(team, i, k) for i in range(1, n + 1)}, gaps)
+            _compare(k, "state", r.state, _states(team, k), gaps)
         if gaps:
             what, who = gaps[0]
             if finished:
@@ -262,10 +262,9 @@ def _round_of(m: Msg, n: int, R: int) -> tuple[int, int | None]:
     return k, i
 
 
-def _state(team: Players, i: int, k: int) -> bytes:
-    p = i - 1
-    st = wire.state(i, k, *team.report(p))
-    return wire.state_record(wire.decode_state(st))  # as the recorder writes it
+def _states(team: Players, k: int) -> dict[int, bytes]:
+    """Every player's state after round k, as the recorder writes it."""
+    return {i: wire.state_json(i, k, *v) for i, v in enumerate(team.reports(), start=1)}
 
 
 def _compare(k: int, kind: str, got: dict[int, bytes], want: dict[int, bytes], gaps) -> None:
