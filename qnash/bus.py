@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -207,6 +208,10 @@ class ZenohBus:
         self.session = session
         self._keep: list[object] = []  # declared entities: undeclared when the session closes
         self._closed = False
+        # Calls from threads other than the loop's (the coordinator watch's linked(), a
+        # callback's put) against close(): a thread still inside zenoh while the process
+        # exits crashes it (SIGSEGV/SIGABRT as the runtime is torn down; tests/test_bus.py)
+        self._use = threading.Lock()
 
     @property
     def closed(self) -> bool:
@@ -221,7 +226,10 @@ class ZenohBus:
         return self.session.declare_publisher(key, **opts)
 
     def put(self, key: str, data: bytes) -> None:
-        self.session.put(key, data)
+        with self._use:
+            if self._closed:
+                raise BusError("the bus is closed")
+            self.session.put(key, data)
 
     def subscribe(self, keyexpr: str, capacity: int) -> _Inbox:
         sub = self.session.declare_subscriber(keyexpr, zenoh.handlers.FifoChannel(capacity))
@@ -257,7 +265,10 @@ class ZenohBus:
         return any(r.ok is not None for r in self.session.liveliness().get(key, timeout=2.0))
 
     def linked(self) -> bool:
-        return any(True for _ in self.session.info.routers_zid())
+        with self._use:
+            if self._closed:
+                raise BusError("the bus is closed")
+            return any(True for _ in self.session.info.routers_zid())
 
     def lost(self, why: str) -> None:
         """The loop blocks on a subscriber with no timeout: exit, in one line, code 3."""
@@ -266,7 +277,8 @@ class ZenohBus:
         os._exit(3)
 
     def close(self) -> None:
-        self._closed = True
+        with self._use:  # waits for a call under way; none starts after
+            self._closed = True
         self._keep.clear()
         self.session.close()  # type: ignore[no-untyped-call]  # unannotated in zenoh's stub
 

@@ -1,0 +1,35 @@
+"""The Zenoh transport's own contract: no thread is inside zenoh once the bus is closed.
+
+A player's coordinator watch calls bus.linked() every 0.2 s on its own thread; if it is
+inside zenoh while the process exits, the runtime's teardown kills the process (SIGSEGV or
+SIGABRT: a CI run lost a finished `qnash up` to player5's -11). Without the bus's lock this
+script dies in almost every run (58 of 60 measured)."""
+import subprocess
+import sys
+import textwrap
+
+SCRIPT = textwrap.dedent("""
+    import threading, time
+    from qnash.bus import BusError, ZenohBus, open_session
+    bus = ZenohBus(open_session(listen=["tcp/127.0.0.1:0"]))
+    def spin():  # the watch, without its sleep: always inside zenoh
+        while True:
+            try:
+                bus.linked()
+            except BusError:
+                return
+    threading.Thread(target=spin, daemon=True).start()
+    time.sleep(0.05)
+    bus.close()
+    try:
+        bus.put("qnash/test", b"")
+    except BusError:
+        print("closed")
+""")
+
+
+def test_a_thread_inside_zenoh_at_close_does_not_crash_the_exit():
+    for _ in range(8):
+        p = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True,
+                           timeout=60)
+        assert (p.returncode, p.stdout.strip()) == (0, "closed"), p.stderr[-2000:]
