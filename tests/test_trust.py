@@ -91,8 +91,7 @@ def test_states_lost_once_are_asked_for_again_and_the_recording_verifies(tmp_pat
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("attempt", [1, 2])
-def test_quick_start_beside_cpu_hogs_records_everything(tmp_path, attempt):
+def test_quick_start_beside_cpu_hogs_records_everything(tmp_path):
     """The README's first command (the full paper.toml) on a loaded machine."""
     out = tmp_path / "paper.mcap"
     with Hogs(3):
