@@ -26,7 +26,7 @@ from pathlib import Path
 
 from qnash import wire
 from qnash.bus import open_bus
-from qnash.config import Config
+from qnash.config import Config, game_origin
 from qnash.output import clean
 from qnash.recording import SUMMARY
 from qnash.transport import Bus
@@ -105,7 +105,8 @@ class Loop:
         self._ticked: deque = deque()  # (k, t_ns), from the ticker, before each publish
         self._asks: deque = deque()  # (i, reply slot), from the history server
         self.lateness: list[float] = []  # the ticker's
-        bus.answer(wire.key(run, "config"), wire.run_info(node.cfg.text, rounds, node.mode))
+        bus.answer(wire.key(run, "config"), wire.run_info(node.cfg.text, rounds, node.mode,
+                                                           game_origin(node.cfg)))
         # restarts ask what was recorded: the last round on this loop, a player's history
         # on a thread of its own (bounded: a ring drops a burst beyond 16)
         self.queries = bus.questions(wire.last_key(run), 256)

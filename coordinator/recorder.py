@@ -14,7 +14,7 @@ from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
 
-from qnash.config import Config
+from qnash.config import Config, game_origin
 from qnash.errors import QnashError
 from qnash.recording import CONFIG, DOS, SCHEMAS
 
@@ -46,6 +46,8 @@ class Recorder:
         self._w.add_metadata(CONFIG, {
             "toml": cfg.text, "rounds": str(rounds), "mode": mode, "run": run,
             "Delta": repr(cfg.Delta), "seed": str(cfg.dos.get("seed")),
+            # a python game: where its path is relative to, and its source's digest
+            **{f"game_{k}": v for k, v in (game_origin(cfg) or {}).items()},
         })
         self._w.add_metadata(DOS, {"intervals": json.dumps(cfg.schedule.intervals()),
                                            "kind": str(cfg.dos.get("kind", "none"))})

@@ -160,7 +160,7 @@ def run_jammer(run: str = "default", connect: list[str] | None = None,
                bus: Bus | None = None) -> int:
     """The medium on its own Zenoh session (or on `bus`), until the coordinator says stop."""
     with bus or open_bus(connect=connect, user_config=zenoh_config, wait_s=wait_s) as b:
-        info = fetch(b, run, wait_s)
+        info = fetch(b, run, wait_s, who="jammer")
         check_absent(b, run, "jammer", "the jammer")
         medium = Medium(info.cfg, info.rounds, run, info.mode == "realtime")
         n = medium.n

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .game import Game
+from .game import Game, PythonGame
 from .graph import Graph
 from .player import Algorithm
 
@@ -38,16 +38,19 @@ class Design:
     R_y_bound: int | None  # smallest R satisfying (37)
     R: int
     warnings: list[str] = field(default_factory=list)
+    x_star_residual: float | None = None  # a python game: ||P(x*)||_2 of the numerical x*
 
     def json(self) -> dict[str, Any]:
         keys = ("n", "h_bound", "H_norm", "mu", "l", "rho_Hbar", "rho_closed_loop", "gamma1", "C",
                 "R_x_bound", "R_y_bound", "warnings", "gamma", "C_gamma", "half_range_x",
-                "half_range_y", "R")
+                "half_range_y", "R", "x_star_residual")
         return {k: getattr(self, k) for k in keys} | {"gamma1_range": list(self.gamma1_range)}
 
 
-def design(game: Game, graph: Graph, algo: Algorithm) -> Design:
+def design(game: Game | PythonGame, graph: Graph, algo: Algorithm) -> Design:
     N, A, h, delta, g1 = game.n, graph.A, algo.h, algo.delta, algo.gamma1
+    # a python game: mu, l given or sampled (PythonGame), rho(A) of its linearization at x*
+    lin = game.linearized() if isinstance(game, PythonGame) else game
     deg = A.sum(axis=1)
     h_bound = float(1.0 / (deg[:, None] + A).max())
     H_norm, S_norm, G_norm = _norms(graph, h)
@@ -71,9 +74,9 @@ def design(game: Game, graph: Graph, algo: Algorithm) -> Design:
     hx = N / (2 * g1) + (1 + math.sqrt(N)) * delta * l * C  # (36)
     hy = N * G_norm / (2 * g1) + h * A0_norm * N / (2 * g1) + h * S_norm * C  # (37)
 
-    rcl = rho_closed_loop(game, graph, algo) if N <= CLOSED_LOOP_MAX_N else None
+    rcl = rho_closed_loop(lin, graph, algo) if N <= CLOSED_LOOP_MAX_N else None
     # rho(A) decides where the paper's sufficient conditions say nothing (README: design)
-    w = []
+    w = _python_warnings(game) if isinstance(game, PythonGame) else []
     if h >= h_bound:
         head = f"h = {h:g} exceeds Lemma 2's sufficient bound {_frac(h_bound)}"
         if H_norm < 1:
@@ -119,7 +122,27 @@ def design(game: Game, graph: Graph, algo: Algorithm) -> Design:
         return math.ceil(half - 0.5) if math.isfinite(half) else None
 
     return Design(N, h_bound, H_norm, mu, l, Hbar.tolist(), rho, rcl, g1, (rho, 1.0), gamma,
-                  C_gamma, C, hx, hy, Rmin(hx), Rmin(hy), algo.R, w)
+                  C_gamma, C, hx, hy, Rmin(hx), Rmin(hy), algo.R, w,
+                  game.x_star_residual if isinstance(game, PythonGame) else None)
+
+
+def _python_warnings(game: PythonGame) -> list[str]:
+    """What is only estimated about a python game: x* (numerical) and mu, l (sampled)."""
+    where = ("around x* and in [game].box" if game.box is not None
+             else "around x* (no [game].box given)")
+    w = []
+    for name, est, what in (("mu", game.estimates[0], "min lambda_min(sym dP/dx)"),
+                            ("l", game.estimates[1], "max ||dP/dx||_2")):
+        if not est.given:
+            w.append(f"{name} = {est.value:.6g} is estimated ({what} over Jacobians sampled by "
+                     f"finite differences {where}), not a guarantee: give [game].{name} if you "
+                     f"know it")
+        elif (est.value > est.sampled) if name == "mu" else (est.value < est.sampled):
+            w.append(f"[game].{name} = {est.value:g} is contradicted by the samples: "
+                     f"{what} = {est.sampled:.6g} {where}")
+    w.append(f"rho(A) is the closed loop linearized at x* (found numerically, ||P(x*)|| = "
+             f"{game.x_star_residual:.3g}): a local rate, not a global one")
+    return w
 
 
 def closed_loop(game: Game, graph: Graph,

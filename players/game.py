@@ -1,12 +1,17 @@
-"""Games with an affine pseudo-gradient P(x) = M x + b (Section II)."""
+"""Games (Section II): an affine pseudo-gradient P(x) = M x + b (`Game`), or the user's own
+Python (`PythonGame`, README "Games")."""
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from qnash.errors import BAD_INPUT, QnashError
 
 
 @dataclass(frozen=True)
@@ -51,3 +56,226 @@ class Game:
     @classmethod
     def quadratic(cls, M: ArrayLike, b: ArrayLike, x0: ArrayLike) -> "Game":
         return cls(np.asarray(M, float), np.asarray(b, float), np.asarray(x0, float))
+
+
+class GameError(QnashError, ValueError, exit_code=BAD_INPUT):
+    """A python game's gradient failed (raised, or returned what is not a finite float):
+    one line naming the player and the round, exit code 2 (the run is a pure function of
+    the config: it would fail again)."""
+
+
+# x*: Newton on P(x) = 0 (central-difference Jacobian, halving the step until ||P|| drops),
+# until ||P(x)||_2 <= X_STAR_TOL (1 + ||P(x0)||_2); a game whose P cannot be brought below
+# X_STAR_ACCEPT so is refused. The residual reached is reported (design: x_star_residual).
+X_STAR_TOL, X_STAR_ACCEPT, X_STAR_ITERATIONS = 1e-13, 1e-8, 200
+SAMPLES_NEAR, SAMPLES_BOX = 16, 48  # Jacobians sampled around x* and in [game].box
+MONOTONE_MIN = 1e-9  # lambda_min(sym J) at a sampled point must exceed this (FD noise ~1e-7 |J|)
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A constant of Assumptions 1-2 for a python game: the config's, or sampled."""
+
+    value: float
+    sampled: float  # what the samples give: min lambda_min(sym J) (mu), max ||J||_2 (l)
+    given: bool  # the config gave it (else it is the sample's: not a guarantee)
+
+
+class PythonGame:
+    """A game whose pseudo-gradient is the user's own Python (README "Games").
+
+    gradient(i, z, **params) -> float: df_i/dx_i at z (z[i] = x_i, z[j] = y_ij), i 0-based;
+    gradient_batch(i, Z, **params) -> P floats: the same for rows Z[p] of players i[p]
+    (int array). Players, players/reference.py and players/unquantized.py all evaluate the
+    pseudo-gradient through gradients() below, with the batch function when there is one
+    (a player process with a one-row batch): the same expression on the same bits, so that
+    a player process and the simulator agree bit for bit."""
+
+    def __init__(self, n: int, x0: ArrayLike, gradient: Callable[..., Any],
+                 gradient_batch: Callable[..., Any] | None, params: dict[str, Any],
+                 source: str, origin: dict[str, str], box: NDArray[np.float64] | None = None,
+                 mu: float | None = None, l: float | None = None) -> None:
+        self._n, self.x0 = n, np.asarray(x0, float)
+        self._f, self._fb, self.params = gradient, gradient_batch, dict(params)
+        self.source = source  # what the config names: "path ../games/cournot.py: gradient"
+        self.origin = origin  # {"base": dir relative paths resolve from, "digest": sha256}
+        self.box = box  # (N, 2) bounds the constants are sampled on, or None
+        self._all = np.arange(n)
+        self.x_star, self.x_star_residual = self._solve()
+        if gradient_batch is not None:
+            self._agree()
+        self._mu_l = self._constants(mu, l)
+
+    @property
+    def n(self) -> int:
+        return self._n
+
+    @property
+    def digest(self) -> str:
+        return self.origin["digest"]
+
+    @property
+    def mu(self) -> float:
+        return self._mu_l[0].value
+
+    @property
+    def l(self) -> float:
+        return self._mu_l[1].value
+
+    @property
+    def estimates(self) -> tuple[Estimate, Estimate]:
+        """(mu, l) and whether each was given or sampled (design warns on a sampled one)."""
+        return self._mu_l
+
+    def gradients(self, ids: NDArray[np.int64], Z: NDArray[np.float64],
+                  out: NDArray[np.float64] | None = None, k: int | None = None
+                  ) -> NDArray[np.float64]:
+        """df_i/dx_i at Z[p] for i = ids[p]: P finite floats (into out), else GameError naming
+        the player (1-based, as everywhere but in the user's function) and the round k."""
+        out = np.empty(len(ids)) if out is None else out
+        p = 0
+        try:
+            if self._fb is not None:
+                out[:] = self._batch(ids, Z)
+            else:
+                f = self._f
+                for p, i in enumerate(ids.tolist()):
+                    out[p] = f(i, Z[p], **self.params)
+        except GameError as e:
+            raise GameError(f"{self._where(k)}{e}") from None
+        except Exception as e:  # the user's code: any exception is the game's failure
+            if self._fb is not None:  # which row: each alone, in order (the first that fails)
+                p = next((q for q in range(len(ids)) 
+                          if not self._works(ids[q:q + 1], Z[q:q + 1])), 0)
+            hint = (" (i is 0-based: player 1 is i = 0)"
+                    if isinstance(e, (TypeError, IndexError)) else "")
+            raise GameError(f"{self._where(k)}the gradient of player {int(ids[p]) + 1} "
+                            f"({self.source}) raised {type(e).__name__}: {_one_line(e)}"
+                            f"{hint}") from None
+        bad = ~np.isfinite(out)
+        if bad.any():
+            p = int(np.flatnonzero(bad)[0])
+            raise GameError(f"{self._where(k)}the gradient of player {int(ids[p]) + 1} "
+                            f"({self.source}) returned {out[p]!r} at z = "
+                            f"{np.array2string(Z[p], precision=6, separator=', ')}")
+        return out
+
+    def P(self, x: ArrayLike) -> NDArray[np.float64]:
+        """The pseudo-gradient (eq. (2)) at the action profile x: every z = x."""
+        x = np.asarray(x, float)
+        return self.gradients(self._all, np.tile(x, (self._n, 1)))
+
+    def jacobian(self, x: ArrayLike) -> NDArray[np.float64]:
+        """dP/dx at x by central differences (steps 1e-6 (1 + |x_j|))."""
+        x = np.asarray(x, float)
+        J = np.empty((self._n, self._n))
+        for j in range(self._n):
+            e = np.zeros(self._n)
+            e[j] = 1e-6 * (1 + abs(x[j]))
+            J[:, j] = (self.P(x + e) - self.P(x - e)) / (2 * e[j])
+        return J
+
+    def linearized(self) -> Game:
+        """The affine game with P's Jacobian at x*: design's closed loop rho(A), locally."""
+        M = self.jacobian(self.x_star)
+        return Game(M, -M @ self.x_star, self.x0)
+
+    def _solve(self) -> tuple[NDArray[np.float64], float]:
+        x = self.x0.copy()
+        r = self.P(x)
+        tol = X_STAR_TOL * (1 + float(np.linalg.norm(r)))
+        for _ in range(X_STAR_ITERATIONS):
+            if np.linalg.norm(r) <= tol:
+                break
+            try:
+                d = np.linalg.solve(self.jacobian(x), -r)
+            except np.linalg.LinAlgError:
+                break
+            t = 1.0
+            while t > 1e-10:  # damped: the full Newton step may overshoot far from x*
+                xn = x + t * d
+                try:
+                    rn = self.P(xn)
+                except GameError:  # outside the gradient's domain: a shorter step
+                    rn = None
+                if rn is not None and np.linalg.norm(rn) < np.linalg.norm(r):
+                    break
+                t /= 2
+            else:
+                break  # no step reduces ||P||: as close as this float64 Newton gets
+            if rn is None:
+                break
+            x, r = xn, rn
+        res = float(np.linalg.norm(r))
+        if not res <= X_STAR_ACCEPT:
+            raise GameError(f"no Nash equilibrium found: Newton on P(x) = 0 from x0 stops at "
+                            f"x = {_vec(x)} with ||P(x)|| = {res:.3g} > {X_STAR_ACCEPT:g}")
+        return x, res
+
+    def _agree(self) -> None:
+        """gradient_batch is gradient, row by row (to 1e-9 relative), at x* and near it: one
+        function the runs use, the other what the user reads as the game."""
+        rng = np.random.default_rng(1)
+        xs = self.x_star
+        for z in [xs, *(xs + 0.1 * (1 + np.abs(xs)) * rng.uniform(-1, 1, (4, self._n)))]:
+            Z = np.tile(z, (self._n, 1))
+            b = self.gradients(self._all, Z)
+            for i in range(self._n):
+                try:
+                    g = float(self._f(i, Z[i].copy(), **self.params))
+                except Exception as e:
+                    raise GameError(f"the gradient of player {i + 1} ({self.source}) raised "
+                                    f"{type(e).__name__}: {_one_line(e)}") from None
+                if not abs(g - b[i]) <= 1e-9 * (1 + abs(g)):
+                    raise GameError(f"gradient_batch disagrees with gradient for player {i + 1} "
+                                    f"at x = {_vec(z)}: {b[i]!r} against {g!r} ({self.source})")
+
+    def _constants(self, mu: float | None, l: float | None) -> tuple[Estimate, Estimate]:
+        """mu and l: min lambda_min(sym J) and max ||J||_2 over Jacobians sampled around x*
+        (within 0.1 (1 + |x*|)) and in the box; a sample with lambda_min <= 0 is an error
+        naming the point. Seeded: the same samples every time."""
+        rng = np.random.default_rng(0)
+        xs = self.x_star
+        near = xs + 0.1 * (1 + np.abs(xs)) * rng.uniform(-1, 1, (SAMPLES_NEAR, self._n))
+        pts = [xs, *near]
+        if self.box is not None:
+            pts += list(rng.uniform(self.box[:, 0], self.box[:, 1], (SAMPLES_BOX, self._n)))
+        lo, hi = math.inf, 0.0
+        for z in pts:
+            J = self.jacobian(z)
+            lam = float(np.linalg.eigvalsh((J + J.T) / 2).min())
+            if not lam > MONOTONE_MIN * max(1.0, float(np.abs(J).max())):
+                raise GameError(f"the game is not strongly monotone (Assumption 2) where "
+                                f"sampled: at x = {_vec(z)}, lambda_min(sym dP/dx) = {lam:.4g}")
+            lo, hi = min(lo, lam), max(hi, float(np.linalg.norm(J, 2)))
+        return (Estimate(lo if mu is None else mu, lo, mu is not None),
+                Estimate(hi if l is None else l, hi, l is not None))
+
+    def _batch(self, ids: NDArray[np.int64], Z: NDArray[np.float64]) -> NDArray[np.float64]:
+        assert self._fb is not None
+        g = np.asarray(self._fb(ids, Z, **self.params), dtype=float)
+        if g.shape != (len(ids),):
+            raise GameError(f"gradient_batch ({self.source}) returned shape {g.shape}, "
+                            f"expected ({len(ids)},): one float per row of Z")
+        return g
+
+    def _works(self, ids: NDArray[np.int64], Z: NDArray[np.float64]) -> bool:
+        """Whether the batch function returns on these rows (rather than raising)."""
+        try:
+            self._batch(ids, Z)
+        except Exception:
+            return False
+        return True
+
+    @staticmethod
+    def _where(k: int | None) -> str:
+        return "" if k is None else f"round {k}: "
+
+
+def _one_line(e: BaseException) -> str:
+    s = " ".join(str(e).split())
+    return s if len(s) <= 200 else s[:197] + "..."
+
+
+def _vec(x: ArrayLike) -> str:
+    return np.array2string(np.asarray(x, float), precision=6, separator=", ")

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .game import Game
+from .game import Game, PythonGame
 from .graph import Graph
 from .quantizer import make_quantizer
 
@@ -61,7 +61,8 @@ class Players:
     in the equations, except where the swap is faster: IEEE products are commutative.
     """
 
-    def __init__(self, game: Game, graph: Graph, algo: Algorithm, ids: Iterable[int]) -> None:
+    def __init__(self, game: Game | PythonGame, graph: Graph, algo: Algorithm,
+                 ids: Iterable[int]) -> None:
         n, self.algo = graph.n, algo
         self.n = n
         self.ids = np.asarray(list(ids), dtype=np.int64)
@@ -96,12 +97,18 @@ class Players:
         ymask.flat[self._own] = 0.0
         self._ymask = ymask
         self._mask = np.stack([ymask, 1.0 - ymask])  # y entries: eq. (6); x entries: eq. (5)
-        self._M = game.M[self.ids]
-        self._b = game.b[self.ids]
+        # the pseudo-gradient: affine (fused below), or the user's Python (PythonGame.gradients)
+        self._py = game if isinstance(game, PythonGame) else None
+        if self._py is None:
+            assert isinstance(game, Game)
+            self._M = game.M[self.ids]
+            self._b = game.b[self.ids]
 
         self.k = 0
         self.s = np.zeros((P, n))  # y_ij(0) = 0
         self.s.flat[self._own] = game.x0[self.ids]
+        self._z = self.s.view()  # what the user's gradient reads: it may not write our state
+        self._z.flags.writeable = False
         self._E = np.zeros((2 * D + 2, P, n))  # x_hat(0) = y_hat(0) = 0
         self.zhat = self._E[0]
         self.Z = self._E[D + 1 : 2 * D + 1].transpose(1, 0, 2)  # (P, D, N): slot d's decoder
@@ -282,9 +289,12 @@ class Players:
             self._theta *= self._gamma1  # eq. (9), k not in H_q
         self._successes += 1
         # u_i = -delta df_i/dx_i(x_i, y_-i)  (eq. (5)); P_i is affine: b_i + sum_j M_ij s_j.
-        np.multiply(self._M, s, self._Ms)
-        np.add.accumulate(self._Ms, 1, None, self._Psum)
-        grad = np.add(self._b, Psum_n, self._grad)
+        if self._py is None:
+            np.multiply(self._M, s, self._Ms)
+            np.add.accumulate(self._Ms, 1, None, self._Psum)
+            grad = np.add(self._b, Psum_n, self._grad)
+        else:  # the user's df_i/dx_i at z = s[p], finite or a GameError naming round and player
+            grad = self._py.gradients(self.ids, self._z, self._grad, k)
         np.multiply(self._delta, grad, grad)  # delta P_i
         # sum_l a_il (y_hat_ij - y_hat_lj) + a_ij (y_hat_ij - x_hat_j)   (eq. (6a))
         np.subtract(zhats, decoders, diff)

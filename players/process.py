@@ -184,7 +184,7 @@ def run_player(i: int, run: str = "default", connect: list[str] | None = None,
 
     np.seterr(all="ignore")  # a diverging state is said in one line (Diverged), not as warnings
     with bus or open_bus(connect=connect, user_config=zenoh_config, wait_s=wait_s) as b:
-        info = fetch(b, run, wait_s)
+        info = fetch(b, run, wait_s, who=f"player {i}")  # a game not the coordinator's: exit 2
         if not 1 <= i <= info.cfg.n:
             raise PlayerError(f"--id {i}: run {run!r} has players 1..{info.cfg.n}")
         check_absent(b, run, f"player/{i}", f"player {i}")

@@ -21,7 +21,7 @@ from functools import reduce
 import numpy as np
 import numpy.typing as npt
 
-from .game import Game
+from .game import Game, PythonGame
 from .graph import Graph
 from .player import Algorithm
 
@@ -50,9 +50,11 @@ class Reference:
     enumerate(cfg.jammed(rounds)): ref.step(k, delivered=not jam). Then x, theta, successes,
     max_abs_q_x, max_abs_q_y and saturations are what Players' summary reads."""
 
-    def __init__(self, game: Game, graph: Graph, algo: Algorithm) -> None:
+    def __init__(self, game: Game | PythonGame, graph: Graph, algo: Algorithm) -> None:
         N = self.N = game.n
-        self.M, self.b, self.A = game.M, game.b, graph.A  # P_i(x) = b_i + sum_j M_ij x_j
+        self.game, self.A = game, graph.A
+        if isinstance(game, Game):
+            self.M, self.b = game.M, game.b  # P_i(x) = b_i + sum_j M_ij x_j
         self.N_i = [graph.neighbours(i) for i in range(N)]  # increasing: ORDER of (6a)
         self.h, self.delta, self.gamma1 = float(algo.h), float(algo.delta), float(algo.gamma1)
         self.R, self.half = algo.R, algo.quantizer == "half"
@@ -96,7 +98,10 @@ class Reference:
             self.theta = theta * self.gamma1
         # (5): u_i = -delta df_i/dx_i(x_i, y_-i); v[i] = (y_i1, .., x_i at i, .., y_iN)
         v = np.where(off, self.y, self.x[:, None])
-        P = self.b + in_order(list((self.M * v).T))  # ORDER: sum_j M_ij v_j, j = 1..N
+        if isinstance(self.game, PythonGame):  # the user's df_i/dx_i at v[i], as Players asks
+            P = self.game.gradients(np.arange(self.N), v, k=k)
+        else:
+            P = self.b + in_order(list((self.M * v).T))  # ORDER: sum_j M_ij v_j, j = 1..N
         u = -self.delta * P
         # (6a): sum_{l in N_i} a_il (y_hat_ij - y_hat_lj) + a_ij (y_hat_ij - x_hat_j)
         Y_hat = np.where(off, self.y_hat, self.x_hat[None, :])  # y_hat_jj := x_hat_j

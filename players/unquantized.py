@@ -11,14 +11,14 @@ from collections.abc import Callable
 import numpy as np
 import numpy.typing as npt
 
-from .game import Game
+from .game import Game, PythonGame
 from .graph import Graph
 from .player import Algorithm
 
 Floats = npt.NDArray[np.float64]
 
 
-def stepper(game: Game, graph: Graph, algo: Algorithm) -> Callable[[Floats], Floats]:
+def stepper(game: Game | PythonGame, graph: Graph, algo: Algorithm) -> Callable[[Floats], Floats]:
     """One delivered round (k not in H_q) of (5)-(6) with exact values: Y(k) -> Y(k+1).
 
     Y[i] is player i's vector: Y[i, i] = x_i, Y[i, j] = y_ij, the layout of players.Players.
@@ -27,9 +27,12 @@ def stepper(game: Game, graph: Graph, algo: Algorithm) -> Callable[[Floats], Flo
     """
     A, L = graph.A, graph.laplacian
     own = np.eye(game.n, dtype=bool)
+    ids = np.arange(game.n)
 
     def step(Y: Floats) -> Floats:
-        grad = game.b + (game.M * Y).sum(axis=1)  # df_i/dx_i(x_i, y_-i), eq. (5)
+        # df_i/dx_i(x_i, y_-i), eq. (5)
+        grad = (game.gradients(ids, Y) if isinstance(game, PythonGame)
+                else game.b + (game.M * Y).sum(axis=1))
         # sum_l a_il (y_ij - y_lj) + a_ij (y_ij - x_j)   (eq. (6a), exact values)
         cons = L @ Y + A * (Y - np.diag(Y)[None, :])
         new: Floats = np.where(own, Y - algo.delta * grad[:, None], Y - algo.h * cons)
@@ -38,7 +41,7 @@ def stepper(game: Game, graph: Graph, algo: Algorithm) -> Callable[[Floats], Flo
     return step
 
 
-def unquantized(game: Game, graph: Graph, algo: Algorithm, delivered: np.ndarray) -> np.ndarray:
+def unquantized(game: Game | PythonGame, graph: Graph, algo: Algorithm, delivered: np.ndarray) -> np.ndarray:
     """x(k) for k = 0 .. len(delivered): row k is the actions before round k.
 
     Y[i] is player i's vector: Y[i, i] = x_i, Y[i, j] = y_ij, the layout of players.Players.

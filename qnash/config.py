@@ -18,7 +18,8 @@ from numpy.typing import NDArray
 
 from qnash.errors import BAD_INPUT, QnashError
 from qnash.jammer.dos import Schedule
-from qnash.players import Algorithm, Game, Graph
+from qnash.players import Algorithm, Game, Graph, gamemodule
+from qnash.players.game import GameError, PythonGame
 
 
 class ConfigError(QnashError, ValueError, exit_code=BAD_INPUT):
@@ -59,7 +60,7 @@ MAX_SEED = 2**63 - 1  # numpy's default_rng takes any integer >= 0; TOML's are i
 
 @dataclass(frozen=True)
 class Config:
-    game: Game
+    game: Game | PythonGame
     graph: Graph
     algo: Algorithm
     schedule: Schedule
@@ -80,7 +81,8 @@ class Config:
 
 
 SECTIONS = {
-    "game": {"kind", "rho", "xd", "p0", "q0", "M", "b", "x0"},
+    "game": {"kind", "rho", "xd", "p0", "q0", "M", "b", "x0",
+             "module", "path", "gradient", "gradient_batch", "params", "n", "mu", "l", "box"},
     "graph": {"kind", "edges", "weights"},
     "dos": {"kind", "intervals", "period_s", "on_s", "offset_s", "transitions", "duration_s",
             "horizon_s", "seed"},
@@ -90,32 +92,37 @@ SECTIONS = {
 
 
 def load(path: str | Path, sets: Sequence[str | Override] = ()) -> Config:
-    """The config file at path, with the overrides sets (see parse)."""
+    """The config file at path, with the overrides sets (see parse); a python game's path
+    is relative to the file's folder."""
     p = Path(path)
     try:
         text = p.read_text()
     except OSError as e:
         raise ConfigError(f"{path}: cannot read ({e.strerror})") from None
-    return parse(text, str(path), sets)
+    return parse(text, str(path), sets, base=p.resolve().parent)
 
 
-def parse(text: str, where: str = "config", sets: Sequence[str | Override] = ()) -> Config:
+def parse(text: str, where: str = "config", sets: Sequence[str | Override] = (),
+          base: str | Path | None = None) -> Config:
     """The config of the TOML text (where: its name in errors). sets: overrides, each a
     `--set` string SECTION.KEY=VALUE (parse_set) or an Override, applied in order (the last
     of one key wins) and validated as the file's own keys are; an error on a key that was
     set says so (`(from --set KEY=VALUE)`). Without sets, Config.text is text byte for byte;
     with them, the effective config as TOML (written by tomli_w, a comment line first
     naming where and the overrides), which is what is served and recorded: parse(cfg.text)
-    gives the same config again."""
+    gives the same config again. base: the folder a python game's [game].path is relative
+    to (the config file's; from the bus or a recording, the one the coordinator used);
+    default the current directory."""
     raw = _toml(text, where)
+    folder = Path.cwd() if base is None else Path(base)
     if not sets:
-        return _config(raw, where, text, {})
+        return _config(raw, where, text, {}, folder)
     overrides = [o if isinstance(o, Override) else parse_set(o) for o in sets]
     effective = (f"# {_printable(where)} with "
                  f"{' '.join(f'--set {_quoted(o.given)}' for o in overrides)}\n"
                  + tomli_w.dumps(apply(raw, overrides, where)))
     given = {o.path[:2]: o.given for o in overrides}
-    return _config(_toml(effective, where), where, effective, given)
+    return _config(_toml(effective, where), where, effective, given, folder)
 
 
 @dataclass(frozen=True)
@@ -221,7 +228,7 @@ def _toml(text: str, where: str) -> dict[str, Any]:
 
 
 def _config(raw: dict[str, Any], where: str, text: str,
-            given: dict[tuple[str, ...], str]) -> Config:
+            given: dict[tuple[str, ...], str], base: Path) -> Config:
     """The Config of the TOML document raw, whose text is text; given: the overrides in it
     (a --set string by (section, key)), which errors name."""
     for k in raw:
@@ -231,7 +238,7 @@ def _config(raw: dict[str, Any], where: str, text: str,
     t = {s: _Table(raw.get(s), s, where, given) for s in SECTIONS}
     for tab in t.values():
         tab.check_keys()
-    game = _game(t["game"])
+    game = _game(t["game"], base)
     n = game.n
     graph = _graph(t["graph"], n)
     algo = _algorithm(t["algorithm"])
@@ -328,9 +335,18 @@ def _short(v: object) -> str:
     return r if len(r) <= 80 else r[:77] + "..."
 
 
-def _game(t: _Table) -> Game:
-    kind = t.string("kind", ("hvac", "quadratic"))
+PYTHON_KEYS = {"kind", "module", "path", "gradient", "gradient_batch", "params", "n", "x0", "mu",
+               "l", "box"}
+
+
+def _game(t: _Table, base: Path) -> Game | PythonGame:
+    kind = t.string("kind", ("hvac", "quadratic", "python"))
     big: dict[str, Any] = {"magnitude": MAX_GAME}
+    for k in t.data:
+        if (k in PYTHON_KEYS - {"kind", "x0"}) != (kind == "python") and k not in ("kind", "x0"):
+            raise t.err(k, f"not used with kind = {kind!r}")
+    if kind == "python":
+        return _python_game(t, base)
     if kind == "hvac":
         rho = t.vector("rho", positive=True, **big)
         n = _players(t, "rho", len(rho))
@@ -353,6 +369,77 @@ def _game(t: _Table) -> Game:
         raise t.err("kind", f"the game is not strongly monotone (Assumption 2): "
                     f"lambda_min(sym M) = {game.mu:.4g} < {MIN_MU:g}")
     return game
+
+
+class GameModuleError(ConfigError):
+    """A python game's module is missing here, cannot be imported, or is not the one the
+    run's coordinator has (transport.fetch: a process refuses to start)."""
+
+
+def _python_game(t: _Table, base: Path) -> PythonGame:
+    """[game] kind = "python": the user's gradient, x* found and mu, l sampled (PythonGame)."""
+    n = t.integer("n", minimum=2, maximum=MAX_PLAYERS)
+    big: dict[str, Any] = {"magnitude": MAX_GAME}
+    x0 = t.vector("x0", n, [0.0] * n, **big)
+    if ("module" in t.data) == ("path" in t.data):
+        raise t.err("path", "give exactly one of module = \"pkg.mod\" (importable here) or "
+                    "path = \"games/mod.py\" (relative to the config file)")
+    key = "module" if "module" in t.data else "path"
+    name = t.get(key)
+    if not isinstance(name, str) or not name:
+        raise t.err(key, f"expected a non-empty string, got {_short(name)}")
+    try:
+        mod, file, dg = gamemodule.load(name if key == "module" else None,
+                                        name if key == "path" else None, base)
+    except gamemodule.ModuleLoadError as e:
+        raise GameModuleError(t.err(key, str(e)).args[0]) from None
+    funcs: list[Any] = []  # gradient, gradient_batch (None: absent)
+    for fk in ("gradient", "gradient_batch"):
+        fname = t.get(fk, None if fk == "gradient_batch" else ...)
+        if fname is None:
+            funcs.append(None)
+            continue
+        if not isinstance(fname, str):
+            raise t.err(fk, f"expected the name of a function in {name}, got {_short(fname)}")
+        f = getattr(mod, fname, None)
+        if not callable(f):
+            raise t.err(fk, f"{name} has no function {fname!r}")
+        funcs.append(f)
+    params = t.get("params", {})
+    if not isinstance(params, dict):
+        raise t.err("params", f"expected a table of keyword arguments, got {_short(params)}")
+    box = None
+    if "box" in t.data:
+        box = _box(t, n)
+    consts = {c: t.number(c, None, positive=True, maximum=MAX_GAME) if c in t.data else None
+              for c in ("mu", "l")}
+    source = f"{key} {name}: {t.data['gradient']}"
+    try:
+        return PythonGame(n, x0, funcs[0], funcs[1], params, source,
+                          {"base": str(base), "digest": dg}, box, **consts)
+    except GameError as e:
+        raise t.err("gradient", str(e)) from None
+
+
+def _box(t: _Table, n: int) -> NDArray[np.float64]:
+    """[game].box: [lo, hi] for every x_i, or N pairs [lo_i, hi_i]."""
+    v = t.get("box")
+    pairs = [v] * n if (isinstance(v, list) and len(v) == 2
+                        and not any(isinstance(e, list) for e in v)) else v
+    if not isinstance(pairs, list) or len(pairs) != n or not all(
+            isinstance(p, list) and len(p) == 2 for p in pairs):
+        raise t.err("box", f"expected [lo, hi] or {n} pairs [lo_i, hi_i], got {_short(v)}")
+    out = np.array([[_number(t, f"box[{i}][{j}]", e, magnitude=MAX_GAME) for j, e in enumerate(p)]
+                    for i, p in enumerate(pairs)])
+    if not (out[:, 0] < out[:, 1]).all():
+        raise t.err("box", "each pair must be [lo, hi] with lo < hi")
+    return out
+
+
+def game_origin(cfg: Config) -> dict[str, str] | None:
+    """What the coordinator serves and records beside the TOML of a python game: the folder
+    its path is relative to and its source's digest (None: an affine game, nothing more)."""
+    return cfg.game.origin if isinstance(cfg.game, PythonGame) else None
 
 
 def _players(t: _Table, key: str, n: int) -> int:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from . import wire
 
-CONFIG = "qnash.config"  # toml, rounds, mode, run, Delta, seed
+CONFIG = "qnash.config"  # toml, rounds, mode, run, Delta, seed; a python game: game_base, game_digest
 DOS = "qnash.dos"  # intervals (JSON), kind
 SUMMARY = "qnash.summary"  # json: the run's summary, written last
 REPAIR = "qnash.repair"  # states asked for again at the end are recorded from this sequence on

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from typing import Callable, Protocol
 
 from . import wire
-from .config import Config, ConfigError, parse
+from .config import Config, ConfigError, GameModuleError, game_origin, parse
 from .errors import BAD_INPUT, QnashError
 
 
@@ -101,20 +101,40 @@ class RunInfo:
     cfg: Config
     rounds: int
     mode: str  # "lockstep" | "realtime"
+    game: dict[str, str] | None = None  # a python game: {"base", "digest"} (wire.run_info)
 
 
-def fetch(bus: Bus, run: str, wait_s: float) -> RunInfo:
-    """Ask the coordinator for the run's config, retrying until it answers."""
+class GameMismatch(QnashError, exit_code=BAD_INPUT):
+    """This host's game module is missing or is not the coordinator's: not starting."""
+
+
+def fetch(bus: Bus, run: str, wait_s: float, who: str = "qnash") -> RunInfo:
+    """Ask the coordinator for the run's config, retrying until it answers. A python game
+    is loaded from this host (its path relative to the folder the coordinator names) and
+    must have the coordinator's digest: else GameMismatch (who: named in its line)."""
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline:
         data = bus.ask(wire.key(run, "config"), timeout=1.0)
         if data is not None:
             try:
-                toml, rounds, mode = wire.decode_run(data)
-                return RunInfo(parse(toml, "the coordinator's config"), rounds, mode)
+                toml, rounds, mode, game = wire.decode_run(data)
+                cfg = parse(toml, "the coordinator's config",
+                            base=None if game is None else game["base"])
+            except GameModuleError as e:
+                raise GameMismatch(f"{who}: the run's game is not on this host: {e}") from None
             except (wire.WireError, ConfigError) as e:
                 raise NoCoordinator(f"the coordinator of run {run!r} sent a bad config "
                                     f"({e})") from None
+            mine = game_origin(cfg)
+            if (mine is None) != (game is None) or (
+                    mine is not None and game is not None and mine["digest"] != game["digest"]):
+                src = getattr(cfg.game, "source", "none")
+                raise GameMismatch(
+                    f"{who}: this host's game module ({src}, "
+                    f"{mine['digest'][:19] if mine else 'none'}...) differs from the "
+                    f"coordinator's ({game['digest'][:19] if game else 'none'}...); every "
+                    f"process of a run must run the same game: not starting")
+            return RunInfo(cfg, rounds, mode, game)
         time.sleep(0.2)
     raise NoCoordinator(f"no coordinator of run {run!r} answered within {wait_s:g} s")
 

@@ -199,18 +199,27 @@ class Mode(str, Enum):
 MODES = tuple(m.value for m in Mode)
 
 
-def run_info(toml: str, rounds: int, mode: str) -> bytes:
-    """The coordinator's config reply: the run's TOML text, its rounds and its mode."""
-    return pack({"toml": toml, "rounds": int(rounds), "mode": str(mode)})
+def run_info(toml: str, rounds: int, mode: str, game: dict[str, str] | None = None) -> bytes:
+    """The coordinator's config reply: the run's TOML text, its rounds and its mode; for a
+    python game also `game`: {"base": the folder its path is relative to, "digest": its
+    source's sha256} (never its code). An affine game's reply is as it always was."""
+    m: dict[str, Any] = {"toml": toml, "rounds": int(rounds), "mode": str(mode)}
+    if game is not None:
+        m["game"] = {"base": str(game["base"]), "digest": str(game["digest"])}
+    return pack(m)
 
 
-def decode_run(data: bytes) -> tuple[str, int, str]:
+def decode_run(data: bytes) -> tuple[str, int, str, dict[str, str] | None]:
     m = unpack(data)
     if not (isinstance(m, dict) and isinstance(m.get("toml"), str) and _int(m.get("rounds"))
             and m["rounds"] > 0 and m.get("mode") in MODES):
         raise WireError('config: expected {"toml": str, "rounds": int > 0, "mode": '
                         '"lockstep" | "realtime"}')
-    return m["toml"], m["rounds"], m["mode"]
+    game = m.get("game")
+    if game is not None and not (isinstance(game, dict) and isinstance(game.get("base"), str)
+                                 and isinstance(game.get("digest"), str)):
+        raise WireError('config: "game" must be {"base": str, "digest": str}')
+    return m["toml"], m["rounds"], m["mode"], game
 
 
 def tx(i: int, k: int, q: Sequence[int]) -> bytes:

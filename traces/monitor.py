@@ -71,8 +71,9 @@ class View:
                 self.present.discard(role)
                 self.coordinator_left |= role == "coordinator"
 
-    def on_config(self, toml: str, rounds: int, mode: str) -> None:
-        cfg = parse(toml, "the run's config")
+    def on_config(self, toml: str, rounds: int, mode: str,
+                  game: dict[str, str] | None = None) -> None:
+        cfg = parse(toml, "the run's config", base=None if game is None else game["base"])
         with self._lock:
             self.cfg, self.rounds, self.mode = cfg, rounds, mode
 

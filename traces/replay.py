@@ -39,7 +39,7 @@ def patterns(trace: Trace, topics: list[str] | None) -> list[zenoh.KeyExpr] | No
 def serve_config(session: zenoh.Session, trace: Trace):
     """The config queryable, answered from the recording (players and monitors ask it)."""
     try:
-        reply = wire.run_info(trace.config_text, trace.rounds, trace.mode)
+        reply = wire.run_info(trace.config_text, trace.rounds, trace.mode, trace.game)
         key = wire.key(trace.run, "config")
     except TraceError:
         return None  # not a qnash recording: there is nothing to serve

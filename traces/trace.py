@@ -51,7 +51,7 @@ from mcap.stream_reader import breakup_chunk, get_chunk_data_stream
 from mcap.summary import Summary
 
 from qnash import wire
-from qnash.config import Config, ConfigError, parse
+from qnash.config import Config, ConfigError, game_origin, parse
 from qnash.errors import BAD_INPUT, QnashError
 from qnash.recording import CONFIG, DOS, REPAIR, SUMMARY  # noqa: F401  (readers import them here)
 from qnash.wire import topic_kind  # noqa: F401  (the one parser of keys; recover's too)
@@ -482,11 +482,27 @@ class Trace:
         return text
 
     @property
+    def game(self) -> dict[str, str] | None:
+        """A python game's {"base", "digest"} as recorded (None: an affine game)."""
+        m = self.metadata.get(CONFIG) or {}
+        if "game_digest" not in m:
+            return None
+        return {"base": m.get("game_base", "."), "digest": m["game_digest"]}
+
+    @property
     def config(self) -> Config:
+        game = self.game
         try:
-            return parse(self.config_text, f"{self.path.name} ({CONFIG})")
+            cfg = parse(self.config_text, f"{self.path.name} ({CONFIG})",
+                        base=None if game is None else game["base"])
         except ConfigError as e:
             raise TraceError(str(e)) from None
+        mine = game_origin(cfg)
+        if game is not None and mine is not None and mine["digest"] != game["digest"]:
+            raise TraceError(f"{self.path}: the game module here ({cfg.game.source}, "  # type: ignore[union-attr]
+                             f"{mine['digest'][:19]}...) is not the one recorded "
+                             f"({game['digest'][:19]}...): cannot re-run this recording's game")
+        return cfg
 
     @property
     def config_table(self) -> dict:
