@@ -156,8 +156,7 @@ class PythonGame:
         if bad.any():
             p = int(np.flatnonzero(bad)[0])
             raise GameError(f"{self._where(k)}the gradient of player {int(ids[p]) + 1} "
-                            f"({self.source}) returned {out[p]!r} at z = "
-                            f"{np.array2string(Z[p], precision=6, separator=', ')}")
+                            f"({self.source}) returned {float(out[p])!r} at z = {_vec(Z[p])}")
         return out
 
     def P(self, x: ArrayLike) -> NDArray[np.float64]:
@@ -278,4 +277,4 @@ def _one_line(e: BaseException) -> str:
 
 
 def _vec(x: ArrayLike) -> str:
-    return np.array2string(np.asarray(x, float), precision=6, separator=", ")
+    return "[" + ", ".join(f"{v:.6g}" for v in np.asarray(x, float).ravel().tolist()) + "]"

@@ -1,0 +1,282 @@
+"""[game] kind = "python": the user's gradient in the simulator, the reference and the player
+processes (bit for bit alike), the shipped examples against an independent NE, the game
+module's digest checked by every process, and a gradient that fails or is not monotone
+refused in one line naming where."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.optimize
+
+from qnash import wire
+from qnash.config import ConfigError, load
+from qnash.coordinator.inprocess import run_in_process
+from qnash.coordinator.simulate import simulate
+from qnash.memory import MemoryNet
+from qnash.players.game import GameError, PythonGame
+from qnash.players.process import run_player
+from qnash.transport import GameMismatch
+from tests.conftest import CONFIGS, ROOT, one_line_exit_2, run_cli
+from tests.emulation import assert_same_result, assert_whole, start, stop, up
+from tests.test_reference import run as reference_run
+from tests.test_terminal import assert_clean, at_terminal, qnash
+
+
+# -- independent costs f_i of the two shipped games, written from their docstrings ------------
+def cournot_cost(i, x, a, b, e, c, d):
+    S = float(np.sum(x))
+    return c[i] * x[i] + d[i] * x[i] ** 2 / 2 - x[i] * (a - b * S - e * S ** 2)
+
+
+def aggregative_cost(i, x, w, c, k):
+    S = float(np.sum(x))
+    return x[i] * (c + k * S) - w[i] * math.log(1 + x[i])
+
+
+COSTS = {"cournot": cournot_cost, "aggregative": aggregative_cost}
+
+
+def independent_ne(name: str, cfg) -> np.ndarray:
+    """The NE by scipy: the first-order conditions df_i/dx_i = 0, each derivative a central
+    difference of the cost f_i itself (not the module's gradient), solved by MINPACK's hybrd."""
+    cost, params, n = COSTS[name], cfg.game.params, cfg.n
+
+    def foc(x):
+        out = np.empty(n)
+        for i in range(n):
+            h = 1e-5 * (1 + abs(x[i]))
+            up_, down = x.copy(), x.copy()
+            up_[i] += h
+            down[i] -= h
+            out[i] = (cost(i, up_, **params) - cost(i, down, **params)) / (2 * h)
+        return out
+    sol = scipy.optimize.root(foc, np.ones(n), method="hybr", tol=1e-12)
+    assert np.abs(foc(sol.x)).max() < 1e-8, sol.message  # to the differences' precision
+    # a Nash equilibrium: no player gains by moving alone (checked by scipy's scalar minimiser)
+    for i in range(n):
+        def alone(v, i=i):
+            x = sol.x.copy()
+            x[i] = v
+            return cost(i, x, **params)
+        best = scipy.optimize.minimize_scalar(alone, bounds=(sol.x[i] - 5, sol.x[i] + 5),
+                                              method="bounded", options={"xatol": 1e-10})
+        assert abs(best.x - sol.x[i]) < 1e-5, (name, i, best.x, sol.x[i])
+    return sol.x
+
+
+@pytest.mark.parametrize("name", ["cournot", "aggregative"])
+def test_the_shipped_games_x_star_is_scipys_ne(name):
+    cfg = load(CONFIGS / f"{name}.toml")
+    assert isinstance(cfg.game, PythonGame)
+    ne = independent_ne(name, cfg)
+    assert np.abs(cfg.game.x_star - ne).max() < 1e-7, (cfg.game.x_star, ne)
+    assert cfg.game.x_star_residual < 1e-10
+    assert cfg.n == {"cournot": 5, "aggregative": 8}[name]
+
+
+@pytest.mark.parametrize("name, jammed_share, error", [("cournot", 0.97, 0.05),
+                                                        ("aggregative", 0.4, 1e-6)])
+def test_the_shipped_games_converge_under_dos(name, jammed_share, error):
+    """The quantized algorithm under the configs' DoS ends near scipy's NE, unsaturated."""
+    cfg = load(CONFIGS / f"{name}.toml")
+    r = simulate(cfg)
+    assert cfg.jammed().mean() >= jammed_share
+    x0_error = float(np.linalg.norm(cfg.game.x0 - cfg.game.x_star))
+    assert x0_error > 5 and r["error_final"] < error, r["error_final"]
+    assert np.abs(np.array(r["x_final"]) - independent_ne(name, cfg)).max() < error
+    assert sum(r["saturations"]) == 0
+
+
+@pytest.mark.parametrize("name, rounds", [("cournot", 6500), ("aggregative", 2000)])
+def test_reference_is_players_for_a_python_game(name, rounds):
+    """players/reference.py, equation by equation, is Players bit for bit (with the batch
+    function: cournot; the scalar one: aggregative)."""
+    cfg = load(CONFIGS / f"{name}.toml")
+    mismatch, ref = reference_run(cfg, rounds)
+    assert mismatch is None, f"the reference differs from Players after round {mismatch}"
+    assert ref.successes >= 100 and np.abs(ref.x - cfg.game.x0).max() > 1.0
+
+
+def test_one_player_rows_are_the_simulators_bits():
+    """A player process holds one row: its gradient (a one-row batch) has the bits of the
+    simulator's all-rows call, so a process and the simulator step alike."""
+    cfg = load(CONFIGS / "cournot.toml")
+    g = cfg.game
+    Z = np.random.default_rng(3).uniform(0, 10, (5, 5))
+    ids = np.arange(5)
+    whole = g.gradients(ids, Z)
+    assert all(g.gradients(ids[p:p + 1], Z[p:p + 1])[0] == whole[p] for p in range(5))
+
+
+def test_a_whole_run_in_one_process_is_simulate(tmp_path):
+    """Every role's loop on the in-memory bus (the players fetch the config and check the
+    digest): simulate's result bit for bit, and a recording that verifies."""
+    cfg = load(CONFIGS / "aggregative.toml")
+    out = tmp_path / "run.mcap"
+    res = run_in_process(cfg, 300, out, log=lambda m: None)
+    assert_same_result(res, simulate(cfg, 300))
+    assert_whole(out, 300)
+
+
+def test_a_player_whose_module_differs_refuses(tmp_path):
+    """The coordinator serves the module's digest; a player whose own differs, or which has
+    none, refuses to start (exit code 2), and never runs code from the bus."""
+    cfg = load(CONFIGS / "cournot.toml")
+    origin = cfg.game.origin
+    for game, why in [({**origin, "digest": "sha256:" + "0" * 64}, "differs from the coordinator's"),
+                      ({**origin, "base": str(tmp_path)}, "not on this host")]:
+        net = MemoryNet()
+        c = net.bus()
+        c.answer(wire.key("r", "config"), wire.run_info(cfg.text, 10, "lockstep", game))
+        with pytest.raises(GameMismatch, match=why) as e:
+            run_player(2, "r", wait_s=2.0, bus=net.bus())
+        assert e.value.exit_code == 2 and str(e.value).startswith("player 2: ")
+        assert len(str(e.value).splitlines()) == 1
+    # an affine game's reply is byte for byte what it always was
+    paper = load(CONFIGS / "paper-nodos.toml")
+    assert wire.run_info(paper.text, 7, "lockstep") == wire.pack(
+        {"toml": paper.text, "rounds": 7, "mode": "lockstep"})
+
+
+FAILING = """
+import math
+
+def gradient(i, z, mode="nan"):
+    # player 3 fails while its action crosses (0.40, 0.41): at round 51, not near x* = 1
+    if i == 2 and 0.40 < z[i] < 0.41:
+        if mode == "raise":
+            raise ValueError("boom")
+        return math.nan
+    return z[i] - 1.0
+
+def not_monotone(i, z, mode=None):
+    return math.sin(z[i]) + 0.1 * z[i]
+"""
+
+FAILING_TOML = """
+[game]
+kind = "python"
+path = "g.py"
+gradient = "gradient"
+n = 4
+params = { mode = "nan" }
+[graph]
+kind = "ring"
+[algorithm]
+h = 0.3
+delta = 0.01
+gamma1 = 0.995
+theta0 = 1.0
+R = 1000
+[run]
+Delta = 0.01
+rounds = 200
+"""
+
+
+@pytest.fixture
+def failing(tmp_path) -> Path:
+    (tmp_path / "g.py").write_text(FAILING)
+    (tmp_path / "bad.toml").write_text(FAILING_TOML)
+    return tmp_path / "bad.toml"
+
+
+@pytest.mark.parametrize("mode, what", [("nan", "returned nan at z = ["),
+                                        ("raise", "raised ValueError: boom")])
+def test_a_failing_gradient_names_the_player_and_round(failing, tmp_path, mode, what):
+    cfg = load(failing, [f"game.params.mode={mode}"])
+    with pytest.raises(GameError, match="^round 51: the gradient of player 3 ") as e:
+        simulate(cfg)
+    assert what in str(e.value) and e.value.exit_code == 2
+    # the CLI: one line, exit 2; simulate --out leaves a file that is not taken as complete
+    out = tmp_path / "x.mcap"
+    r = run_cli("simulate", failing, "--set", f"game.params.mode={mode}", "--out", out)
+    one_line_exit_2(r, "round 51: the gradient of player 3", what)
+    info = run_cli("info", out)
+    assert "complete)" not in info.stdout.splitlines()[0], info.stdout
+
+
+def test_a_game_not_monotone_where_sampled_is_an_error_naming_the_point(failing):
+    with pytest.raises(ConfigError, match=r"\[game\].gradient: the game is not strongly "
+                                          r"monotone \(Assumption 2\) where sampled: at x = \[") as e:
+        load(failing, ["game.gradient=not_monotone", "game.box=[0.0, 6.0]"])
+    assert "lambda_min(sym dP/dx) = -" in str(e.value)
+    # near x* alone it is monotone (cos > -0.1 there): the box is what finds the point
+    load(failing, ["game.gradient=not_monotone"])
+
+
+def test_design_reports_x_star_residual_and_warns_on_estimates():
+    r = run_cli("design", CONFIGS / "cournot.toml", "--json")
+    assert r.returncode == 0, r.stderr
+    import json
+
+    d = json.loads(r.stdout)
+    assert d["x_star_residual"] < 1e-10
+    assert any("mu = " in w and "not a guarantee" in w for w in d["warnings"])
+    assert any(w.startswith("l = ") and "not a guarantee" in w for w in d["warnings"])
+    assert 0.99 < d["rho_closed_loop"] < 0.9992  # linearised at x*: gamma1 = 0.9992 exceeds it
+    given = run_cli("design", CONFIGS / "cournot.toml", "--json", "--set", "game.mu=2.0",
+                    "--set", "game.l=20.0")
+    d = json.loads(given.stdout)
+    assert d["mu"] == 2.0 and d["l"] == 20.0
+    assert not any("not a guarantee" in w for w in d["warnings"])
+
+
+@pytest.mark.parametrize("set_, key, why", [
+    ("game.gradient=nothing", "[game].gradient", "has no function 'nothing'"),
+    ('game.path="nowhere.py"', "[game].path", "cannot read"),
+    ("game.rho=[1.0, 2.0]", "[game].rho", "not used with kind = 'python'"),
+    ("game.box=[1.0]", "[game].box", "expected [lo, hi]"),
+])
+def test_bad_python_game_keys_are_one_line(failing, set_, key, why):
+    r = run_cli("simulate", failing, "--set", set_)
+    one_line_exit_2(r, key, why)
+
+
+# -- real processes ------------------------------------------------------------------------
+@pytest.mark.slow
+@pytest.mark.parametrize("name, rounds", [("cournot", 3000), ("aggregative", 400)])
+def test_up_lockstep_is_simulate_bit_for_bit(tmp_path, name, rounds):
+    """Player processes each evaluating the user's gradient for their own row equal the
+    simulator's all-rows evaluation bit for bit; the recording verifies and reports."""
+    out = tmp_path / "run.mcap"
+    res = up(CONFIGS / f"{name}.toml", rounds, out, "--lockstep")
+    assert_same_result(res, simulate(load(CONFIGS / f"{name}.toml"), rounds))
+    assert_whole(out, rounds)
+    rep = run_cli("report", out, "--out", tmp_path / "report")
+    assert rep.returncode == 0, rep.stderr
+    assert (tmp_path / "report" / "fig4.png").exists()
+
+
+@pytest.mark.slow
+def test_a_player_with_another_module_refuses_at_a_terminal(tmp_path):
+    """A coordinator started with one module; the module then changes on 'this host': the
+    player typed at a terminal refuses in one line, exit code 2."""
+    from qnash.coordinator.up import free_port
+
+    games = tmp_path / "games"
+    games.mkdir()
+    (games / "cournot.py").write_text((ROOT / "games" / "cournot.py").read_text())
+    toml = (CONFIGS / "cournot.toml").read_text().replace('"../games/cournot.py"',
+                                                          '"games/cournot.py"')
+    (tmp_path / "cournot.toml").write_text(toml)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    coord = start("coordinator", tmp_path / "cournot.toml", "--listen", ep, "--rounds", 10,
+                  "--out", tmp_path / "run.mcap", "--wait", 30, stdout=subprocess.DEVNULL,
+                  stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(1.0)
+        (games / "cournot.py").write_text((games / "cournot.py").read_text() + "\n# edited\n")
+        rc, screen = at_terminal(qnash("player", "--id", 1, "--connect", ep), timeout=60)
+        assert_clean(rc, screen, want=2)
+        lines = [ln for ln in str(screen).splitlines() if ln.strip()]
+        assert len(lines) == 1 and "player 1: this host's game module" in lines[0], screen
+        assert "differs from the coordinator's" in lines[0]
+    finally:
+        stop([coord])
