@@ -16,6 +16,12 @@
 # for the router, default 7447), BASE_IMAGE and PIP_ARGS (build args; see Dockerfile and
 # .ci/docker.sh for an offline build).
 #
+# Python games ([game] kind = "python", README "Games"): every container mounts the host's
+# ./games read-only at /app/games, where the image has its own copy, so every process runs
+# the same module (each checks the digest the coordinator serves) and an edited game needs
+# no rebuild. A config of your own goes into ./configs (mounted into the coordinator):
+#   QNASH_CONFIG=configs/cournot.toml docker compose up --exit-code-from coordinator
+#
 # No `version:` key: it is obsolete in compose v2 (which warns about it), and docker-compose
 # 1.29 (Debian 12, used by .ci/docker.sh) reads a file without it as the Compose
 # Specification, `init` included.
@@ -24,6 +30,8 @@ x-qnash: &qnash
   image: localhost/qnash:latest   # localhost/: never looked up on Docker Hub
   init: true                      # a real PID 1: SIGTERM (down, Ctrl-C) stops Python at once
   networks: [qnash]
+  volumes:
+    - ./games:/app/games:ro       # python games' modules: the same files in every container
 
 x-client: &client
   <<: *qnash
@@ -44,6 +52,8 @@ services:
       - QNASH_ROUNDS   # passed only if set where compose runs
     volumes:
       - ${QNASH_RUNS_DIR:-./runs}:/runs
+      - ./games:/app/games:ro
+      - ./configs:/app/configs:ro
     # The router's port on the host's loopback only, for `qnash monitor --connect
     # tcp/localhost:7447`: the bus is unauthenticated here (see docker-compose.secure.yml), so
     # anyone who could reach it from the network could publish as any player.

@@ -1,4 +1,6 @@
-"""Simulator speed: rounds/s for N = 5, 10, 20, 50 (ring, no DoS).
+"""Simulator speed: rounds/s for N = 5, 10, 20, 50 (ring, no DoS), and for each shipped
+nonlinear game (configs/cournot.toml, configs/aggregative.toml: a python gradient) without
+its DoS, so that every round evaluates the gradient.
 
     python bench/simulate.py [--rounds K]
 """
@@ -8,6 +10,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import re
 import sys
 from pathlib import Path
 
@@ -51,7 +54,14 @@ def main() -> None:
         k = a.rounds if n <= 20 else a.rounds // 4
         r = simulate(parse(ring_config(n, k)))
         print(f"{n:>4} {k:>8} {r['rounds_per_s']:>10.0f} {1e6 / r['rounds_per_s']:>9.1f}")
-    print("target: >= 50000 rounds/s at N = 5")
+    for name in ("cournot", "aggregative"):
+        path = ROOT / "configs" / f"{name}.toml"
+        text = re.sub(r"\[dos\][^[]*", '[dos]\nkind = "none"\n', path.read_text())
+        cfg = parse(text, str(path), base=path.parent)
+        r = simulate(cfg, a.rounds)
+        print(f"{cfg.n:>4} {a.rounds:>8} {r['rounds_per_s']:>10.0f} "
+              f"{1e6 / r['rounds_per_s']:>9.1f}  {name}.toml (python game, no DoS)")
+    print("target: >= 50000 rounds/s at N = 5 (affine)")
 
 
 if __name__ == "__main__":

@@ -22,7 +22,8 @@ from decimal import Decimal, InvalidOperation
 from pathlib import Path
 from typing import Any
 
-from qnash.config import Config, ConfigError, Diverged, Override, parse, parse_set
+from qnash.config import Config, ConfigError, Diverged, Override, game_origin, parse, parse_set
+from qnash.players.game import GameError
 
 # the summary fields of a row, in order (wall_s and rounds_per_s are left out: timings)
 SUMMARY = ("rounds", "successful_rounds", "error_final", "x_final", "x_star", "theta_final",
@@ -115,6 +116,7 @@ class Task:
     point: tuple[tuple[str, Any], ...]
     seed: int | None
     rounds: int | None
+    folder: str | None = None  # a python game: the folder its path is relative to
 
 
 def tasks(text: str, where: str, pts: Sequence[dict[str, Any]], seeds: int | None,
@@ -122,10 +124,11 @@ def tasks(text: str, where: str, pts: Sequence[dict[str, Any]], seeds: int | Non
     """With seeds, each point runs with dos.seed = 0..seeds-1 where its schedule is random
     (the point's own dos.kind, after its overrides)."""
     out = []
+    folder = (game_origin(base) or {}).get("base")
     for p in pts:
         kind = p.get("dos.kind", base.dos.get("kind", "none"))
         for seed in (range(seeds) if seeds and kind == "random" else [None]):
-            out.append(Task(len(out), text, where, tuple(p.items()), seed, rounds))
+            out.append(Task(len(out), text, where, tuple(p.items()), seed, rounds, folder))
     return out
 
 
@@ -149,7 +152,7 @@ def run(task: Task) -> dict[str, Any]:
     if task.seed is not None:
         sets.append(Override(("dos", "seed"), task.seed, f"dos.seed={task.seed}"))
     try:
-        cfg = parse(task.text, task.where, sets)
+        cfg = parse(task.text, task.where, sets, base=task.folder)
     except ConfigError as e:
         return {**row, "error": str(e)}
     rounds = task.rounds or cfg.rounds
@@ -162,6 +165,8 @@ def run(task: Task) -> dict[str, Any]:
             res = simulate(cfg, rounds)
     except Diverged as e:
         return {**row, "rounds": rounds, "error_final": math.inf, "diverged": str(e)}
+    except GameError as e:  # a python game's gradient failed: the point's config is bad
+        return {**row, "error": str(e)}
     row.update({k: res[k] for k in SUMMARY})
     return row
 

@@ -62,6 +62,7 @@ def design(config: ConfigArg, json: JsonOpt = False, sets: SetOpt = None) -> Non
     output.emit_table(f"design of {config} (N = {d.n})", [
         ("Lemma 2 bound on h", d.h_bound), ("h", cfg.algo.h), ("||H||", d.H_norm),
         ("mu (Assumption 2)", d.mu), ("l (Assumption 1)", d.l),
+        *([("x* residual ||P(x*)||", d.x_star_residual)] if d.x_star_residual is not None else []),
         ("rho(Hbar): Lemma 3's bound", d.rho_Hbar),
         ("admissible gamma1 (Lemma 3)", f"({d.rho_Hbar:.6f}, 1)"),
         ("rho(A): the closed loop itself", na if rcl is None else rcl),
