@@ -280,3 +280,39 @@ def test_a_player_with_another_module_refuses_at_a_terminal(tmp_path):
         assert "differs from the coordinator's" in lines[0]
     finally:
         stop([coord])
+
+
+def test_module_names_an_importable_module_with_the_same_digest(tmp_path):
+    """module = "pkg.mod" is imported as Python imports it (here games/ is on sys.path's
+    repository root); its digest is its file's, the same as path = that file's."""
+    text = (CONFIGS / "cournot.toml").read_text().replace('path = "../games/cournot.py"',
+                                                          'module = "games.cournot"')
+    (tmp_path / "m.toml").write_text(text)
+    by_module, by_path = load(tmp_path / "m.toml"), load(CONFIGS / "cournot.toml")
+    assert by_module.game.digest == by_path.game.digest
+    assert by_module.game.x_star.tolist() == by_path.game.x_star.tolist()
+    (tmp_path / "none.toml").write_text(text.replace("games.cournot", "games.nowhere"))
+    r = run_cli("simulate", tmp_path / "none.toml")
+    one_line_exit_2(r, "[game].module: cannot import 'games.nowhere'")
+
+
+def test_a_recording_refuses_another_module(failing, tmp_path):
+    """The recording holds the module's digest: verify re-runs the recorded game only with
+    that module, and says so in one line when it has changed."""
+    out = tmp_path / "x.mcap"
+    assert run_cli("simulate", failing, "--rounds", 20, "--out", out).returncode == 0
+    assert run_cli("replay", out, "--verify").returncode == 0
+    g = failing.parent / "g.py"
+    g.write_text(g.read_text() + "\n# changed\n")
+    r = run_cli("replay", out, "--verify")  # not verified: exit code 1, as for an altered config
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert "the game module here" in r.stderr and "is not the one recorded" in r.stderr
+
+
+def test_design_of_a_non_monotone_game_at_a_terminal(failing):
+    rc, screen = at_terminal(qnash("design", failing, "--set", "game.gradient=not_monotone",
+                                   "--set", "game.box=[0.0, 6.0]"), timeout=60)
+    assert_clean(rc, screen, want=2)
+    lines = [ln for ln in str(screen).splitlines() if ln.strip()]
+    assert len(lines) == 1 and "not strongly monotone" in lines[0] and "at x = [" in lines[0]
