@@ -17,6 +17,7 @@ import scipy.optimize
 from qnash import wire
 from qnash.config import ConfigError, load
 from qnash.coordinator.inprocess import run_in_process
+from qnash.coordinator.simrecord import record
 from qnash.coordinator.simulate import simulate
 from qnash.memory import MemoryNet
 from qnash.players.game import GameError, PythonGame
@@ -25,6 +26,7 @@ from qnash.transport import GameMismatch
 from tests.conftest import CONFIGS, ROOT, one_line_exit_2, run_cli
 from tests.emulation import assert_same_result, assert_whole, start, stop, up
 from tests.test_reference import run as reference_run
+from tests.test_simrecord import assert_same_payloads
 from tests.test_terminal import assert_clean, at_terminal, qnash
 
 
@@ -245,9 +247,11 @@ def test_bad_python_game_keys_are_one_line(failing, set_, key, why):
 def test_up_lockstep_is_simulate_bit_for_bit(tmp_path, name, rounds):
     """Player processes each evaluating the user's gradient for their own row equal the
     simulator's all-rows evaluation bit for bit; the recording verifies and reports."""
-    out = tmp_path / "run.mcap"
+    out, cfg = tmp_path / "run.mcap", load(CONFIGS / f"{name}.toml")
     res = up(CONFIGS / f"{name}.toml", rounds, out, "--lockstep")
-    assert_same_result(res, simulate(load(CONFIGS / f"{name}.toml"), rounds))
+    assert_same_result(res, simulate(cfg, rounds))
+    record(cfg, rounds, tmp_path / "sim.mcap")  # every tx, rx, round and state: the same bytes
+    assert_same_payloads(tmp_path / "sim.mcap", out)
     assert_whole(out, rounds)
     rep = run_cli("report", out, "--out", tmp_path / "report")
     assert rep.returncode == 0, rep.stderr
