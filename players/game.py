@@ -69,7 +69,7 @@ class GameError(QnashError, ValueError, exit_code=BAD_INPUT):
 # X_STAR_ACCEPT so is refused. The residual reached is reported (design: x_star_residual).
 X_STAR_TOL, X_STAR_ACCEPT, X_STAR_ITERATIONS = 1e-13, 1e-8, 200
 SAMPLES_NEAR, SAMPLES_BOX = 16, 48  # Jacobians sampled around x* and in [game].box
-MONOTONE_MIN = 1e-9  # lambda_min(sym J) at a sampled point must exceed this (FD noise ~1e-7 |J|)
+MONOTONE_MIN = 1e-9  # lambda_min(sym J) at a sample must exceed this times max(1, max |J_ij|)
 
 
 @dataclass(frozen=True)

@@ -288,7 +288,7 @@ class Players:
             np.add(E, msg, E)
             self._theta *= self._gamma1  # eq. (9), k not in H_q
         self._successes += 1
-        # u_i = -delta df_i/dx_i(x_i, y_-i)  (eq. (5)); P_i is affine: b_i + sum_j M_ij s_j.
+        # u_i = -delta df_i/dx_i(x_i, y_-i)  (eq. (5)); affine P_i: b_i + sum_j M_ij s_j.
         if self._py is None:
             np.multiply(self._M, s, self._Ms)
             np.add.accumulate(self._Ms, 1, None, self._Psum)
