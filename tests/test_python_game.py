@@ -320,3 +320,29 @@ def test_design_of_a_non_monotone_game_at_a_terminal(failing):
     assert_clean(rc, screen, want=2)
     lines = [ln for ln in str(screen).splitlines() if ln.strip()]
     assert len(lines) == 1 and "not strongly monotone" in lines[0] and "at x = [" in lines[0]
+
+
+def test_monitor_and_replay_take_the_game_from_where_the_run_has_it(failing, tmp_path):
+    """What a monitor gets from the config queryable (a coordinator's or a replay's) names
+    the folder of the game's path: x* is found from any working directory."""
+    from qnash.traces.monitor import View
+    from qnash.traces.trace import Trace
+
+    cfg = load(CONFIGS / "cournot.toml")
+    toml, rounds, mode, game = wire.decode_run(
+        wire.run_info(cfg.text, 10, "lockstep", cfg.game.origin))
+    view = View("default")
+    view.on_config(toml, rounds, mode, game)
+    assert view.cfg is not None and view.cfg.game.x_star.tolist() == cfg.game.x_star.tolist()
+    out = tmp_path / "x.mcap"
+    assert run_cli("simulate", failing, "--rounds", 5, "--out", out).returncode == 0
+    assert Trace(out).game == load(failing).game.origin  # what a replay serves
+
+
+def test_compose_mounts_the_games_into_every_service():
+    yaml = pytest.importorskip("yaml")
+    services = yaml.safe_load((ROOT / "docker-compose.yml").read_text())["services"]
+    assert len(services) == 7
+    for name, svc in services.items():
+        assert "./games:/app/games:ro" in svc["volumes"], name
+    assert load(CONFIGS / "cournot.toml").n == 5  # compose's five players run it as it is
