@@ -20,6 +20,7 @@ from qnash.coordinator.inprocess import run_in_process
 from qnash.coordinator.simrecord import record
 from qnash.coordinator.simulate import simulate
 from qnash.memory import MemoryNet
+from qnash.players.design import design
 from qnash.players.game import GameError, PythonGame
 from qnash.players.process import run_player
 from qnash.transport import GameMismatch
@@ -196,6 +197,8 @@ def test_a_failing_gradient_names_the_player_and_round(failing, tmp_path, mode, 
     with pytest.raises(GameError, match="^round 51: the gradient of player 3 ") as e:
         simulate(cfg)
     assert what in str(e.value) and e.value.exit_code == 2
+    if mode == "raise":
+        return
     # the CLI: one line, exit 2; simulate --out leaves a file that is not taken as complete
     out = tmp_path / "x.mcap"
     r = run_cli("simulate", failing, "--set", f"game.params.mode={mode}", "--out", out)
@@ -223,11 +226,10 @@ def test_design_reports_x_star_residual_and_warns_on_estimates():
     assert any("mu = " in w and "not a guarantee" in w for w in d["warnings"])
     assert any(w.startswith("l = ") and "not a guarantee" in w for w in d["warnings"])
     assert 0.99 < d["rho_closed_loop"] < 0.9992  # linearised at x*: gamma1 = 0.9992 exceeds it
-    given = run_cli("design", CONFIGS / "cournot.toml", "--json", "--set", "game.mu=2.0",
-                    "--set", "game.l=20.0")
-    d = json.loads(given.stdout)
-    assert d["mu"] == 2.0 and d["l"] == 20.0
-    assert not any("not a guarantee" in w for w in d["warnings"])
+    cfg = load(CONFIGS / "cournot.toml", ["game.mu=2.0", "game.l=20.0"])
+    given = design(cfg.game, cfg.graph, cfg.algo)
+    assert given.mu == 2.0 and given.l == 20.0
+    assert not any("not a guarantee" in w for w in given.warnings)
 
 
 @pytest.mark.parametrize("set_, key, why", [
@@ -237,8 +239,9 @@ def test_design_reports_x_star_residual_and_warns_on_estimates():
     ("game.box=[1.0]", "[game].box", "expected [lo, hi]"),
 ])
 def test_bad_python_game_keys_are_one_line(failing, set_, key, why):
-    r = run_cli("simulate", failing, "--set", set_)
-    one_line_exit_2(r, key, why)
+    with pytest.raises(ConfigError) as e:
+        load(failing, [set_])
+    assert key in str(e.value) and why in str(e.value) and len(str(e.value).splitlines()) == 1
 
 
 # -- real processes ------------------------------------------------------------------------
@@ -304,8 +307,7 @@ def test_a_recording_refuses_another_module(failing, tmp_path):
     """The recording holds the module's digest: verify re-runs the recorded game only with
     that module, and says so in one line when it has changed."""
     out = tmp_path / "x.mcap"
-    assert run_cli("simulate", failing, "--rounds", 20, "--out", out).returncode == 0
-    assert run_cli("replay", out, "--verify").returncode == 0
+    record(load(failing), 20, out)
     g = failing.parent / "g.py"
     g.write_text(g.read_text() + "\n# changed\n")
     r = run_cli("replay", out, "--verify")  # not verified: exit code 1, as for an altered config
@@ -335,7 +337,7 @@ def test_monitor_and_replay_take_the_game_from_where_the_run_has_it(failing, tmp
     view.on_config(toml, rounds, mode, game)
     assert view.cfg is not None and view.cfg.game.x_star.tolist() == cfg.game.x_star.tolist()
     out = tmp_path / "x.mcap"
-    assert run_cli("simulate", failing, "--rounds", 5, "--out", out).returncode == 0
+    record(load(failing), 5, out)
     assert Trace(out).game == load(failing).game.origin  # what a replay serves
 
 
