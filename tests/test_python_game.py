@@ -348,3 +348,17 @@ def test_compose_mounts_the_games_into_every_service():
     for name, svc in services.items():
         assert "./games:/app/games:ro" in svc["volumes"], name
     assert load(CONFIGS / "cournot.toml").n == 5  # compose's five players run it as it is
+
+
+@pytest.mark.slow
+def test_up_stops_on_a_failing_gradient_naming_the_player_and_round(failing, tmp_path):
+    """Player 3's gradient returns NaN at round 51: it stops with simulate's line (before its
+    state goes on the wire), `qnash up` stops the run, and the recording is not complete."""
+    out = tmp_path / "x.mcap"
+    r = run_cli("up", failing, "--out", out, timeout=300)
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    assert ("qnash: round 51: the gradient of player 3 (path g.py: gradient) returned nan"
+            in r.stderr), r.stderr
+    assert "player3 exited with code 2" in r.stderr
+    info = run_cli("info", out)
+    assert "complete)" not in info.stdout.splitlines()[0], info.stdout
