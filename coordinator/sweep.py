@@ -124,7 +124,7 @@ def tasks(text: str, where: str, pts: Sequence[dict[str, Any]], seeds: int | Non
     out = []
     for p in pts:
         kind = p.get("dos.kind", base.dos.get("kind", "none"))
-        for seed in (range(seeds) if seeds and kind == "random" else [None]):
+        for seed in (range(seeds) if seeds and kind in ("random", "bernoulli") else [None]):
             out.append(Task(len(out), text, where, tuple(p.items()), seed, rounds))
     return out
 

@@ -161,7 +161,7 @@ def attacker(b: Budget, Delta: float, horizon_s: float) -> Schedule:
     D = Fraction(Delta)
     d = Fraction(b.tau_D) / D  # a token every d rounds
     if d <= 1:  # a token at every round: a pulse at every round, no duration
-        return Schedule(np.arange(K) * Delta, np.zeros(K))
+        return Schedule((np.arange(K) * Delta).astype(np.float64), np.zeros(K))
     blocks = _Machine(Fraction(b.eta), d, Fraction(b.kappa) / D, Fraction(b.T), K).plan()
     tau = [0.0 if e == a else float((e - a + EPS) * D) for a, e in blocks]
     return Schedule(np.array([a for a, _ in blocks], dtype=np.float64) * Delta,
@@ -191,7 +191,7 @@ class _Machine:
         L d at the start before paying) of each interval."""
         Q, K = self.Q, self.K
         k, Lam, tL, Gam, tG = 0, self.etad, 0, self.kapT, 0  # tokens at tL, duration at tG
-        out = []
+        out: list[tuple[int, int, int, int]] = []
         while True:
             a = max(k, -((-(tL + self.d - Lam - self.tol)) // Q),  # a token, the bucket full:
                     (tL + self.etad - Q - Lam - self.tol) // Q + 1)  # L + (a - tL)/d > eta - 1/d

@@ -43,6 +43,16 @@ class Schedule:
         h = np.cumsum(off) + np.concatenate([[0.0], np.cumsum(on)[:-1]])
         return cls(h, on)
 
+    @classmethod
+    def bernoulli(cls, p: float, rounds: int, Delta: float, seed: int) -> "Schedule":
+        """Random losses: round k is jammed iff the k-th draw of default_rng(seed).random()
+        is < p, independently. Each run of jammed rounds a..b-1 is the interval [a Delta,
+        b Delta): the channel is down from the first loss to the next success."""
+        jam = np.random.default_rng(seed).random(rounds) < p
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], jam.view(np.int8), [0]])))
+        a, b = edges[::2], edges[1::2]
+        return cls((a * Delta).astype(np.float64), ((b - a) * Delta).astype(np.float64))
+
     def jammed(self, rounds: int, Delta: float) -> NDArray[np.bool_]:
         """jammed[k] is True iff k*Delta lies in some H_q.
 

@@ -77,17 +77,39 @@ def design(config: ConfigArg, json: JsonOpt = False, sets: SetOpt = None) -> Non
 @app.command()
 def schedule(config: ConfigArg, json: JsonOpt = False, rounds: RoundsOpt = None,
              sets: SetOpt = None) -> None:
-    """The DoS schedule of CONFIG: n(0,t), |Xi(0,t)|, tau_D, T, eta, kappa, resilience."""
+    """The DoS schedule of CONFIG: n(0,t), |Xi(0,t)|, tau_D, T, eta, kappa, resilience; with a
+    budget ([dos.budget], or kind = "budget"'s own), whether the schedule keeps to it over
+    every window and Lemma 1's floor on the successful rounds."""
+    from qnash.jammer.budget import needed
     from qnash.jammer.dos import stats
 
     cfg = _load(config, sets)
     k = rounds or cfg.rounds
     jammed = cfg.jammed(k)
     s = stats(cfg.schedule, k * cfg.Delta, cfg.Delta)
+    ok = k - int(jammed.sum())
     out = {"rounds": k, "jammed_rounds": int(jammed.sum()), "transitions": s.transitions,
            "dos_duration_s": s.dos_duration_s, "tau_D": s.tau_D, "inv_T": s.inv_T, "eta": s.eta,
            "kappa": s.kappa, "resilience": s.resilience, "within_bound": s.within_bound,
-           "horizon_s": s.horizon_s, "seed": cfg.dos.get("seed")}
+           "horizon_s": s.horizon_s, "seed": cfg.dos.get("seed"), "successful_rounds": ok,
+           "budget": None, "lemma1_bound": None}
+    rows: list[tuple[str, object]] = []
+    b = cfg.budget
+    if b is not None:
+        need = needed(cfg.schedule, k * cfg.Delta, b.tau_D, b.T, cfg.Delta)
+        sat = need.satisfies(b)
+        out["budget"] = {"eta": b.eta, "kappa": b.kappa, "tau_D": b.tau_D, "T": b.T,
+                         "satisfied": sat, "eta_needed": float(need.eta),
+                         "kappa_needed": float(need.kappa), "resilience": b.resilience(cfg.Delta)}
+        out["lemma1_bound"] = bound = b.lemma1_bound(k, cfg.Delta)
+        rows = [
+            ("budget eta, kappa, tau_D, T", f"{b.eta:g}, {b.kappa:g} s, {b.tau_D:g} s, {b.T:g}"),
+            ("over every window", "satisfied" if sat else "violated"),
+            ("  needs eta, kappa", f"{float(need.eta):.6g}, {float(need.kappa):.6g} s"),
+            ("  1/T + Delta/tau_D", b.resilience(cfg.Delta)),
+            (f"Lemma 1 floor at k = {k}", bound),
+            ("successful rounds", f"{ok} (floor + {ok - bound:.6g})"),
+        ]
     if json:
         return output.emit_json(out)
     output.emit_table(f"DoS schedule of {config} ({cfg.dos.get('kind', 'none')}) over "
@@ -97,6 +119,7 @@ def schedule(config: ConfigArg, json: JsonOpt = False, rounds: RoundsOpt = None,
         ("tau_D (s)", s.tau_D), ("1/T", s.inv_T), ("eta", s.eta), ("kappa", s.kappa),
         ("1/T + Delta/tau_D", s.resilience),
         ("Theorem 1 (< 1)", "holds" if s.within_bound else "violated: convergence not guaranteed"),
+        *rows,
     ])
 
 

@@ -17,6 +17,7 @@ import tomli_w
 from numpy.typing import NDArray
 
 from qnash.errors import BAD_INPUT, QnashError
+from qnash.jammer.budget import Budget, attacker, rounds_before
 from qnash.jammer.dos import Schedule
 from qnash.players import Algorithm, Game, Graph
 
@@ -67,6 +68,7 @@ class Config:
     rounds: int
     dos: dict[str, Any]  # the [dos] table as given (kind, seed, ...)
     text: str  # the TOML source, served to players and recorded; with --set, the effective one
+    budget: Budget | None = None  # [dos.budget], else kind = "budget"'s own: what schedule checks
 
     @property
     def n(self) -> int:
@@ -83,7 +85,7 @@ SECTIONS = {
     "game": {"kind", "rho", "xd", "p0", "q0", "M", "b", "x0"},
     "graph": {"kind", "edges", "weights"},
     "dos": {"kind", "intervals", "period_s", "on_s", "offset_s", "transitions", "duration_s",
-            "horizon_s", "seed"},
+            "horizon_s", "seed", "p", "eta", "kappa", "tau_D", "T", "budget"},
     "algorithm": {"h", "delta", "gamma1", "theta0", "R", "quantizer"},
     "run": {"Delta", "rounds"},
 }
@@ -237,8 +239,9 @@ def _config(raw: dict[str, Any], where: str, text: str,
     algo = _algorithm(t["algorithm"])
     Delta = t["run"].number("Delta", minimum=DELTA_S[0], maximum=DELTA_S[1])
     rounds = t["run"].integer("rounds", minimum=1, maximum=MAX_ROUNDS)
-    schedule = _schedule(t["dos"], rounds * Delta)
-    return Config(game, graph, algo, schedule, Delta, rounds, dict(t["dos"].data), text)
+    schedule = _schedule(t["dos"], rounds, Delta)
+    return Config(game, graph, algo, schedule, Delta, rounds, dict(t["dos"].data), text,
+                  _checked_budget(t["dos"]))
 
 
 class _Table:
@@ -412,11 +415,15 @@ def _algorithm(t: _Table) -> Algorithm:
     return a
 
 
-def _schedule(t: _Table, run_horizon: float) -> Schedule:
-    kind = t.string("kind", ("none", "intervals", "periodic", "random"), "none")
+def _schedule(t: _Table, rounds: int, Delta: float) -> Schedule:
+    run_horizon = rounds * Delta
+    kind = t.string("kind", ("none", "intervals", "periodic", "random", "bernoulli", "budget"),
+                    "none")
     allowed = {"none": set(), "intervals": {"intervals"},
                "periodic": {"period_s", "on_s", "offset_s", "horizon_s"},
-               "random": {"transitions", "duration_s", "horizon_s", "seed"}}[kind] | {"kind"}
+               "random": {"transitions", "duration_s", "horizon_s", "seed"},
+               "bernoulli": {"p", "seed", "horizon_s"},
+               "budget": {*BUDGET_KEYS, "horizon_s"}}[kind] | {"kind", "budget"}
     for k in t.data:
         if k not in allowed:
             raise t.err(k, f"not used with kind = {kind!r}")
@@ -436,6 +443,26 @@ def _schedule(t: _Table, run_horizon: float) -> Schedule:
                                         for q, e in enumerate(iv)])
     secs: dict[str, Any] = {"maximum": MAX_TIME_S}
     horizon = t.number("horizon_s", run_horizon, positive=True, **secs)
+    if kind == "bernoulli":
+        p = t.number("p", minimum=0, maximum=1)
+        draws = rounds_before(horizon, Delta)
+        if draws > MAX_ROUNDS:
+            raise t.err("horizon_s", f"{horizon!r} s is {draws} rounds of Delta = {Delta:g} s "
+                        f"to draw; at most {MAX_ROUNDS}")
+        losses = Schedule.bernoulli(p, draws, Delta,
+                                    t.integer("seed", minimum=0, maximum=MAX_SEED))
+        if len(losses.h) > MAX_INTERVALS:
+            raise t.err("p", f"{p!r} over {draws} rounds makes {len(losses.h)} DoS intervals "
+                        f"(runs of jammed rounds); at most {MAX_INTERVALS}")
+        return losses
+    if kind == "budget":
+        b = _budget(t)
+        most = b.eta + horizon / b.tau_D
+        if most > MAX_INTERVALS:
+            raise t.err("tau_D", f"{b.tau_D!r} s allows up to {most:.3g} DoS intervals in "
+                        f"horizon_s = {horizon:g} s (eta + horizon_s/tau_D); at most "
+                        f"{MAX_INTERVALS}: tau_D >= {horizon / (MAX_INTERVALS - b.eta):.3g}")
+        return attacker(b, Delta, horizon)
     if kind == "periodic":
         period = t.number("period_s", positive=True, **secs)
         offset = t.number("offset_s", 0.0, minimum=0, **secs)
@@ -453,3 +480,42 @@ def _schedule(t: _Table, run_horizon: float) -> Schedule:
     if d >= horizon:
         raise t.err("duration_s", f"must be < horizon_s = {horizon}, got {d}")
     return Schedule.random(n, d, horizon, t.integer("seed", minimum=0, maximum=MAX_SEED))
+
+
+BUDGET_KEYS = ("eta", "kappa", "tau_D", "T")
+
+
+def _budget(t: _Table) -> Budget:
+    """The four constants of Assumptions 3-4 in table t ([dos] or [dos.budget])."""
+    b = Budget(eta=t.number("eta", minimum=0, maximum=MAX_INTERVALS),
+               kappa=t.number("kappa", minimum=0, maximum=MAX_TIME_S),
+               tau_D=t.number("tau_D", positive=True, maximum=MAX_TIME_S),
+               T=t.number("T", maximum=MAX_TIME_S))
+    if b.T <= 1:
+        raise t.err("T", f"must be > 1 (Assumption 4: 1/T is the share of time under DoS), "
+                    f"got {b.T!r}")
+    return b
+
+
+class _BudgetTable(_Table):
+    """[dos.budget]: a budget to check the schedule against (qnash schedule)."""
+
+    def err(self, key: str, msg: str) -> ConfigError:
+        return ConfigError(f"{self.where}: [dos.budget].{key}: {msg}"
+                           f"{_from(self.given, 'dos', 'budget')}")
+
+    def check_keys(self) -> None:
+        for k in self.data:
+            if k not in BUDGET_KEYS:
+                raise self.err(k, f"unknown key (allowed: {', '.join(sorted(BUDGET_KEYS))})")
+
+
+def _checked_budget(t: _Table) -> Budget | None:
+    """[dos.budget] if given, else the budget kind's own constants, else None."""
+    if "budget" in t.data:
+        if not isinstance(t.data["budget"], dict):
+            raise t.err("budget", "must be a table of eta, kappa, tau_D, T")
+        sub = _BudgetTable(t.data["budget"], "dos", t.where, t.given)
+        sub.check_keys()
+        return _budget(sub)
+    return _budget(t) if t.data.get("kind") == "budget" else None

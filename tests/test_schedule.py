@@ -1,9 +1,14 @@
 import math
+from fractions import Fraction
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from qnash.jammer.budget import Budget, needed
 from qnash.jammer.dos import Schedule, stats
+from tests.conftest import CONFIGS, cli_json
 
 
 def test_round_jammed_iff_k_delta_in_an_interval():
@@ -45,3 +50,88 @@ def test_eta_kappa_are_the_smallest_constants():
 def test_no_dos():
     st = stats(Schedule.none(), 100.0, 0.01)
     assert st.transitions == 0 and math.isinf(st.tau_D) and st.resilience == 0 and st.within_bound
+
+
+# -- the budget of Assumptions 3-4, over every window ---------------------------------------
+
+def _brute(s: Schedule, horizon: float, tau_D: float, T: float) -> tuple[Fraction, Fraction]:
+    """The smallest eta and kappa by trying every window [tau, t] whose ends are instants of
+    the schedule (where n and |Xi| - (t - tau)/T change slope), in exact arithmetic."""
+    keep = [(Fraction(a), min(Fraction(a) + Fraction(b), Fraction(horizon)))
+            for a, b in zip(s.h, s.tau) if a <= horizon]
+    pts = sorted({Fraction(0), Fraction(horizon), *(a for a, _ in keep), *(e for _, e in keep)})
+    eta = kappa = Fraction(0)
+    for i, lo in enumerate(pts):
+        for hi in pts[i:]:
+            n = sum(lo <= a <= hi for a, _ in keep)
+            cut = sorted((max(a, lo), min(e, hi)) for a, e in keep if min(e, hi) > max(a, lo))
+            xi, end = Fraction(0), None
+            for a, e in cut:
+                if end is None or a > end:
+                    xi, end = xi + e - a, e
+                elif e > end:
+                    xi, end = xi + e - end, e
+            eta = max(eta, n - (hi - lo) / Fraction(tau_D))
+            kappa = max(kappa, xi - (hi - lo) / Fraction(T))
+    return eta, kappa
+
+
+_iv = st.tuples(st.integers(0, 40).map(lambda v: v / 4),
+                st.one_of(st.just(0.0), st.floats(0, 3, allow_subnormal=False)))
+
+
+@settings(max_examples=150, deadline=None)
+@given(iv=st.lists(_iv, max_size=7), tau_D=st.floats(0.05, 10), T=st.floats(1.01, 5),
+       horizon=st.sampled_from([5.0, 8.5, 10.0, 12.0]))
+def test_budget_check_is_exact_over_every_window(iv, tau_D, T, horizon):
+    s = Schedule.from_intervals(iv)
+    need = needed(s, horizon, tau_D, T, 0.01)
+    assert (need.eta, need.kappa) == _brute(s, horizon, tau_D, T)
+
+
+def test_budget_check_is_not_an_average_from_0():
+    """From 0 both schedules keep to the budget; on one window they do not."""
+    b = Budget(eta=1, kappa=0.5, tau_D=2.0, T=5.0)
+    burst = Schedule.from_intervals([[9 + 0.01 * q, 0.0] for q in range(5)])  # 5 pulses
+    st_ = stats(burst, 10.0, 0.01)
+    assert st_.transitions <= b.eta + 10 / b.tau_D  # n(0, 10) = 5 <= 6
+    assert not needed(burst, 10.0, b.tau_D, b.T, 0.01).satisfies(b)
+    long = Schedule.from_intervals([[8.0, 2.0]])  # |Xi(0, 10)| = 2 <= 0.5 + 10/5
+    assert not needed(long, 10.0, b.tau_D, b.T, 0.01).satisfies(b)
+    assert float(needed(long, 10.0, b.tau_D, b.T, 0.01).kappa) == pytest.approx(2 - 2 / 5)
+    assert needed(long, 10.0, b.tau_D, 1.25, 0.01).satisfies(Budget(1, 0.4, 2.0, 1.25))
+
+
+def test_schedule_reports_the_budget_and_lemma1():
+    r = cli_json("schedule", CONFIGS / "paper-budget.toml")
+    b = r["budget"]
+    assert b["satisfied"] and (b["eta"], b["kappa"], b["tau_D"]) == (1.0, 0.7, 30.0)
+    assert b["kappa_needed"] <= 0.7 and b["eta_needed"] == 1.0
+    assert r["lemma1_bound"] <= r["successful_rounds"] <= r["lemma1_bound"] + 4
+    # any schedule against a [dos.budget]: Section V's random one needs eta = 5.08
+    r = cli_json("schedule", CONFIGS / "paper.toml", *_budget_sets(2, 30, 30, 1.02))
+    assert not r["budget"]["satisfied"] and r["budget"]["eta_needed"] > 5
+    assert r["budget"]["kappa_needed"] < 30
+    r = cli_json("schedule", CONFIGS / "paper.toml", *_budget_sets(6, 5, 30, 1.02))
+    assert r["budget"]["satisfied"] and r["successful_rounds"] >= r["lemma1_bound"]
+    assert cli_json("schedule", CONFIGS / "paper.toml")["budget"] is None
+
+
+def _budget_sets(eta, kappa, tau_D, T) -> list[str]:
+    return [a for k, v in (("eta", eta), ("kappa", kappa), ("tau_D", tau_D), ("T", T))
+            for a in ("--set", f"dos.budget.{k}={v}")]
+
+
+def test_schedule_with_a_budget_at_a_terminal():
+    from tests.test_terminal import assert_clean, at_terminal, qnash
+
+    rc, text = at_terminal(qnash("schedule", CONFIGS / "paper-budget.toml"), 120)
+    assert_clean(rc, text)
+    lines = [" ".join(ln.split()) for ln in text.lines]
+    assert "over every window satisfied" in lines, text
+    assert "Lemma 1 floor at k = 150000 3379" in lines, text
+    assert "successful rounds 3381 (floor + 2)" in lines, text
+    rc, text = at_terminal(qnash("schedule", CONFIGS / "paper.toml",
+                                 *_budget_sets(2, 30, 30, 1.02)), 120)
+    assert_clean(rc, text)
+    assert "over every window violated" in [" ".join(ln.split()) for ln in text.lines], text
