@@ -153,6 +153,8 @@ def attacker(b: Budget, Delta: float, horizon_s: float) -> Schedule:
       next start), interval c as long as leaves the duration these need, and the tokens kept
       become pulses in the last idle rounds. c is the best one, found by one backward pass
       (the duration a fully jammed tail needs from each start on).
+    Also the same with the reserve eta - 1 spent first (an interval starts as soon as there is
+    a token): on short horizons that can be more; the better of the two is returned.
     Exact, in integers (units of 1/Q round); O(intervals).
     """
     K = rounds_before(horizon_s, Delta)
@@ -186,15 +188,16 @@ class _Machine:
         self.tol = Q // SLACK  # in time
         self.tolG = self.T // SLACK  # in G T
 
-    def steady(self) -> list[tuple[int, int, int, int]]:
+    def steady(self, early: bool) -> list[tuple[int, int, int, int]]:
         """The steady phase to the horizon: (first round, last round, G T at the start, tokens
-        L d at the start before paying) of each interval."""
+        L d at the start before paying) of each interval. early: an interval starts as soon as
+        there is a token, not when the bucket is full (the reserve eta - 1 spent first)."""
         Q, K = self.Q, self.K
         k, Lam, tL, Gam, tG = 0, self.etad, 0, self.kapT, 0  # tokens at tL, duration at tG
         out: list[tuple[int, int, int, int]] = []
         while True:
             a = max(k, -((-(tL + self.d - Lam - self.tol)) // Q),  # a token, the bucket full:
-                    (tL + self.etad - Q - Lam - self.tol) // Q + 1)  # L + (a - tL)/d > eta - 1/d
+                    -1 if early else (tL + self.etad - Q - Lam - self.tol) // Q + 1)  # L > eta - 1/d
             if a >= K:
                 return out
             aQ = a * Q
@@ -202,7 +205,7 @@ class _Machine:
             Lam, tL = lev - self.d, aQ
             g = min(self.kapT, Gam + aQ - tG)  # G T at a
             nxt = max(a + 1, -((-(aQ + self.d - Lam - self.tol)) // Q),
-                      (aQ + self.etad - Q - Lam - self.tol) // Q + 1)
+                      -1 if early else (aQ + self.etad - Q - Lam - self.tol) // Q + 1)
             last = min(a + max(0, (g + self.tolG - self.epsT1) // self.T1),  # cost <= g
                        nxt - 1, K - 1)
             if nxt < K:  # the bucket within one round of full at nxt
@@ -224,8 +227,14 @@ class _Machine:
         return (e - a) * self.T1 + self.epsT1 if e > a else 0
 
     def plan(self) -> list[tuple[int, int]]:
+        """The intervals (first, last round) of the better of the two ways to spend the tokens
+        kept (eta - 1): as soon as possible, or as pulses at the end."""
+        plans = [self._plan(False), self._plan(True)]
+        return max(plans, key=lambda p: sum(e - a + 1 for a, e in p))
+
+    def _plan(self, early: bool) -> list[tuple[int, int]]:
         Q, K = self.Q, self.K
-        st = self.steady()
+        st = self.steady(early)
         n = len(st)
         starts = [a for a, _, _, _ in st] + [K]
         # need[j]: G T needed at start j to jam every round from it to the horizon

@@ -138,12 +138,19 @@ def _best(b: Budget, K: int) -> int:
     return best
 
 
-@pytest.mark.parametrize("b", [Budget(1, 0.03, 0.04, 2.0), Budget(2, 0.012, 0.035, 1.5),
-                               Budget(1, 0.02, 0.05, 3.0)], ids=str)
-def test_budget_attacker_is_the_worst_case_on_short_runs(b):
-    """Against every schedule of 10 rounds: none jams more (within one round)."""
-    K = 10
-    assert outcome(b, K)[1] <= _best(b, K) + 1
+def test_budget_attacker_is_the_worst_case_on_short_runs():
+    """Against every schedule of 8 to 10 rounds, on 20 random budgets: none jams more than
+    one round more, and on most none jams more at all."""
+    import random
+
+    rng = random.Random(1)
+    gaps = []
+    for _ in range(20):
+        b = Budget(rng.choice([1, 1.5, 2, 3]), round(rng.uniform(0, 0.06), 3),
+                   round(rng.uniform(0.011, 0.08), 3), round(rng.uniform(1.05, 4), 2))
+        K = rng.choice([8, 9, 10])
+        gaps.append(outcome(b, K)[1] - _best(b, K))
+    assert min(gaps) >= 0 and max(gaps) <= 1 and gaps.count(0) >= 16, gaps
 
 
 @pytest.mark.parametrize("b", [
