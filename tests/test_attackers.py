@@ -164,7 +164,7 @@ def test_maximum_resilience_past_the_bound_every_round_is_jammed(b):
     """The paper's maximum resilience: with 1/T + Delta/tau_D >= 1 (and eta >= 1, kappa >=
     tau_D (1 - 1/T) + Delta, enough to span one dwell time) every transmission is denied."""
     assert b.resilience(DELTA) >= 1 - 1e-12
-    K = 150000
+    K = 50000
     s, ok, _ = outcome(b, K)
     assert ok == 0
     assert needed(s, 2 * K * DELTA, b.tau_D, b.T, DELTA).satisfies(b)

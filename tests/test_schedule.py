@@ -1,3 +1,4 @@
+import json
 import math
 from fractions import Fraction
 
@@ -8,7 +9,7 @@ from hypothesis import strategies as st
 
 from qnash.jammer.budget import Budget, needed
 from qnash.jammer.dos import Schedule, stats
-from tests.conftest import CONFIGS, cli_json
+from tests.conftest import CONFIGS
 
 
 def test_round_jammed_iff_k_delta_in_an_interval():
@@ -102,19 +103,30 @@ def test_budget_check_is_not_an_average_from_0():
     assert needed(long, 10.0, b.tau_D, 1.25, 0.01).satisfies(Budget(1, 0.4, 2.0, 1.25))
 
 
-def test_schedule_reports_the_budget_and_lemma1():
-    r = cli_json("schedule", CONFIGS / "paper-budget.toml")
+def _schedule(capsys, *args) -> dict:
+    """qnash schedule ARGS --json in this process."""
+    from qnash.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["schedule", *map(str, args), "--json"])
+    out, err = capsys.readouterr()
+    assert (e.value.code or 0) == 0, err
+    return json.loads(out)
+
+
+def test_schedule_reports_the_budget_and_lemma1(capsys):
+    r = _schedule(capsys, CONFIGS / "paper-budget.toml")
     b = r["budget"]
     assert b["satisfied"] and (b["eta"], b["kappa"], b["tau_D"]) == (1.0, 0.7, 30.0)
     assert b["kappa_needed"] <= 0.7 and b["eta_needed"] == 1.0
     assert r["lemma1_bound"] <= r["successful_rounds"] <= r["lemma1_bound"] + 4
     # any schedule against a [dos.budget]: Section V's random one needs eta = 5.08
-    r = cli_json("schedule", CONFIGS / "paper.toml", *_budget_sets(2, 30, 30, 1.02))
+    r = _schedule(capsys, CONFIGS / "paper.toml", *_budget_sets(2, 30, 30, 1.02))
     assert not r["budget"]["satisfied"] and r["budget"]["eta_needed"] > 5
     assert r["budget"]["kappa_needed"] < 30
-    r = cli_json("schedule", CONFIGS / "paper.toml", *_budget_sets(6, 5, 30, 1.02))
+    r = _schedule(capsys, CONFIGS / "paper.toml", *_budget_sets(6, 5, 30, 1.02))
     assert r["budget"]["satisfied"] and r["successful_rounds"] >= r["lemma1_bound"]
-    assert cli_json("schedule", CONFIGS / "paper.toml")["budget"] is None
+    assert _schedule(capsys, CONFIGS / "paper.toml")["budget"] is None
 
 
 def _budget_sets(eta, kappa, tau_D, T) -> list[str]:
