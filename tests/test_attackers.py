@@ -243,3 +243,11 @@ def test_lockstep_processes_under_the_budget_attacker_equal_simulate(tmp_path):
     assert r["decisions"]["jammed"] > 8000
     p = verify(out)
     assert p.returncode == 0 and p.stdout.startswith("verified 9000 rounds"), p.stdout + p.stderr
+
+
+def test_sweep_seeds_a_bernoulli_schedule():
+    from qnash.coordinator import sweep as sw
+
+    cfg = parse(with_dos('kind = "bernoulli"\np = 0.5\nseed = 1', 300), "b.toml")
+    pts = sw.points([sw.parse_grid("dos.p=0.2,0.5")])
+    assert [t.seed for t in sw.tasks(cfg.text, "b.toml", pts, 2, None, cfg)] == [0, 1, 0, 1]
