@@ -459,9 +459,11 @@ def _schedule(t: _Table, rounds: int, Delta: float) -> Schedule:
         b = _budget(t)
         most = b.eta + horizon / b.tau_D
         if most > MAX_INTERVALS:
+            least = (f"tau_D >= {horizon / (MAX_INTERVALS - b.eta):.3g}"
+                     if b.eta < MAX_INTERVALS else "eta < 10^6")
             raise t.err("tau_D", f"{b.tau_D!r} s allows up to {most:.3g} DoS intervals in "
                         f"horizon_s = {horizon:g} s (eta + horizon_s/tau_D); at most "
-                        f"{MAX_INTERVALS}: tau_D >= {horizon / (MAX_INTERVALS - b.eta):.3g}")
+                        f"{MAX_INTERVALS}: {least}")
         return attacker(b, Delta, horizon)
     if kind == "periodic":
         period = t.number("period_s", positive=True, **secs)
