@@ -233,9 +233,9 @@ class CoordinatorNode:
             raise wire.WireError(f"round {k} already recorded", wire.DUPLICATE)
         for i, (t, r) in enumerate(zip(tx, rx), start=1):
             # the exact bytes the medium handled: they must be round k's, from / to i
-            if t is not None and wire.decode_tx(t, self.n, self.R)[:2] != (i, k):
+            if t is not None and wire.decode_tx(t, self.n, self.R, self.cfg.width)[:2] != (i, k):
                 raise wire.WireError(f"round {k}: tx of player {i} is not its round-{k} message")
-            rk, b, c = wire.decode_rx_range(r, self.n, self.R)
+            rk, b, c = wire.decode_rx_range(r, self.n, self.R, self.cfg.width)
             if rk != k or c != count or (b is None) != (code != wire.DELIVERED):
                 raise wire.WireError(f"round {k}: rx to player {i} does not match the decision")
         for i in range(self.n):

@@ -92,5 +92,5 @@ def _diverged(cfg: Config, jammed: np.ndarray, k0: int, k1: int) -> Diverged:
         q = team.encode(k)
         team.step(k, q if decision(jam, True) == DELIVERED else None)
         if k >= k0 and (i := team.nonfinite()) is not None:
-            return Diverged.at(k, i, team.s[i])
+            return Diverged.at(k, i, team.s[i], cfg.n)
     raise AssertionError("the rerun did not diverge")  # the run is deterministic

@@ -10,8 +10,9 @@ from qnash.config import Config
 
 
 def bits_per_round(cfg: Config) -> int:
-    """What all players transmit in one successful round: N integers each, ceil(log2(2R+1)) bits."""
-    return cfg.n * cfg.n * math.ceil(math.log2(2 * cfg.algo.R + 1))
+    """What all players transmit in one successful round: N (N + 1 with Q_ii) integers each,
+    ceil(log2(2R+1)) bits."""
+    return cfg.n * cfg.width * math.ceil(math.log2(2 * cfg.algo.R + 1))
 
 
 # first_round_below's thresholds on ||x - x*||

@@ -115,7 +115,7 @@ class Medium:
         return self._close()
 
     def _on_tx(self, topic: str, data: bytes) -> None:
-        i, k, q = wire.decode_tx(data, self.n, self.R)
+        i, k, q = wire.decode_tx(data, self.n, self.R, self.cfg.width)
         if topic != self.tx_keys[i - 1]:
             raise wire.WireError(f"sender id {i} does not match {topic}", wire.ID_MISMATCH)
         if k != self.k:

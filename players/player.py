@@ -5,13 +5,21 @@ simulator holds all N. Every operation is elementwise or an ordered (sequential)
 fixed axis, so a row evolves bit for bit the same whichever set it is held in; that is what
 lets the simulator stand for the networked emulation.
 
-Layout of a player's vectors (length N), the same for its message:
+Layout of a player's vectors (length N; N + 1 in the separate reading, below), the same for
+its message:
   s[i]    = x_i          s[j]    = y_ij        (state, eqs. (3) and (6))
   zhat[i] = x_hat_i      zhat[j] = y_hat_ij    (own encoder, eqs. (7)-(8))
   q[i]    = Q_i          q[j]    = Q_ij        (the integers it transmits)
   Z[l]    = neighbour l's zhat as decoded here; Z[l][l] = x_hat_l, Z[l][j] = y_hat_lj.
 In this layout the l = j term of the consensus sum in (6) reads x_hat_j: player j's estimate
-of itself is its own action.
+of itself is its own action (self_estimate = "action", Algorithm 1's reading: j in N \ {i}).
+
+self_estimate = "separate" (eq. (15)'s reading, y in R^{N^2}): player i also holds y_ii, its own
+estimate of its action, updated by (6) with a_ii = 0 and encoded and decoded like every y_ij;
+the l = j term reads the decoded y_hat_jj. Its entry is appended: the vectors (and the message)
+have N + 1 entries, s[N] = y_ii, zhat[N] = y_hat_ii, q[N] = Q_ii, Z[l][N] = y_hat_li, and the
+decoder of neighbour j at entry j decodes j's entry N, y_hat_jj (the leader term a_ij x_hat_j
+keeps its own decoder of entry j).
 """
 
 from __future__ import annotations
@@ -35,6 +43,11 @@ class Algorithm:
     theta0: float  # theta(0)
     R: int  # quantizer range, eq. (4)
     quantizer: str = "uniform"
+    self_estimate: str = "action"  # y_jj in (6a): "action" (x_hat_j) or "separate" (y_hat_jj)
+
+    def width(self, n: int) -> int:
+        """Entries of a player's vectors and message: x_i and y_ij, plus y_ii if separate."""
+        return n + (self.self_estimate == "separate")
 
 
 class Players:
@@ -49,9 +62,9 @@ class Players:
     and several terms of Algorithm 1 at once:
       _E = [zhat] * (D+1) + [Z[:, d] for each slot d] + [Xhat]: every decoder, updated by
           one gather, multiply and add (the copies of zhat get identical bits); Xhat[p, j]
-          decodes entry j of the message Z[p, slot(j)] decodes, so it is Z[p, slot(j), j],
-          i.e. x_hat_j, bit for bit. Then zhat - decoder, for all D + 1 terms of (6a), is one
-          same-shape subtract.
+          decodes entry j of the message Z[p, slot(j)] decodes: x_hat_j, bit for bit the same
+          as Z[p, slot(j), j] in the action reading (in the separate one, that is y_hat_jj).
+          Then zhat - decoder, for all D + 1 terms of (6a), is one same-shape subtract.
       _diff = [y_hat_ij - y_hat_lj for each slot] + [y_hat_ij - x_hat_j], weighted by
           [a_il ...] + [a_ij] in one multiply, then summed in order, slot by slot: eq. (6a)'s
           sum over neighbours, then its leader term, as it always was. (Chained adds of whole
@@ -64,6 +77,7 @@ class Players:
     def __init__(self, game: Game, graph: Graph, algo: Algorithm, ids: Iterable[int]) -> None:
         n, self.algo = graph.n, algo
         self.n = n
+        m = self.m = algo.width(n)  # entries per row: n, or n + 1 with y_ii (separate)
         self.ids = np.asarray(list(ids), dtype=np.int64)
         P = len(self.ids)
         rows = np.arange(P)
@@ -76,23 +90,31 @@ class Players:
         # player's own id (weight 0): a padded decoder then tracks zhat and adds exactly 0.
         D = graph.max_degree
         nbr = np.empty((P, D), dtype=np.int64)
-        self._weights = np.zeros((D + 1, P, n))  # a_il per slot, then a_ij (leader term)
-        pin_slot = np.zeros((P, n), dtype=np.int64)  # slot of neighbour j; 0 (weight 0) if none
+        self._weights = np.zeros((D + 1, P, m))  # a_il per slot, then a_ij (leader term)
+        pin_slot = np.zeros((P, m), dtype=np.int64)  # slot of neighbour j; 0 (weight 0) if none
         for p, i in enumerate(self.ids):
             nb = graph.neighbours(int(i))
             nbr[p] = nb + [int(i)] * (D - len(nb))
             self._weights[: len(nb), p, :] = graph.A[i, nb][:, None]
             for s, j in enumerate(nb):
                 pin_slot[p, j] = s
-                self._weights[D, p, j] = graph.A[i, j]
-        # sender of the message each entry of _E decodes, as a flat index into the inbox
-        sender = np.concatenate([np.broadcast_to(self.ids[None, :, None], (D + 1, P, n)),
-                                 np.broadcast_to(nbr.T[:, :, None], (D, P, n)),
+                self._weights[D, p, j] = graph.A[i, j]  # entry n (y_ii): a_ii = 0
+        # sender of the message each entry of _E decodes, and which of its entries: as a
+        # flat index into the inbox
+        sender = np.concatenate([np.broadcast_to(self.ids[None, :, None], (D + 1, P, m)),
+                                 np.broadcast_to(nbr.T[:, :, None], (D, P, m)),
                                  np.take_along_axis(nbr, pin_slot, axis=1)[None]])
-        self._src = sender * n + np.arange(n)
-        self._own = rows * n + self.ids  # flat index of s[p, i] = x_i
-        self._rows = np.repeat(rows, n).reshape(P, n)
-        ymask = np.ones((P, n))
+        entry = np.broadcast_to(np.arange(m), sender.shape).copy()
+        if m > n:  # separate: neighbour l's decoder reads y_hat_ll at entry l, y_hat_li at n
+            for d in range(D):
+                real = nbr[:, d] != self.ids  # not a padded slot (those track zhat as is)
+                entry[D + 1 + d, rows[real], nbr[real, d]] = n
+                entry[D + 1 + d, rows[real], n] = self.ids[real]
+            entry[2 * D + 1, :, n] = entry[D + 1, :, n]  # weight 0: slot 0's, finite
+        self._src = sender * m + entry
+        self._own = rows * m + self.ids  # flat index of s[p, i] = x_i
+        self._rows = np.repeat(rows, m).reshape(P, m)
+        ymask = np.ones((P, m))
         ymask.flat[self._own] = 0.0
         self._ymask = ymask
         self._mask = np.stack([ymask, 1.0 - ymask])  # y entries: eq. (6); x entries: eq. (5)
@@ -100,38 +122,39 @@ class Players:
         self._b = game.b[self.ids]
 
         self.k = 0
-        self.s = np.zeros((P, n))  # y_ij(0) = 0
+        self.s = np.zeros((P, m))  # y_ij(0) = 0 (and y_ii(0) = 0)
         self.s.flat[self._own] = game.x0[self.ids]
-        self._E = np.zeros((2 * D + 2, P, n))  # x_hat(0) = y_hat(0) = 0
+        self._xy = self.s[:, :n]  # x_i and y_ij (j != i): what P_i reads; all of s if m == n
+        self._E = np.zeros((2 * D + 2, P, m))  # x_hat(0) = y_hat(0) = 0
         self.zhat = self._E[0]
         self.Z = self._E[D + 1 : 2 * D + 1].transpose(1, 0, 2)  # (P, D, N): slot d's decoder
         self._theta = float(algo.theta0)
         self._successes = 0
-        self._enc = self.q_R.encoder((P, n))  # |b|, |Q| and the saturation counts, per entry
-        self._maxq = np.zeros((P, n))  # max |Q| so far, per entry
+        self._enc = self.q_R.encoder((P, m))  # |b|, |Q| and the saturation counts, per entry
+        self._maxq = np.zeros((P, m))  # max |Q| so far, per entry
         # what was delivered (rounds k >= 1; round 0 carries zeros): the signed range of Q per
         # entry (2 ufuncs per delivered round, ~1 us of a ~20 us simulator round); and the
         # saturations of encodings nobody received (counted in the jammed rounds, which cost
         # little, so that a delivered round pays nothing for saturations_delivered)
-        self._qmin = np.full((P, n), np.iinfo(np.int64).max)
-        self._qmax = np.full((P, n), np.iinfo(np.int64).min)
-        self._satj = np.zeros((P, n))
-        self._q = np.zeros((P, n), dtype=np.int64)
+        self._qmin = np.full((P, m), np.iinfo(np.int64).max)
+        self._qmax = np.full((P, m), np.iinfo(np.int64).min)
+        self._satj = np.zeros((P, m))
+        self._q = np.zeros((P, m), dtype=np.int64)
         # a batch of all players, in id order, is its own inbox: step(k, encode(k)) needs no copy
         self._whole = P == n and bool((self.ids == np.arange(n)).all())
 
         # scratch, overwritten every round; views made once
         self._th = np.empty(())  # theta(k-1) as a 0-d array, then theta(k-1) * step
-        self._bq = np.empty((P, n))  # (s - zhat) / theta
-        self._qf = np.empty((P, n))  # Q as floats
+        self._bq = np.empty((P, m))  # (s - zhat) / theta
+        self._qf = np.empty((P, m))  # Q as floats
         self._qf_flat = self._qf.ravel()
         self._msg = np.empty_like(self._E)  # the Q each decoder reads, then theta Q
-        self._diff = np.empty((D + 1, P, n))
-        self._cons = np.empty((P, n))
+        self._diff = np.empty((D + 1, P, m))
+        self._cons = np.empty((P, m))
         self._Ms = np.empty((P, n))
         self._Psum = np.empty((P, n))
         self._grad = np.empty(P)
-        self._u = np.empty((2, P, n))
+        self._u = np.empty((2, P, m))
         self._views = (self._E[: D + 1], self._E[D + 1 :], self._Psum[:, n - 1], self._u[0],
                        self._u[1])
         self._terms = tuple(self._diff[1:])
@@ -204,7 +227,7 @@ class Players:
         return int(self.ids[np.flatnonzero(~ok.all(axis=1))[0]])
 
     def encode(self, k: int) -> NDArray[np.int64]:
-        """The integers each held player transmits at round k, shape (P, N), read-only.
+        """The integers each held player transmits at round k, shape (P, width), read-only.
 
         Q(k) = Q_R((s(k) - zhat(k-1)) / theta(k-1))  (eqs. (7b), (8b)); round 0 carries zeros.
         """
@@ -269,7 +292,8 @@ class Players:
         else:
             inbox = self._inbox(received).ravel()
         zhats, decoders, Psum_n, u0, u1 = self._views
-        E, s, u, diff, cons = self._E, self.s, self._u, self._diff, self._cons
+        E, s, u, diff, cons = self._E, self._xy, self._u, self._diff, self._cons
+        state = self.s  # s is its x and y_ij entries (all of it, but y_ii in "separate")
         if k >= 1:
             q = self._q  # what the held rows sent, delivered
             np.minimum(self._qmin, q, out=self._qmin)
@@ -286,7 +310,8 @@ class Players:
         np.add.accumulate(self._Ms, 1, None, self._Psum)
         grad = np.add(self._b, Psum_n, self._grad)
         np.multiply(self._delta, grad, grad)  # delta P_i
-        # sum_l a_il (y_hat_ij - y_hat_lj) + a_ij (y_hat_ij - x_hat_j)   (eq. (6a))
+        # sum_l a_il (y_hat_ij - y_hat_lj) + a_ij (y_hat_ij - x_hat_j)   (eq. (6a); the l = j
+        # term's y_hat_jj is x_hat_j or, separate, the decoded y_hat_jj)
         np.subtract(zhats, decoders, diff)
         np.multiply(self._weights, diff, diff)
         np.add(diff[0], self._terms[0], cons)
@@ -296,12 +321,12 @@ class Players:
         np.multiply(self._h, cons, u0)
         grad.take(self._rows, 0, u1, "clip")  # delta P_i along row i
         np.multiply(u, self._mask, u)
-        np.subtract(s, u0, s)
-        np.subtract(s, u1, s)
+        np.subtract(state, u0, state)
+        np.subtract(state, u1, state)
 
     def _inbox(self, received: Mapping[int, ArrayLike] | ArrayLike) -> NDArray[np.float64]:
         if isinstance(received, Mapping):
-            inbox = np.zeros((self.n, self.n), dtype=np.int64)
+            inbox = np.zeros((self.n, self.m), dtype=np.int64)
             for l, q in received.items():
                 inbox[l] = q
         else:

@@ -64,7 +64,7 @@ class PlayerNode:
         for k, data in enumerate(rx_bytes):
             bundle = None
             if data is not None:
-                rk, bundle = wire.decode_rx(data, self.n, self.R)
+                rk, bundle = wire.decode_rx(data, self.n, self.R, self.cfg.width)
                 if rk != k:
                     raise wire.WireError(f"history: round {rk} recorded as round {k}")
             self.me.encode(k)
@@ -89,7 +89,8 @@ class PlayerNode:
         for k in range(self.k, len(rx_bytes)):
             bundle = None
             if rx_bytes[k] is not None:
-                rk, bundle = wire.decode_rx(cast(bytes, rx_bytes[k]), self.n, self.R)
+                rk, bundle = wire.decode_rx(cast(bytes, rx_bytes[k]), self.n, self.R,
+                                            self.cfg.width)
                 if rk != k:
                     raise wire.WireError(f"history: round {rk} recorded as round {k}")
             if self.sent is None:
@@ -130,7 +131,7 @@ class PlayerNode:
         return out
 
     def _on_rx(self, data: bytes) -> None:
-        rk, bundle, count = wire.decode_rx_range(data, self.n, self.R)
+        rk, bundle, count = wire.decode_rx_range(data, self.n, self.R, self.cfg.width)
         k = self.k
         if rk != k:
             # earlier: a resend after an outage; later: in lockstep impossible (the medium
@@ -158,7 +159,7 @@ class PlayerNode:
         me = self.me
         me.step(k, None if bundle is None else {l - 1: q for l, q in bundle})
         if me.nonfinite() is not None:  # diverged: stop in one line, before it goes on the wire
-            raise Diverged.at(k, self.i - 1, me.s[0])
+            raise Diverged.at(k, self.i - 1, me.s[0], self.n)
         self.sent = None
         if report:
             self._states.append(wire.state_entry(k, *me.report(0)))

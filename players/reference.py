@@ -5,9 +5,14 @@ while the state is finite (tests/test_reference.py): every float operation here 
 Players performs, on the same operands, in the same order (IEEE + and * commute, but do not
 associate: where a sum has several terms, the order is Players' and is marked "ORDER").
 
-  y[i, j] = y_ij, y_hat[i, j] = y_hat_ij for j != i; the diagonals are unused and stay 0.
-  In (6a) the l = j term needs y_hat_jj, which the paper leaves undefined: it is x_hat_j
-  (player j's estimate of itself is its own action), as in Players and unquantized.py.
+  y[i, j] = y_ij, y_hat[i, j] = y_hat_ij for j != i. In (6a) the l = j term needs y_hat_jj,
+  which Algorithm 1 leaves undefined (it ranges over j in N \ {i}). Two readings
+  ([algorithm].self_estimate):
+    "action": it is x_hat_j (player j's estimate of itself is its own action), as in
+      unquantized.py; the diagonals of y, y_hat are unused and stay 0.
+    "separate": eq. (15)'s y in R^{N^2}: y[i, i] = y_ii is a state of its own, y_ii(0) = 0,
+      updated by (6a) with a_ii = 0 and encoded and decoded as every y_ij (Q_ii is sent), and
+      the l = j term reads the decoded y_hat_jj = y_hat[j, j].
   Every decoder of player l's x_hat_l, y_hat_lj (at l's neighbours) receives the same
   integers as l's encoder and adds the same products: one x_hat, y_hat serve as both.
   The exact zeros Players adds besides (padded slots, masked terms) change no bit but, at
@@ -58,7 +63,9 @@ class Reference:
         self.R, self.half = algo.R, algo.quantizer == "half"
         self.level = 0.5 if self.half else 1.0  # index z decodes to z * level
         self.limit = 1.0 if self.half else algo.R + 0.5  # saturated: |b| > limit
-        self.off = ~np.eye(N, dtype=bool)  # the (i, j), j != i, where y_ij exists
+        self.off = ~np.eye(N, dtype=bool)  # the (i, j), j != i
+        self.separate = algo.self_estimate == "separate"
+        self.ys = np.ones((N, N), dtype=bool) if self.separate else self.off  # y_ij that exist
         # Algorithm 1, "Require"
         self.k = 0
         self.theta = float(algo.theta0)  # theta(0) = theta_0
@@ -76,15 +83,15 @@ class Reference:
         """Round k of Algorithm 1 for all players; delivered: k not in H_q."""
         if k != self.k:
             raise ValueError(f"step({k}) called at round {self.k}")
-        self.k, theta, off = k + 1, self.theta, self.off
+        self.k, theta, off, ys = k + 1, self.theta, self.off, self.ys
         if k >= 1:  # the lines marked * in Algorithm 1: nothing is encoded at k = 0
             # (7b), (8b): Q(k) = q_R((y(k) - y_hat(k-1)) / theta(k-1)), sent delivered or not
             b_x, b_y = (self.x - self.x_hat) / theta, (self.y - self.y_hat) / theta
             Q_x, Q_y = q_R(b_x, self.R, self.half), q_R(b_y, self.R, self.half)
             self.max_abs_q_x = np.maximum(self.max_abs_q_x, np.abs(Q_x))
-            self.max_abs_q_y = np.maximum(self.max_abs_q_y, np.where(off, np.abs(Q_y), 0).max(1))
+            self.max_abs_q_y = np.maximum(self.max_abs_q_y, np.where(ys, np.abs(Q_y), 0).max(1))
             self.saturations += (np.abs(b_x) > self.limit) + (
-                (np.abs(b_y) > self.limit) & off).sum(1)
+                (np.abs(b_y) > self.limit) & ys).sum(1)
         if not delivered:  # k in H_q: u = 0 (5), sigma = 0 (6b), decoders and theta hold
             return  # ((7a), (8a), (9) with gamma2 = 1): nothing changes
         self.successes += 1
@@ -99,12 +106,13 @@ class Reference:
         P = self.b + in_order(list((self.M * v).T))  # ORDER: sum_j M_ij v_j, j = 1..N
         u = -self.delta * P
         # (6a): sum_{l in N_i} a_il (y_hat_ij - y_hat_lj) + a_ij (y_hat_ij - x_hat_j)
-        Y_hat = np.where(off, self.y_hat, self.x_hat[None, :])  # y_hat_jj := x_hat_j
+        # y_hat_jj: x_hat_j (action), or its own decoder (separate)
+        Y_hat = self.y_hat if self.separate else np.where(off, self.y_hat, self.x_hat[None, :])
         S = np.empty((self.N, self.N))
         for i in range(self.N):
             S[i] = in_order([self.A[i, l] * (Y_hat[i] - Y_hat[l]) for l in self.N_i[i]]
-                            + [self.A[i] * (Y_hat[i] - self.x_hat)])  # a_ij = 0 off N_i
+                            + [self.A[i] * (Y_hat[i] - self.x_hat)])  # a_ij = 0 off N_i, a_ii = 0
         # (6a) with sigma(k) = h (6b): y(k+1) = y(k) - h S
-        self.y = np.where(off, self.y - self.h * S, 0.0)
+        self.y = np.where(ys, self.y - self.h * S, 0.0)
         # (3): x(k+1) = x(k) + u(k)
         self.x = self.x + u

@@ -31,11 +31,13 @@ class Diverged(ConfigError):
     (and --rounds), so the same config diverges again, wherever it runs."""
 
     @classmethod
-    def at(cls, k: int, i: int, s: Sequence[float] | NDArray[np.float64]) -> "Diverged":
+    def at(cls, k: int, i: int, s: Sequence[float] | NDArray[np.float64],
+           n: int | None = None) -> "Diverged":
         """After round k, player i (0-based, as Players.nonfinite() names it) holds the state
-        s (its row: x_i at i, y_ij elsewhere), not all finite."""
+        s (its row: x_i at i, y_ij elsewhere, y_ii at n in the separate reading), not all
+        finite."""
         j = next(j for j, v in enumerate(s) if not math.isfinite(v))
-        name = f"x_{i + 1}" if j == i else f"y_{i + 1},{j + 1}"
+        name = f"x_{i + 1}" if j == i else f"y_{i + 1},{(i if j == n else j) + 1}"
         return cls(f"round {k}: the state of player {i + 1} is not finite ({name} = {s[j]}): "
                    f"the iteration diverges (see qnash design: ||H||, rho(Hbar))")
 
@@ -72,6 +74,11 @@ class Config:
     def n(self) -> int:
         return self.game.n
 
+    @property
+    def width(self) -> int:
+        """Integers in a player's message: N, or N + 1 with Q_ii ([algorithm].self_estimate)."""
+        return self.algo.width(self.n)
+
     def jammed(self, rounds: int | None = None) -> NDArray[np.bool_]:
         rounds = self.rounds if rounds is None else rounds
         if rounds > MAX_ROUNDS:  # --rounds, which bypasses [run].rounds
@@ -84,7 +91,7 @@ SECTIONS = {
     "graph": {"kind", "edges", "weights"},
     "dos": {"kind", "intervals", "period_s", "on_s", "offset_s", "transitions", "duration_s",
             "horizon_s", "seed"},
-    "algorithm": {"h", "delta", "gamma1", "theta0", "R", "quantizer"},
+    "algorithm": {"h", "delta", "gamma1", "theta0", "R", "quantizer", "self_estimate"},
     "run": {"Delta", "rounds"},
 }
 
@@ -406,6 +413,7 @@ def _algorithm(t: _Table) -> Algorithm:
         theta0=t.number("theta0", minimum=THETA0[0], maximum=THETA0[1]),
         R=t.integer("R", minimum=1, maximum=MAX_R),
         quantizer=t.string("quantizer", ("uniform", "half"), "uniform"),
+        self_estimate=t.string("self_estimate", ("action", "separate"), "action"),
     )
     if a.gamma1 >= 1:
         raise t.err("gamma1", f"the zoom-in factor must be < 1, got {a.gamma1}")

@@ -4,7 +4,8 @@ Keys are grouped by their reader, so that every process reads all of a round thr
 FIFO subscriber (ordered per sender, and no Python callback on the hot path):
 
   qnash/RUN/config                 queryable (coordinator): {"toml", "rounds", "mode"}
-  qnash/RUN/medium/tx/I            player I -> medium: [I, k, [Q_1 .. Q_N]]
+  qnash/RUN/medium/tx/I            player I -> medium: [I, k, [Q_1 .. Q_N]] (+ Q_II last
+                                   when [algorithm].self_estimate = "separate")
   qnash/RUN/medium/tick            coordinator -> medium: [k]
   qnash/RUN/player/I/rx            medium -> player I: [k, [[l, [Q_1 .. Q_N]], ...]], its
                                    neighbours' messages, or [k, None]: round k is over and
@@ -217,7 +218,10 @@ def tx(i: int, k: int, q: Sequence[int]) -> bytes:
     return pack([i, k, q])
 
 
-def decode_tx(data: bytes, n: int, R: int) -> tuple[int, int, list[int]]:
+def decode_tx(data: bytes, n: int, R: int, width: int | None = None
+              ) -> tuple[int, int, list[int]]:
+    """width: integers in a message (Config.width: N, or N + 1 with Q_ii); default n."""
+    w = n if width is None else width
     m = unpack(data)
     if not (isinstance(m, list) and len(m) == 3 and _int(m[0]) and _int(m[1])
             and isinstance(m[2], list)):
@@ -227,8 +231,8 @@ def decode_tx(data: bytes, n: int, R: int) -> tuple[int, int, list[int]]:
         raise WireError(f"tx: id {i} outside 1..{n}", ID_MISMATCH)
     if k < 0:
         raise WireError(f"tx: round {k} < 0", STALE)
-    if len(q) != n or not all(_int(v) for v in q):
-        raise WireError(f"tx: expected {n} integers")
+    if len(q) != w or not all(_int(v) for v in q):
+        raise WireError(f"tx: expected {w} integers")
     if not all(-R <= v <= R for v in q):
         raise WireError(f"tx: integers outside [-{R}, {R}]", OUT_OF_RANGE)
     return i, k, q
@@ -240,12 +244,15 @@ def rx(k: int, bundle: Sequence[Sequence[object]] | None, count: int = 1) -> byt
     return pack([k, bundle] if count == 1 else [k, None, count])
 
 
-def decode_rx(data: bytes, n: int, R: int) -> tuple[int, Bundle | None]:
-    return decode_rx_range(data, n, R)[:2]
+def decode_rx(data: bytes, n: int, R: int, width: int | None = None
+              ) -> tuple[int, Bundle | None]:
+    return decode_rx_range(data, n, R, width)[:2]
 
 
-def decode_rx_range(data: bytes, n: int, R: int) -> tuple[int, Bundle | None, int]:
-    """(k, bundle or None, count of rounds it closes)."""
+def decode_rx_range(data: bytes, n: int, R: int, width: int | None = None
+                    ) -> tuple[int, Bundle | None, int]:
+    """(k, bundle or None, count of rounds it closes); width as decode_tx's."""
+    w = n if width is None else width
     m = unpack(data)
     if not (isinstance(m, list) and len(m) in (2, 3) and _int(m[0]) and m[0] >= 0):
         raise WireError("rx: expected [k, bundle or None] or [k, None, count]")
@@ -260,8 +267,8 @@ def decode_rx_range(data: bytes, n: int, R: int) -> tuple[int, Bundle | None, in
         raise WireError("rx: bundle must be a list of [l, [N integers]]")
     for e in b:
         if not (isinstance(e, list) and len(e) == 2 and _int(e[0]) and 1 <= e[0] <= n
-                and isinstance(e[1], list) and len(e[1]) == n and all(_int(v) for v in e[1])):
-            raise WireError(f"rx: bundle entry must be [l in 1..{n}, {n} integers]")
+                and isinstance(e[1], list) and len(e[1]) == w and all(_int(v) for v in e[1])):
+            raise WireError(f"rx: bundle entry must be [l in 1..{n}, {w} integers]")
         if not all(-R <= v <= R for v in e[1]):
             raise WireError(f"rx: integers outside [-{R}, {R}]", OUT_OF_RANGE)
     return k, b, 1

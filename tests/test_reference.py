@@ -62,12 +62,23 @@ def shared(team: Players) -> bytes:
 
 def shared_ref(ref: Reference, slots: np.ndarray) -> bytes:
     """The same, from the paper's variables: Players' layout puts x_i at s[i, i] and x_hat_i
-    at zhat[i, i]; every decoder of player l's encoder holds the encoder's bits."""
+    at zhat[i, i] (and, separate, y_ii at s[i, N], y_hat_ii at zhat[i, N]); every decoder of
+    player l's encoder holds the encoder's bits (separate: neighbour l's decoder at entry l
+    holds y_hat_ll, at entry N y_hat_li)."""
     own = ~ref.off
-    zhat = np.where(own, ref.x_hat[:, None], ref.y_hat)
     n = ref.N
-    return b"".join([np.where(own, ref.x[:, None], ref.y).tobytes(), zhat.tobytes(),
-                     zhat[slots].tobytes(), np.broadcast_to(ref.x_hat, (n, n))[ref.A > 0].tobytes(),
+    zhat = np.where(own, ref.x_hat[:, None], ref.y_hat)
+    s = np.where(own, ref.x[:, None], ref.y)
+    Z = zhat[slots]  # Z[i, d] = zhat of player slots[i, d]
+    if ref.separate:
+        zhat = np.hstack([zhat, np.diag(ref.y_hat)[:, None]])
+        s = np.hstack([s, np.diag(ref.y)[:, None]])
+        Z = zhat[slots]
+        for i, d in np.ndindex(slots.shape):
+            if (l := slots[i, d]) != i:  # a real neighbour (padded slots track zhat as is)
+                Z[i, d, l], Z[i, d, n] = ref.y_hat[l, l], ref.y_hat[l, i]
+    return b"".join([s.tobytes(), zhat.tobytes(),
+                     Z.tobytes(), np.broadcast_to(ref.x_hat, (n, n))[ref.A > 0].tobytes(),
                      np.float64(ref.theta).tobytes(), np.full(n, ref.successes).tobytes(),
                      ref.max_abs_q_x.tobytes(), ref.max_abs_q_y.tobytes(),
                      ref.saturations.tobytes()])
@@ -119,11 +130,19 @@ CASES = {
 }
 
 
+def reading(cfg: Config, self_estimate: str) -> Config:
+    """cfg with [algorithm].self_estimate set."""
+    return dataclasses.replace(cfg, algo=dataclasses.replace(cfg.algo, self_estimate=self_estimate))
+
+
+@pytest.mark.parametrize("self_estimate", ["action", "separate"])
 @pytest.mark.parametrize("case", CASES)
-def test_reference_is_players_bit_for_bit(case):
-    cfg, rounds = CASES[case][0](), CASES[case][1]
+def test_reference_is_players_bit_for_bit(case, self_estimate):
+    cfg, rounds = reading(CASES[case][0](), self_estimate), CASES[case][1]
     mismatch, ref = run(cfg, rounds)
-    assert mismatch is None, f"{case}: the reference differs from Players after round {mismatch}"
+    assert mismatch is None, (f"{case} ({self_estimate}): the reference differs from Players "
+                              f"after round {mismatch}")
+    assert ref.separate == (self_estimate == "separate")
     # not vacuous: many rounds of each kind ran, and x moved
     jammed = cfg.jammed(rounds)
     assert ref.k == rounds and ref.successes == int((~jammed).sum()) >= 400
@@ -135,8 +154,9 @@ def test_reference_is_players_bit_for_bit(case):
     assert (ref.theta == 0.0) == (case == "theta -> 0")
 
 
-def test_summary_from_the_reference_is_simulates():
-    cfg, rounds = load(CONFIGS / "paper.toml"), 4000
+@pytest.mark.parametrize("self_estimate", ["action", "separate"])
+def test_summary_from_the_reference_is_simulates(self_estimate):
+    cfg, rounds = reading(load(CONFIGS / "paper.toml"), self_estimate), 4000
     ref = Reference(cfg.game, cfg.graph, cfg.algo)
     for k, jam in enumerate(cfg.jammed(rounds).tolist()):
         ref.step(k, delivered=not jam)
@@ -159,6 +179,8 @@ def one_ulp_more_h(cfg: Config) -> Reference:
 
 @pytest.mark.parametrize("case, perturb, within", [
     ("paper-nodos", "h", 100),
+    ("paper-nodos", "reading", 300),  # Players separate, the reference action (and back)
+    ("weighted edges, quadratic game", "reading", 300),
     ("paper-nodos", "order", 1000),  # (5)'s sum; (6a)'s happens to be exact on this ring
     ("weighted edges, quadratic game", "order", 100),
 ])
@@ -168,6 +190,19 @@ def test_a_changed_bit_is_seen(monkeypatch, case, perturb, within):
     cfg = CASES[case][0]()
     if perturb == "order":
         reversed_sums(monkeypatch)
+    if perturb == "reading":
+        for a, b in (("action", "separate"), ("separate", "action")):
+            other = reading(cfg, b)
+            ref = Reference(other.game, other.graph, other.algo)
+            # shared() of a separate Players has N + 1 columns: compare its action part
+            team = Players(cfg.game, cfg.graph, reading(cfg, a).algo, range(cfg.n))
+            for k in range(within):
+                q = team.encode(k)
+                team.step(k, q)
+                ref.step(k, delivered=True)
+            n = cfg.n
+            assert team.s[:, :n].tobytes() != np.where(ref.off, ref.y, ref.x[:, None]).tobytes()
+        return
     mismatch, _ = run(cfg, within, one_ulp_more_h(cfg) if perturb == "h" else None)
     assert mismatch is not None
 

@@ -49,9 +49,9 @@ class Series:
                     if 0 <= k < rounds:
                         self.decisions[k] = code
                 elif m.kind == "tx":
-                    i, k, q = wire.decode_tx(m.data, n, cfg.algo.R)
-                    if k < rounds:
-                        self.Q[k, i - 1] = q
+                    i, k, q = wire.decode_tx(m.data, n, cfg.algo.R, cfg.width)
+                    if k < rounds:  # Q_ii (self_estimate = "separate") is not in the figures
+                        self.Q[k, i - 1] = q[:n]
                 else:
                     st = wire.decode_state_record(m.data)
                     k, i = st["k"], st["id"]

@@ -185,7 +185,7 @@ def _config(trace: Trace) -> Config:
     return cfg
 
 
-def _repaired(trace: Trace, n: int, R: int) -> tuple[int | None, dict[int, dict[int, bytes]]]:
+def _repaired(trace: Trace, n: int, R: int, w: int) -> tuple[int | None, dict[int, dict[int, bytes]]]:
     """States the coordinator asked for again at the end of the run, recorded out of round
     order from the sequence number in its qnash.repair metadata: (that number, {k: {i:
     data}}), read first so that each joins its round."""
@@ -199,7 +199,7 @@ def _repaired(trace: Trace, n: int, R: int) -> tuple[int | None, dict[int, dict[
     late: dict[int, dict[int, bytes]] = {}
     for msg in trace.messages(("state",)):
         if msg.sequence >= first:
-            k, i = _round_of(msg, n, R)
+            k, i = _round_of(msg, n, R, w)
             if i in late.setdefault(k, {}):
                 raise NotVerified("state recorded twice", k, i, "state")
             late[k][i] = msg.data
@@ -208,8 +208,8 @@ def _repaired(trace: Trace, n: int, R: int) -> tuple[int | None, dict[int, dict[
 
 def _rounds(trace: Trace, cfg: Config):
     """(k, _Round) for k = 0, 1, ...: messages grouped by round, in about round order."""
-    n, R = cfg.n, cfg.algo.R
-    first, late = _repaired(trace, n, R)
+    n, R, w = cfg.n, cfg.algo.R, cfg.width
+    first, late = _repaired(trace, n, R, w)
     buf: dict[int, _Round] = {}
     for k, by in late.items():
         buf.setdefault(k, _Round()).state.update(by)
@@ -217,7 +217,7 @@ def _rounds(trace: Trace, cfg: Config):
     for m in trace.messages(("tx", "rx", "state", "round")):
         if first is not None and m.kind == "state" and m.sequence >= first:
             continue  # read first, already in its round
-        k, i = _round_of(m, n, R)
+        k, i = _round_of(m, n, R, w)
         if k < nxt:
             raise NotVerified(f"{m.kind} recorded more than {LAG} rounds late", k, i)
         r = buf.setdefault(k, _Round())
@@ -239,14 +239,14 @@ def _rounds(trace: Trace, cfg: Config):
         nxt += 1
 
 
-def _round_of(m: Msg, n: int, R: int) -> tuple[int, int | None]:
+def _round_of(m: Msg, n: int, R: int, w: int) -> tuple[int, int | None]:
     try:
         if m.kind == "tx":
-            i, k, _ = wire.decode_tx(m.data, n, R)
+            i, k, _ = wire.decode_tx(m.data, n, R, w)
             if i != m.player:
                 raise wire.WireError(f"sender {i} on the key of player {m.player}")
         elif m.kind == "rx":
-            k, i = wire.decode_rx(m.data, n, R)[0], m.player
+            k, i = wire.decode_rx(m.data, n, R, w)[0], m.player
         elif m.kind == "round":
             k, i = wire.decode_round(m.data)[0], None
         else:
