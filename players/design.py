@@ -27,6 +27,7 @@ class Design:
     Hbar: list[list[float]]
     rho_Hbar: float
     rho_closed_loop: float | None  # rho(A), closed_loop(); None: not computed (N > 20)
+    self_estimate: str  # the reading closed_loop() follows: "action" or "separate"
     gamma1: float
     gamma1_range: tuple[float, float]  # (rho(Hbar), 1)
     gamma: float  # rho(Hbar)/gamma1
@@ -40,7 +41,8 @@ class Design:
     warnings: list[str] = field(default_factory=list)
 
     def json(self) -> dict[str, Any]:
-        keys = ("n", "h_bound", "H_norm", "mu", "l", "rho_Hbar", "rho_closed_loop", "gamma1", "C",
+        keys = ("n", "h_bound", "H_norm", "mu", "l", "rho_Hbar", "rho_closed_loop", "self_estimate",
+                "gamma1", "C",
                 "R_x_bound", "R_y_bound", "warnings", "gamma", "C_gamma", "half_range_x",
                 "half_range_y", "R")
         return {k: getattr(self, k) for k in keys} | {"gamma1_range": list(self.gamma1_range)}
@@ -82,10 +84,11 @@ def design(game: Game, graph: Graph, algo: Algorithm) -> Design:
             verdict = (f"rho(A), not computed for N > {CLOSED_LOOP_MAX_N}" if rcl is None
                        else f"rho(A) = {rcl:.6f} < 1: the unquantized iteration (5)-(6) "
                        f"converges all the same" if rcl < 1 else "rho(A) >= 1 (below)")
+            why = ("" if algo.self_estimate == "separate" else  # there H is y's own block
+                   ": H counts y_jj among the consensus states, and y_jj is x_j here")
             w.append(f"{head} and ||H|| = {H_norm:.3f} >= 1: Lemma 3 does not apply (||H|| < 1 "
-                     f"is the paper's sufficient condition, not a necessary one: H counts "
-                     f"y_jj among the consensus states, and y_jj is x_j here); what decides is "
-                     f"the closed loop, {verdict}")
+                     f"is the paper's sufficient condition, not a necessary one{why}); what "
+                     f"decides is the closed loop, {verdict}")
     if rcl is not None and rcl >= 1:
         w.append(f"rho(A) = {rcl:.6f} >= 1: the unquantized closed loop (5)-(6) does not "
                  f"converge from a generic state, whatever gamma1 and R (a run from y(0) = 0 "
@@ -118,7 +121,8 @@ def design(game: Game, graph: Graph, algo: Algorithm) -> Design:
     def Rmin(half: float) -> int | None:
         return math.ceil(half - 0.5) if math.isfinite(half) else None
 
-    return Design(N, h_bound, H_norm, mu, l, Hbar.tolist(), rho, rcl, g1, (rho, 1.0), gamma,
+    return Design(N, h_bound, H_norm, mu, l, Hbar.tolist(), rho, rcl, algo.self_estimate, g1,
+                  (rho, 1.0), gamma,
                   C_gamma, C, hx, hy, Rmin(hx), Rmin(hy), algo.R, w)
 
 
@@ -147,6 +151,8 @@ def closed_loop(game: Game, graph: Graph,
     range (Cauchy interlacing) and its norm is at most ||H||, often below 1 when ||H|| is not.
     """
     N = game.n
+    if algo.width(N) > N:
+        return _closed_loop_separate(game, graph, algo)
     I = np.eye(N * N)
     T = np.zeros((N, N * N))
     T[np.arange(N), np.arange(N) * (N + 1)] = 1.0
@@ -156,6 +162,36 @@ def closed_loop(game: Game, graph: Graph,
     A: NDArray[np.float64] = T.T @ (T - algo.delta * K) + (I - T.T @ T) @ (
         I - algo.h * (S - lead))
     c: NDArray[np.float64] = -algo.delta * (T.T @ game.b)
+    return A, c
+
+
+def _closed_loop_separate(game: Game, graph: Graph,
+                          algo: Algorithm) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """closed_loop() in the separate reading: eq. (15)'s own loop. With x and the paper's
+    y in R^{N^2} (y_ii a state of its own, a_ii = 0, the l = j term reading y_jj), the exact
+    (5)-(6) are, K_x = diag(M_ii), K_y[i, i N + j] = M_ij (j != i):
+
+      x(k+1) = (I - delta K_x) x - delta K_y y - delta b
+      y(k+1) = H y + h A0 (1_N (x) x),   H = I - h S (the paper's, eq. (15)):
+
+    ||H|| < 1 (Lemma 2) is then the y block's own contraction. Returned in Players' layout,
+    z = Y.reshape(-1) with Y of shape (N, N + 1): Y[i, i] = x_i, Y[i, j] = y_ij, Y[i, N] = y_ii.
+    """
+    N = game.n
+    S, A0 = _S(graph)
+    Kx = np.diag(np.diag(game.M))
+    Ky = (np.eye(N)[:, :, None] * (game.M - Kx)[:, None, :]).reshape(N, N * N)
+    P = np.block([[np.eye(N) - algo.delta * Kx, -algo.delta * Ky],
+                  [algo.h * A0 @ np.kron(np.ones((N, 1)), np.eye(N)), np.eye(N * N) - algo.h * S]])
+    c0 = np.concatenate([-algo.delta * game.b, np.zeros(N * N)])
+    # paper order [x_1 .. x_N, y_11, y_12, .., y_NN] -> Players' layout
+    W = N + 1
+    i, j = np.divmod(np.arange(N * N), N)
+    where = np.concatenate([np.arange(N) * W + np.arange(N), i * W + np.where(i == j, N, j)])
+    A: NDArray[np.float64] = np.zeros((N * W, N * W))
+    A[np.ix_(where, where)] = P
+    c: NDArray[np.float64] = np.zeros(N * W)
+    c[where] = c0
     return A, c
 
 

@@ -12,7 +12,7 @@ its message:
   q[i]    = Q_i          q[j]    = Q_ij        (the integers it transmits)
   Z[l]    = neighbour l's zhat as decoded here; Z[l][l] = x_hat_l, Z[l][j] = y_hat_lj.
 In this layout the l = j term of the consensus sum in (6) reads x_hat_j: player j's estimate
-of itself is its own action (self_estimate = "action", Algorithm 1's reading: j in N \ {i}).
+of itself is its own action (self_estimate = "action", Algorithm 1's reading: j in N minus {i}).
 
 self_estimate = "separate" (eq. (15)'s reading, y in R^{N^2}): player i also holds y_ii, its own
 estimate of its action, updated by (6) with a_ii = 0 and encoded and decoded like every y_ij;

@@ -6,7 +6,7 @@ Players performs, on the same operands, in the same order (IEEE + and * commute,
 associate: where a sum has several terms, the order is Players' and is marked "ORDER").
 
   y[i, j] = y_ij, y_hat[i, j] = y_hat_ij for j != i. In (6a) the l = j term needs y_hat_jj,
-  which Algorithm 1 leaves undefined (it ranges over j in N \ {i}). Two readings
+  which Algorithm 1 leaves undefined (it ranges over j in N minus {i}). Two readings
   ([algorithm].self_estimate):
     "action": it is x_hat_j (player j's estimate of itself is its own action), as in
       unquantized.py; the diagonals of y, y_hat are unused and stay 0.

@@ -21,19 +21,26 @@ Floats = npt.NDArray[np.float64]
 def stepper(game: Game, graph: Graph, algo: Algorithm) -> Callable[[Floats], Floats]:
     """One delivered round (k not in H_q) of (5)-(6) with exact values: Y(k) -> Y(k+1).
 
-    Y[i] is player i's vector: Y[i, i] = x_i, Y[i, j] = y_ij, the layout of players.Players.
+    Y[i] is player i's vector: Y[i, i] = x_i, Y[i, j] = y_ij, and (self_estimate =
+    "separate") Y[i, N] = y_ii, the layout of players.Players.
     For an affine game this is z(k+1) = A z(k) + c on z = Y.reshape(-1): players.design's
     closed_loop() builds A and c from these lines (tests/test_design.py checks they agree).
     """
-    A, L = graph.A, graph.laplacian
-    own = np.eye(game.n, dtype=bool)
+    A, L, n = graph.A, graph.laplacian, game.n
+    own = np.eye(n, dtype=bool)
+    separate = algo.width(n) > n
 
     def step(Y: Floats) -> Floats:
-        grad = game.b + (game.M * Y).sum(axis=1)  # df_i/dx_i(x_i, y_-i), eq. (5)
-        # sum_l a_il (y_ij - y_lj) + a_ij (y_ij - x_j)   (eq. (6a), exact values)
-        cons = L @ Y + A * (Y - np.diag(Y)[None, :])
-        new: Floats = np.where(own, Y - algo.delta * grad[:, None], Y - algo.h * cons)
-        return new
+        XY = Y[:, :n]  # x_i on the diagonal, y_ij off it
+        x = np.diag(XY)
+        grad = game.b + (game.M * XY).sum(axis=1)  # df_i/dx_i(x_i, y_-i), eq. (5)
+        # the estimates (6a) reads: y_lj, and for l = j x_j (action) or y_jj (separate)
+        Est = np.where(own, Y[:, n][:, None], XY) if separate else XY
+        # sum_l a_il (y_ij - y_lj) + a_ij (y_ij - x_j)   (eq. (6a), exact values; a_ii = 0)
+        cons = L @ Est + A * (Est - x[None, :])
+        y = Est - algo.h * cons
+        new: Floats = np.where(own, (x - algo.delta * grad)[:, None], y)
+        return np.hstack([new, np.diag(y)[:, None]]) if separate else new
 
     return step
 
@@ -41,17 +48,18 @@ def stepper(game: Game, graph: Graph, algo: Algorithm) -> Callable[[Floats], Flo
 def unquantized(game: Game, graph: Graph, algo: Algorithm, delivered: np.ndarray) -> np.ndarray:
     """x(k) for k = 0 .. len(delivered): row k is the actions before round k.
 
-    Y[i] is player i's vector: Y[i, i] = x_i, Y[i, j] = y_ij, the layout of players.Players.
+    Y[i] is player i's vector: Y[i, i] = x_i, Y[i, j] = y_ij (Y[i, N] = y_ii, separate), the
+    layout of players.Players.
     """
     n = game.n
     own = np.eye(n, dtype=bool)
     step = stepper(game, graph, algo)
-    Y = np.zeros((n, n))
-    Y[own] = game.x0
+    Y = np.zeros((n, algo.width(n)))
+    Y[:, :n][own] = game.x0
     xs = np.empty((len(delivered) + 1, n))
     xs[0] = game.x0
     for k, ok in enumerate(delivered):
         if ok:  # k not in H_q; under DoS u = 0 and sigma = 0: everything holds
             Y = step(Y)
-        xs[k + 1] = Y[own]
+        xs[k + 1] = Y[:, :n][own]
     return xs

@@ -65,6 +65,7 @@ def design(config: ConfigArg, json: JsonOpt = False, sets: SetOpt = None) -> Non
         ("rho(Hbar): Lemma 3's bound", d.rho_Hbar),
         ("admissible gamma1 (Lemma 3)", f"({d.rho_Hbar:.6f}, 1)"),
         ("rho(A): the closed loop itself", na if rcl is None else rcl),
+        ("reading of y_jj (self_estimate)", d.self_estimate),
         ("gamma1 the closed loop needs", na if rcl is None else "none (rho(A) >= 1)"
          if rcl >= 1 else f"({rcl:.6f}, 1): theta shrinks no faster than x - x*"),
         ("gamma1", d.gamma1),
