@@ -168,7 +168,7 @@ def main() -> None:
             good = (c["error_final"] < 0.05 and c["saturations"] == 0 and c["q_x_range"] == [-10, 1]
                     and c["q_y_range"] == [-6, 6] and c["error_final_R1"] < 0.05
                     and c["error_final_half"] > 1)
-            print(f"  theta0 = {theta0[w]!r}, x0 = {x0[w].tolist()}: simulate {c}"
+            print(f"  theta0 = {float(theta0[w])!r}, x0 = {x0[w].tolist()}: simulate {c}"
                   f"{'  ALL FOUR' if good else ''}", flush=True)
             if good and (best is None or c["error_final_half"] > best[2]["error_final_half"]):
                 best = (float(theta0[w]), x0[w].tolist(), c)
