@@ -160,7 +160,8 @@ def main() -> None:
         e1 = error(r1, cfg)
         win = idx[(eh > 1) & (e1 < 0.05)]
         print(f"batch {batch}: {B} settings, {len(idx)} with q_x_range [-10, 1], q_y_range "
-              f"[-6, 6], converging unsaturated; half error_final max {eh.max(initial=0):.3f}, "
+              f"[-6, 6], converging unsaturated; their half error_final median "
+              f"{np.median(eh) if len(eh) else np.nan:.3f}, max {eh.max(initial=0):.3f}, "
               f"> 1 in {(eh > 1).sum()}; all four: {len(win)} ({time.perf_counter() - t0:.0f} s)",
               flush=True)
         for w in win:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from qnash import wire
-from qnash.config import load
+from qnash.config import Diverged, load
 from qnash.coordinator.inprocess import run_in_process
 from qnash.coordinator.simulate import simulate
 from qnash.players import Players
@@ -32,6 +32,14 @@ def test_default_is_action_and_a_bad_reading_is_one_line():
     assert load(CONFIGS / "paper.toml", SEPARATE).width == 6
     r = run_cli("simulate", CONFIGS / "paper.toml", "--set", "algorithm.self_estimate=own")
     one_line_exit_2(r, "[algorithm].self_estimate", "'action', 'separate'", "--set")
+
+
+def test_a_diverged_y_ii_is_named_so():
+    row = np.zeros(6)
+    row[5] = np.nan  # player 4's y_44, at entry N
+    assert "(y_4,4 = nan)" in str(Diverged.at(17, 3, row, 5))
+    row[5], row[3] = 0.0, np.inf
+    assert "(x_4 = inf)" in str(Diverged.at(17, 3, row, 5))
 
 
 def test_separate_sends_n_plus_one_integers_and_differs_from_action():
