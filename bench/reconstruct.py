@@ -17,8 +17,8 @@ up with x_5 at its start, |delta P_5| = 0.05 a round, so theta0 >~ 0.048; q_x_ra
 is Q_j(1) = round(x_j(1)/theta0) = -10 for some j, i.e. x_j(0) ~ -10 theta0; the half quantizer's
 decoders can move at most theta0 / (2 (1 - gamma1)) = 625 theta0 in total (30 at theta0 = 0.048,
 against x*_5 = 21.06), so it fails only through its saturated y encoders (G = I + hS, ||G|| > 1:
-the y estimates wander), which at theta0 ~ 0.048 pushes x by more than 1 in a few runs in a
-hundred.
+the y estimates wander), which at theta0 ~ 0.048 pushes x by more than 1 at the end in about
+one run in 1,500 of those with the other three claims exact.
 """
 
 from __future__ import annotations

@@ -67,3 +67,15 @@ def test_the_search_batch_is_simulate_bit_for_bit(reading):
             assert s["x_final"] == b.x[i].tolist()
             if R is None and quantizer == "uniform":
                 assert [s["q_x_range"], s["q_y_range"]] == [b.qx[i].tolist(), b.qy[i].tolist()]
+
+
+def test_the_half_quantizer_at_a_terminal():
+    """As a person types it: the summary says the error stays above 1, 570 bits a round."""
+    from tests.test_terminal import assert_clean, at_terminal, qnash
+
+    rc, text = at_terminal(qnash("simulate", RECONSTRUCTED, "--set", 'algorithm.quantizer="half"'),
+                           120)
+    assert_clean(rc, text)
+    err = next(ln for ln in text.lines if ln.strip().startswith("||x - x*||"))
+    assert float(err.split()[-1]) > 1, text
+    assert any(ln.split() == ["bits", "per", "round", "570"] for ln in text.lines), text
