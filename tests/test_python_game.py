@@ -96,11 +96,14 @@ def test_the_shipped_games_converge_under_dos(name, jammed_share, error):
     assert sum(r["saturations"]) == 0
 
 
-@pytest.mark.parametrize("name, rounds", [("cournot", 6500), ("aggregative", 2000)])
-def test_reference_is_players_for_a_python_game(name, rounds):
+@pytest.mark.parametrize("name, rounds, reading", [
+    ("cournot", 6500, "action"), ("aggregative", 2000, "action"),
+    ("cournot", 6500, "separate"), ("aggregative", 2000, "separate")])
+def test_reference_is_players_for_a_python_game(name, rounds, reading):
     """players/reference.py, equation by equation, is Players bit for bit (with the batch
-    function: cournot; the scalar one: aggregative)."""
-    cfg = load(CONFIGS / f"{name}.toml")
+    function: cournot; the scalar one: aggregative), in both readings of y_ii (the gradient
+    reads x_i and y_ij, never y_ii)."""
+    cfg = load(CONFIGS / f"{name}.toml", sets=[f'algorithm.self_estimate="{reading}"'])
     mismatch, ref = reference_run(cfg, rounds)
     assert mismatch is None, f"the reference differs from Players after round {mismatch}"
     assert ref.successes >= 100 and np.abs(ref.x - cfg.game.x0).max() > 1.0
