@@ -274,7 +274,7 @@ class CoordinatorNode:
                 self.state_t = now
                 if self.repairing:
                     self.repaired[i] = self.repaired.get(i, 0) + 1
-                self.rec.record(topic, "state", wire.state_record(st))
+                self.rec.record(topic, "state", wire.state_record(st, self.cfg.Delta))
                 if k == self.rounds - 1:
                     self.finals[i] = st
 

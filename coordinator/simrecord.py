@@ -71,7 +71,8 @@ def record(cfg: Config, rounds: int, out: Path, run: str = "default",
                     if delivered or j == 0:
                         rows.append((j, team.x))
                     for i, values in enumerate(team.reports(), start=1):
-                        rec.record(state_keys[i - 1], "state", wire.state_json(i, j, *values))
+                        st = wire.state_json(i, j, *values, Delta=cfg.Delta)
+                        rec.record(state_keys[i - 1], "state", st)
                 decisions[k:k + count] = code
                 if k // CHECK_EVERY != (k + count) // CHECK_EVERY and team.nonfinite() is not None:
                     raise _diverged(cfg, jammed, 0, k + count)

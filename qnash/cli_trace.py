@@ -1,7 +1,8 @@
 """CLI commands that work on recorded MCAP traces. qnash.cli registers them (COMMANDS) on
 its app; this module imports qnash.cli_common, never qnash.cli.
 
-info, replay (--verify, or republish on Zenoh), report, recover, and monitor (a live view
+info, replay (--verify, or republish on Zenoh), report, export (for Foxglove), recover, and
+monitor (a live view
 of a running or replayed run). A bad file or flag is one line and exit code 2.
 """
 
@@ -240,6 +241,47 @@ def report(
         print(f"  warning: {res['stops']}")
 
 
+def export(
+    file: McapArg,
+    foxglove: Annotated[Path, typer.Option(
+        "--foxglove", help="The MCAP to write: every channel as json (with a JSON Schema), log "
+        "time k*Delta for lockstep recordings (real-time ones keep their wall clock), plus a "
+        "dos channel (0/1 per round) and a convergence channel (x(k), x*, ||x(k) - x*||, "
+        "theta(k)). Open it in Foxglove with configs/foxglove-layout.json.",
+        show_default=False, metavar="OUT.mcap")],
+    force: Annotated[bool, typer.Option("--force", help="Overwrite an existing OUT.mcap.")] = False,
+    json: JsonOpt = False,
+) -> None:
+    """A view of FILE that Foxglove (and any MCAP tool) can show: the same run, every channel
+    json; FILE itself is not changed (its msgpack channels are what `replay --verify` checks)."""
+    out = foxglove
+    if out.exists() or out.is_symlink():
+        if out.resolve() == file.resolve():
+            fail(f"qnash export: --foxglove {out} is FILE itself; give the export another name")
+        if out.is_dir():
+            fail(f"qnash export: --foxglove {out} is a directory; give a file name, e.g. "
+                 f"{out}/foxglove.mcap")
+        if not out.is_file():
+            fail(f"qnash export: --foxglove {out} is not a regular file")
+        if not force:
+            fail(f"qnash export: --foxglove {out} exists; pass --force to overwrite it")
+    from qnash.progress import Progress
+    from qnash.traces.export import export as write
+
+    trace = _trace("export", file)
+    rounds = _or_fail("export", lambda: trace.rounds, file)
+    with Progress("export", rounds) as bar:
+        try:
+            res = _or_fail("export", lambda: write(trace, out, bar.update), file)
+        except OSError as e:
+            out.unlink(missing_ok=True)
+            fail(f"qnash export: --foxglove {out}: {e.strerror or e}")
+    if json:
+        return output.emit_json(res)
+    print(f"exported {res['messages']} messages on {res['channels']} json channels -> {out} "
+          f"(log time: {res['log_time']})")
+
+
 def recover(
     file: McapArg,
     o: Annotated[Path, typer.Option("-o", "--out", help="The valid MCAP to write.",
@@ -307,4 +349,4 @@ def monitor(
         Console().print(table(snap))
 
 
-COMMANDS = (info, replay, report, recover, monitor)  # in this order in `qnash --help`
+COMMANDS = (info, replay, report, export, recover, monitor)  # in this order in `qnash --help`

@@ -377,18 +377,28 @@ def decode_state(data: bytes) -> State:
     return cast(State, dict(zip(STATE_FIELDS, m)))
 
 
-def state_record(st: State) -> bytes:
+def state_time(k: int, Delta: float) -> float:
+    """t of the state after round k: x(k+1) holds from t_(k+1) = (k + 1) Delta on."""
+    return (k + 1) * Delta
+
+
+def state_record(st: State, Delta: float | None) -> bytes:
     """A state as the recorder writes it (JSON, readable in any MCAP tool): a dict of
-    STATE_FIELDS, from decode_states."""
-    return json.dumps(st).encode()
+    STATE_FIELDS, from decode_states, with "t" = state_time(k, Delta) after "k" (Delta None:
+    without it, as recordings made before t was recorded)."""
+    if Delta is None:
+        return json.dumps(st).encode()
+    return json.dumps({"id": st["id"], "k": st["k"], "t": state_time(st["k"], Delta),
+                       **st}).encode()
 
 
 def state_json(i: int, k: int, x: SupportsFloat, theta: SupportsFloat,
-               *rest: SupportsInt) -> bytes:
+               *rest: SupportsInt, Delta: float | None) -> bytes:
     """What the recorder writes on receiving state(i, k, ...): the same bytes as
-    state_record(decode_state(state(i, k, ...))), without the round trip (the simulator's
-    recording and the verifier's expectation)."""
-    return state_record(cast(State, dict(zip(STATE_FIELDS, [int(i), *_values(k, x, theta, rest)]))))
+    state_record(decode_state(state(i, k, ...)), Delta), without the round trip (the
+    simulator's recording and the verifier's expectation)."""
+    st = dict(zip(STATE_FIELDS, [int(i), *_values(k, x, theta, rest)]))
+    return state_record(cast(State, st), Delta)
 
 
 def decode_state_record(data: bytes) -> dict[str, Any]:

@@ -72,9 +72,11 @@ def official_reader_check(path: Path, n: int) -> int:
             if channel.message_encoding == "json":
                 if schema.id not in validators:
                     s = json.loads(schema.data)
-                    cls = jsonschema.validators.validator_for(s)
+                    # the draft it declares (2020-12: prefixItems), not a guessed default
+                    assert s.get("$schema") == "https://json-schema.org/draft/2020-12/schema"
+                    cls = jsonschema.validators.validator_for(s, default=None)
                     cls.check_schema(s)
-                    validators[schema.id] = cls(s)
+                    validators[schema.id] = cls(s, format_checker=cls.FORMAT_CHECKER)
                 validators[schema.id].validate(json.loads(m.data))
                 states += 1
             else:

@@ -102,6 +102,7 @@ def _replay(trace: Trace, cfg: Config) -> dict:
     counts = {"tx": 0, "rx": 0, "state": 0, "round": 0}
     verified, rounds_in = 0, _rounds(trace, cfg)
     rows: list = []
+    Delta = _state_delta(trace, cfg)
     for k, r in rounds_in:
         if k >= rounds:
             raise NotVerified(f"recorded, but the run has {rounds} rounds", k)
@@ -130,7 +131,7 @@ def _replay(trace: Trace, cfg: Config) -> dict:
             team.step(k, q if delivered else None)
             if delivered or k == 0:  # x moves only then: first_round_below's rows
                 rows.append((k, team.x))
-            _compare(k, "state", r.state, _states(team, k), gaps)
+            _compare(k, "state", r.state, _states(team, k, Delta), gaps)
         if gaps:
             what, who = gaps[0]
             if finished:
@@ -262,9 +263,23 @@ def _round_of(m: Msg, n: int, R: int) -> tuple[int, int | None]:
     return k, i
 
 
-def _states(team: Players, k: int) -> dict[int, bytes]:
+def _states(team: Players, k: int, Delta: float | None) -> dict[int, bytes]:
     """Every player's state after round k, as the recorder writes it."""
-    return {i: wire.state_json(i, k, *v) for i, v in enumerate(team.reports(), start=1)}
+    return {i: wire.state_json(i, k, *v, Delta=Delta)
+            for i, v in enumerate(team.reports(), start=1)}
+
+
+def _state_delta(trace: Trace, cfg: Config) -> float | None:
+    """Delta, for the states' t; None for a recording made before states had t (its state
+    schema does not ask for it)."""
+    for s in trace.schemas.values():
+        if s.name == "qnash.state":
+            try:
+                required = json.loads(s.data).get("required", [])
+            except (ValueError, AttributeError):
+                return cfg.Delta
+            return cfg.Delta if "t" in required else None
+    return cfg.Delta
 
 
 def _compare(k: int, kind: str, got: dict[int, bytes], want: dict[int, bytes], gaps) -> None:
@@ -283,7 +298,7 @@ def _field(kind: str, got: bytes, want: bytes) -> tuple[str, object, object]:
     """The first differing field: Q_i (x component) or Q_i,j (y component), or a state field."""
     if kind == "state":
         a, b = _json(got), _json(want)
-        f = next((f for f in wire.STATE_FIELDS if a.get(f) != b.get(f)), "bytes")
+        f = next((f for f in (*wire.STATE_FIELDS, "t") if a.get(f) != b.get(f)), "bytes")
         return f, a.get(f, "absent"), b.get(f)
     a, b = wire.unpack(got), wire.unpack(want)
     if kind == "tx":

@@ -1,0 +1,229 @@
+"""`qnash export FILE.mcap --foxglove OUT.mcap`: a recording as Foxglove shows it.
+
+The recording keeps the wire's exact msgpack bytes (what `replay --verify` checks), which
+Foxglove cannot decode. The export is the same run with every channel as `json` (a JSON
+Schema each, declaring its draft), on the same topics, plus two channels of its own:
+
+  qnash/RUN/dos          per round k: {"k", "t", "dos": 1 if jammed else 0, "decision"}
+  qnash/RUN/convergence  per k, once every player's state is in: the paper's x(k) (x(0) =
+                         x0 at t = 0), x*, ||x(k) - x*||, theta(k), their log10 (Foxglove's
+                         plots have no log axis) and the range of the integers delivered so far
+
+Log time: lockstep recordings (and `simulate --out`) get t = k Delta, the paper's time axis
+(round k's messages at k Delta, the state after round k, x(k+1), at (k+1) Delta); real-time
+ones keep the recorder's wall clock. Which it is, is the metadata record qnash.foxglove.
+configs/foxglove-layout.json lays the channels out as the paper's figures.
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import cast
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from qnash import wire
+from qnash.recording import DRAFT
+
+from .trace import Msg, Trace, TraceError
+
+FOXGLOVE = "qnash.foxglove"  # metadata: how the export's time axis was made
+WINDOW = 8192  # rounds: messages are written in log-time order within this reach
+
+_INT, _NUM = {"type": "integer"}, {"type": "number"}
+_INTS, _NUMS = {"type": "array", "items": _INT}, {"type": "array", "items": _NUM}
+
+
+def _object(title: str, **props: dict) -> dict:
+    return {"$schema": DRAFT, "title": title, "type": "object", "properties": props,
+            "required": list(props), "additionalProperties": False}
+
+
+_STATE = {name: _INT for name in wire.STATE_FIELDS} | {"x": _NUM, "theta": _NUM, "t": _NUM}
+SCHEMAS = {
+    "tick": _object("tick: rounds up to k may start (k = -1: stop)", k=_INT),
+    "tx": _object("tx: player id's integers of round k; Q[id-1] is Q_id (for x_id), Q[j-1] is "
+                  "Q_id,j (for y_id,j); Q_x = Q[id-1]", id=_INT, k=_INT, t=_NUM, Q=_INTS,
+                  Q_x=_INT),
+    "rx": _object("rx: what the medium delivered to a player in round k (nothing under DoS)",
+                  k=_INT, t=_NUM, delivered={"type": "boolean"},
+                  **{"from": {"type": "array", "items": _object("a neighbour's integers",
+                                                                 id=_INT, Q=_INTS)}}),
+    "round": _object("round k: the medium's decision (0 delivered, 1 jammed, 2 incomplete)",
+                     k=_INT, t=_NUM, decision={"enum": [0, 1, 2]},
+                     name={"enum": list(wire.DECISIONS.values())}),
+    "state": _object("player state after round k: x(k+1), from t = (k + 1) Delta on",
+                     # the recorded record's keys, in its order
+                     **{f: _STATE[f] for f in ("id", "k", "t", *wire.STATE_FIELDS[2:])}),
+    "drops": _object("messages a process dropped", drops={"type": "array", "items": _object(
+        "a key's drops", key={"type": "string"}, reason={"type": "string"}, count=_INT)}),
+    "dos": _object("round k jammed by the DoS schedule (1) or not (0)", k=_INT, t=_NUM,
+                   dos={"enum": [0, 1]}, decision={"enum": [0, 1, 2]}),
+    "convergence": _object(
+        "x(k) of every player (x(0) = x0), x*, ||x(k) - x*||, theta(k), and the range of the "
+        "integers delivered up to round k - 1 (0, 0 before any)", k=_INT, t=_NUM, x=_NUMS,
+        x_star=_NUMS, error=_NUM, log10_error=_NUM, theta=_NUM, log10_theta=_NUM,
+        q_x_min=_INT, q_x_max=_INT, q_y_min=_INT, q_y_max=_INT),
+}
+
+
+def _log10(v: float) -> float:
+    return math.log10(v) if v > 0 else -300.0
+
+
+class _Out:
+    """The export's writer: channels made on first use, messages in log-time order within
+    WINDOW rounds (the recorder writes states some rounds after their round)."""
+
+    def __init__(self, f, reach_ns: int):
+        self.w = Writer(f, compression=CompressionType.ZSTD)
+        self.w.start(profile="", library="qnash export")
+        self.schema: dict[str, int] = {}
+        self.channels: dict[str, int] = {}
+        self.heap: list[tuple[int, int, int, bytes]] = []
+        self.reach, self.top, self.seq, self.written = reach_ns, 0, 0, 0
+
+    def add(self, topic: str, kind: str, t_ns: int, obj: dict | bytes) -> None:
+        ch = self.channels.get(topic)
+        if ch is None:
+            sid = self.schema.get(kind)
+            if sid is None:
+                sid = self.schema[kind] = self.w.register_schema(
+                    f"qnash.{kind}", "jsonschema", json.dumps(SCHEMAS[kind]).encode())
+            ch = self.channels[topic] = self.w.register_channel(topic, "json", sid)
+        data = obj if isinstance(obj, bytes) else json.dumps(obj, allow_nan=False).encode()
+        self.seq += 1
+        heapq.heappush(self.heap, (t_ns, self.seq, ch, data))
+        self.top = max(self.top, t_ns)
+        while self.heap and self.heap[0][0] < self.top - self.reach:
+            self._write(*heapq.heappop(self.heap))
+
+    def _write(self, t: int, seq: int, ch: int, data: bytes) -> None:
+        self.w.add_message(ch, log_time=t, data=data, publish_time=t, sequence=seq)
+        self.written += 1
+
+    def finish(self) -> None:
+        while self.heap:
+            self._write(*heapq.heappop(self.heap))
+        self.w.finish()
+
+
+def export(trace: Trace, out: Path, progress: Callable[[int], None] | None = None) -> dict:
+    """Write the Foxglove view of `trace` into `out`: {"messages", "channels", "time", ...}."""
+    trace.check()
+    cfg, rounds, run = trace.config, trace.rounds, trace.run
+    n, R, Delta = cfg.n, cfg.algo.R, cfg.Delta
+    lockstep = trace.mode == "lockstep"
+    x_star = [float(v) for v in cfg.game.x_star]
+
+    def at(k: int) -> int:  # ns of the paper's t_k = k Delta
+        return round(k * Delta * 1e9)
+
+    # the paper's k: x(k) once every player's state after round k - 1 is in
+    pending: dict[int, dict[int, dict]] = {}
+    qr = [0, 0, 0, 0]  # q_x_min, q_x_max, q_y_min, q_y_max over all players so far
+    conv_key, dos_key = wire.key(run, "convergence"), wire.key(run, "dos")
+
+    def convergence(k: int, x: list[float], theta: float, t_ns: int) -> None:
+        e = float(np.linalg.norm(np.array(x) - cfg.game.x_star))
+        if not (math.isfinite(e) and math.isfinite(theta)):
+            raise TraceError(f"{trace.path}: the state of round {k - 1} is not finite")
+        o.add(conv_key, "convergence", t_ns, {
+            "k": k, "t": k * Delta, "x": x, "x_star": x_star, "error": e,
+            "log10_error": _log10(e), "theta": theta, "log10_theta": _log10(theta),
+            "q_x_min": qr[0], "q_x_max": qr[1], "q_y_min": qr[2], "q_y_max": qr[3]})
+
+    last_ns = 0  # the time of the latest message before this one (for drops and the stop)
+    done = told = skipped = 0
+    with open(out, "wb") as f:
+        o = _Out(f, at(WINDOW) if lockstep else WINDOW * 10**9)
+        for name, meta in sorted(trace.metadata.items()):
+            o.w.add_metadata(name, meta)
+        o.w.add_metadata(FOXGLOVE, {
+            "source": trace.path.name, "mode": trace.mode, "Delta": repr(Delta),
+            "log_time": "k*Delta" if lockstep else "recorded wall clock",
+            "state_t": "(k+1)*Delta", "convergence_t": "k*Delta"})
+        first = True
+        for m in trace.messages():
+            try:
+                k, obj = _convert(m, n, R, Delta)
+            except _Foreign:
+                skipped += 1
+                continue
+            except (wire.WireError, ValueError, KeyError, TypeError) as e:
+                raise TraceError(f"{trace.path}: {m.topic} message #{m.sequence} is malformed "
+                                 f"({e}); `qnash replay --verify` says more") from None
+            if not lockstep:
+                t_ns = m.log_time
+            elif k is None or k < 0:
+                t_ns = last_ns if k is None else at(rounds)  # drops, or the stop tick
+            else:
+                t_ns = at(k + 1) if m.kind == "state" else at(k)
+            last_ns = max(last_ns, t_ns)
+            o.add(m.topic, m.kind, t_ns, obj)
+            if first:  # x(0) = x0, theta(0) = theta0, before anything moved
+                first = False
+                convergence(0, [float(v) for v in cfg.game.x0], cfg.algo.theta0,
+                            0 if lockstep else m.log_time)
+            if m.kind == "round":
+                o.add(dos_key, "dos", t_ns, {"k": obj["k"], "t": obj["t"],
+                                             "dos": int(obj["decision"] == wire.JAMMED),
+                                             "decision": obj["decision"]})
+                done = max(done, obj["k"] + 1)
+                if progress is not None and done - told >= 2000:
+                    progress(done)
+                    told = done
+            elif m.kind == "state":
+                st = obj if isinstance(obj, dict) else json.loads(obj)
+                by = pending.setdefault(st["k"], {})
+                by[st["id"]] = st
+                if len(by) == n:
+                    del pending[st["k"]]
+                    for s in by.values():
+                        if s["q_x_min"] <= s["q_x_max"]:
+                            qr[0], qr[1] = min(qr[0], s["q_x_min"]), max(qr[1], s["q_x_max"])
+                        if s["q_y_min"] <= s["q_y_max"]:
+                            qr[2], qr[3] = min(qr[2], s["q_y_min"]), max(qr[3], s["q_y_max"])
+                    convergence(st["k"] + 1, [by[i]["x"] for i in range(1, n + 1)],
+                                by[1]["theta"], t_ns)
+        o.finish()
+    return {"file": str(out), "source": str(trace.path), "messages": o.written,
+            "channels": len(o.channels), "mode": trace.mode, "skipped": skipped,
+            "log_time": "k*Delta" if lockstep else "recorded wall clock"}
+
+
+def _convert(m: Msg, n: int, R: int, Delta: float) -> tuple[int | None, dict | bytes]:
+    """(round k or None, the message as a JSON object; a recorded state as its JSON bytes)."""
+    if m.kind == "tx":
+        i, k, q = wire.decode_tx(m.data, n, R)
+        return k, {"id": i, "k": k, "t": k * Delta, "Q": q, "Q_x": q[i - 1]}
+    if m.kind == "rx":
+        k, b = wire.decode_rx(m.data, n, R)
+        return k, {"k": k, "t": k * Delta, "delivered": b is not None,
+                   "from": [{"id": int(l), "Q": list(q)} for l, q in (b or [])]}
+    if m.kind == "round":
+        k, code = wire.decode_round(m.data)
+        return k, {"k": k, "t": k * Delta, "decision": code, "name": wire.DECISIONS[code]}
+    if m.kind == "tick":
+        k = wire.decode_tick(m.data)
+        return k, {"k": k}
+    if m.kind == "state":
+        st = wire.decode_state_record(m.data)
+        if "t" in st:  # as recorded
+            return st["k"], m.data
+        # recorded before states had t: as the recorder writes them now
+        return st["k"], wire.state_record(cast(wire.State, {f: st[f] for f in wire.STATE_FIELDS}),
+                                          Delta)
+    if m.kind == "drops":
+        return None, {"drops": [{"key": a, "reason": b, "count": c}
+                                for a, b, c in wire.decode_drops(m.data)]}
+    raise _Foreign()
+
+
+class _Foreign(Exception):
+    """A channel that is not a qnash message kind: not exported (counted as skipped)."""
