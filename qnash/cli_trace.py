@@ -270,7 +270,7 @@ def export(
 
     trace = _trace("export", file)
     rounds = _or_fail("export", lambda: trace.rounds, file)
-    with Progress("export", rounds) as bar:
+    with Progress("export", rounds, min_total=5000) as bar:  # ~20 k messages a second
         try:
             res = _or_fail("export", lambda: write(trace, out, bar.update), file)
         except OSError as e:
@@ -326,13 +326,27 @@ def monitor(
     timeout: Annotated[float, typer.Option("--timeout", help="With --once/--json: seconds to "
                                            "wait for the run's first message.", min=0,
                                            metavar="S")] = 30.0,
+    foxglove: Annotated[bool, typer.Option(
+        "--foxglove", help="Serve the run to Foxglove over its WebSocket protocol (on "
+        "127.0.0.1, until Ctrl-C) instead of the terminal view: each player's state, its tx "
+        "integers, the DoS decision per round and ||x - x*||, on the channels of `qnash export "
+        "--foxglove` (configs/foxglove-layout.json shows them); time stamps t = k*Delta in "
+        "lockstep, the wall clock in real time.")] = False,
+    port: Annotated[int, typer.Option("--port", help="With --foxglove: the WebSocket port "
+                                      "(0: any free one).", min=0, max=65535)] = 8765,
 ) -> None:
     """A live view of a running (or replayed) emulation: round, DoS state, ||x - x*||, theta,
-    rounds/s and each player's saturations. --json prints one snapshot (implies --once)."""
+    rounds/s and each player's saturations. --json prints one snapshot (implies --once);
+    --foxglove serves the run to Foxglove instead."""
     from qnash.bus import open_session
     from qnash.traces.monitor import View, Watch, table
 
     signal.signal(signal.SIGTERM, interrupt)
+    if foxglove:
+        if once or json:
+            fail("qnash monitor: --foxglove serves until Ctrl-C; drop "
+                 + " and ".join(f for f, v in (("--once", once), ("--json", json)) if v))
+        return _serve_foxglove(connect, run, zenoh_config, wait, port)
 
     def watch(connect):
         with open_session(connect=connect, user_config=zenoh_config, wait_s=_wait(wait)) as s:
@@ -347,6 +361,27 @@ def monitor(
         from rich.console import Console
 
         Console().print(table(snap))
+
+
+def _serve_foxglove(connect, run: str, zenoh_config, wait, port: int) -> None:
+    from qnash.bus import open_session
+    from qnash.traces.foxglove import Live, ServeError
+    from qnash.traces.monitor import View
+
+    def say(line: str) -> None:
+        print(f"qnash monitor: {line}", file=sys.stderr, flush=True)
+
+    def serve(connect):
+        with open_session(connect=connect, user_config=zenoh_config, wait_s=_wait(wait)) as s:
+            try:
+                live = Live(s, View(run), port, say)
+            except ServeError as e:
+                fail(f"qnash monitor: {e}")
+            with live:
+                say(f"serving run {run!r} to Foxglove at ws://127.0.0.1:{live.port} (in "
+                    "Foxglove: Open connection, Foxglove WebSocket); Ctrl-C stops")
+                return live.serve()
+    _find_run("monitor", run, connect, zenoh_config, serve)
 
 
 COMMANDS = (info, replay, report, export, recover, monitor)  # in this order in `qnash --help`

@@ -407,3 +407,55 @@ def test_bad_flag_at_a_terminal():
     assert_clean(rc, text, 2)
     lines = text.lines
     assert len(lines) == 1 and "--rounds" in lines[0], text
+
+
+# -- Foxglove ---------------------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_export_at_a_terminal(tmp_path):
+    """6,000 rounds (paper-nodos.toml, simulated): long enough for the progress bar."""
+    src, out = tmp_path / "s.mcap", tmp_path / "s.foxglove.mcap"
+    p = run_cli("simulate", CONFIG, "--rounds", 6000, "--out", src)
+    assert p.returncode == 0, p.stderr
+    rc, text = at_terminal(qnash("export", src, "--foxglove", out), 300)
+    assert_clean(rc, text)
+    assert re.search(r"\b\d+/6000\b", text), text  # the bar was drawn
+    assert len(text.lines) == 1, text.lines  # and erased at the end
+    assert re.fullmatch(rf"exported \d+ messages on 18 json channels -> {out} "
+                        r"\(log time: k\*Delta\)", text.lines[0]), text.lines
+
+
+@pytest.mark.slow
+def test_monitor_foxglove_at_a_terminal():
+    """Serves until Ctrl-C, typed at the terminal."""
+    ep, port = f"tcp/127.0.0.1:{free_port()}", free_port()
+    router = start("router", "--listen", ep, stderr=subprocess.DEVNULL)
+    try:
+        pid, fd = spawn(qnash("monitor", "--foxglove", "--port", port, "--connect", ep))
+        raw, status = b"", None
+        try:
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and status is None:
+                if select.select([fd], [], [], 0.2)[0]:
+                    try:
+                        raw += os.read(fd, 65536)
+                    except OSError:
+                        break
+                if b"Ctrl-C stops" in raw and b"\x03" not in raw:
+                    socket.create_connection(("127.0.0.1", port), timeout=5).close()  # it serves
+                    os.write(fd, b"\x03")  # Ctrl-C, as typed
+                    raw += b"\x03"
+                status = _reap(pid, 0)
+            status = status if status is not None else _reap(pid, 30)
+        finally:
+            if status is None:
+                os.kill(pid, signal.SIGKILL)
+                _reap(pid, 10)
+            os.close(fd)
+        text = Screen(raw.replace(b"\x03", b"").decode("utf-8", "replace"))
+        assert status is not None, text
+        assert_clean(os.waitstatus_to_exitcode(status), text)
+        assert any(ln.startswith(f"qnash monitor: serving run 'default' to Foxglove at "
+                                 f"ws://127.0.0.1:{port} ") for ln in text.lines), text
+    finally:
+        stop([router])

@@ -28,6 +28,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from qnash import wire
+from qnash.config import Config
 from qnash.recording import DRAFT
 
 from .trace import Msg, Trace, TraceError
@@ -76,6 +77,62 @@ def _log10(v: float) -> float:
     return math.log10(v) if v > 0 else -300.0
 
 
+class Convergence:
+    """The convergence channel's rows: x(k) once every player's state after round k - 1 is
+    in, with x*, ||x(k) - x*||, theta(k), their log10, and the range of the integers
+    delivered so far (each state carries its player's range since round 0)."""
+
+    def __init__(self, cfg: Config, keep: int | None = None):
+        """keep: at most this many rounds waiting for states (a live view that joined
+        mid-batch never gets some); None: all (a recording has every state)."""
+        self.cfg, self.n, self.Delta, self.keep = cfg, cfg.n, cfg.Delta, keep
+        self.x_star = [float(v) for v in cfg.game.x_star]
+        self.pending: dict[int, dict[int, dict]] = {}
+        self.qr = [0, 0, 0, 0]  # q_x_min, q_x_max, q_y_min, q_y_max over all players
+
+    def initial(self) -> dict:
+        """x(0) = x0 and theta(0) = theta0, before anything moved."""
+        return self.row(0, [float(v) for v in self.cfg.game.x0], self.cfg.algo.theta0)
+
+    def add(self, st: dict) -> dict | None:
+        """The row of x(k + 1) if st (the state after round k) completes it, else None;
+        ValueError if it is not finite."""
+        by = self.pending.setdefault(st["k"], {})
+        by[st["id"]] = st
+        if len(by) < self.n:
+            if self.keep is not None and len(self.pending) > self.keep:
+                del self.pending[min(self.pending)]
+            return None
+        del self.pending[st["k"]]
+        for s in by.values():
+            if s["q_x_min"] <= s["q_x_max"]:  # min > max: nothing delivered yet
+                self.qr[0], self.qr[1] = min(self.qr[0], s["q_x_min"]), max(self.qr[1], s["q_x_max"])
+            if s["q_y_min"] <= s["q_y_max"]:
+                self.qr[2], self.qr[3] = min(self.qr[2], s["q_y_min"]), max(self.qr[3], s["q_y_max"])
+        return self.row(st["k"] + 1, [by[i]["x"] for i in range(1, self.n + 1)], by[1]["theta"])
+
+    def row(self, k: int, x: list[float], theta: float) -> dict:
+        e = float(np.linalg.norm(np.array(x) - self.cfg.game.x_star))
+        if not (math.isfinite(e) and math.isfinite(theta)):
+            raise ValueError(f"x({k}) or theta({k}) is not finite")
+        q = self.qr
+        return {"k": k, "t": k * self.Delta, "x": x, "x_star": self.x_star, "error": e,
+                "log10_error": _log10(e), "theta": theta, "log10_theta": _log10(theta),
+                "q_x_min": q[0], "q_x_max": q[1], "q_y_min": q[2], "q_y_max": q[3]}
+
+
+def dos_row(k: int, code: int, Delta: float) -> dict:
+    return {"k": k, "t": k * Delta, "dos": int(code == wire.JAMMED), "decision": code}
+
+
+def round_row(k: int, code: int, Delta: float) -> dict:
+    return {"k": k, "t": k * Delta, "decision": code, "name": wire.DECISIONS[code]}
+
+
+def tx_row(i: int, k: int, q: list[int], Delta: float) -> dict:
+    return {"id": i, "k": k, "t": k * Delta, "Q": q, "Q_x": q[i - 1]}
+
+
 class _Out:
     """The export's writer: channels made on first use, messages in log-time order within
     WINDOW rounds (the recorder writes states some rounds after their round)."""
@@ -119,24 +176,12 @@ def export(trace: Trace, out: Path, progress: Callable[[int], None] | None = Non
     cfg, rounds, run = trace.config, trace.rounds, trace.run
     n, R, Delta = cfg.n, cfg.algo.R, cfg.Delta
     lockstep = trace.mode == "lockstep"
-    x_star = [float(v) for v in cfg.game.x_star]
 
     def at(k: int) -> int:  # ns of the paper's t_k = k Delta
         return round(k * Delta * 1e9)
 
-    # the paper's k: x(k) once every player's state after round k - 1 is in
-    pending: dict[int, dict[int, dict]] = {}
-    qr = [0, 0, 0, 0]  # q_x_min, q_x_max, q_y_min, q_y_max over all players so far
+    conv = Convergence(cfg)
     conv_key, dos_key = wire.key(run, "convergence"), wire.key(run, "dos")
-
-    def convergence(k: int, x: list[float], theta: float, t_ns: int) -> None:
-        e = float(np.linalg.norm(np.array(x) - cfg.game.x_star))
-        if not (math.isfinite(e) and math.isfinite(theta)):
-            raise TraceError(f"{trace.path}: the state of round {k - 1} is not finite")
-        o.add(conv_key, "convergence", t_ns, {
-            "k": k, "t": k * Delta, "x": x, "x_star": x_star, "error": e,
-            "log10_error": _log10(e), "theta": theta, "log10_theta": _log10(theta),
-            "q_x_min": qr[0], "q_x_max": qr[1], "q_y_min": qr[2], "q_y_max": qr[3]})
 
     last_ns = 0  # the time of the latest message before this one (for drops and the stop)
     done = told = skipped = 0
@@ -166,31 +211,22 @@ def export(trace: Trace, out: Path, progress: Callable[[int], None] | None = Non
                 t_ns = at(k + 1) if m.kind == "state" else at(k)
             last_ns = max(last_ns, t_ns)
             o.add(m.topic, m.kind, t_ns, obj)
-            if first:  # x(0) = x0, theta(0) = theta0, before anything moved
+            if first:
                 first = False
-                convergence(0, [float(v) for v in cfg.game.x0], cfg.algo.theta0,
-                            0 if lockstep else m.log_time)
+                o.add(conv_key, "convergence", 0 if lockstep else m.log_time, conv.initial())
             if m.kind == "round":
-                o.add(dos_key, "dos", t_ns, {"k": obj["k"], "t": obj["t"],
-                                             "dos": int(obj["decision"] == wire.JAMMED),
-                                             "decision": obj["decision"]})
+                o.add(dos_key, "dos", t_ns, dos_row(obj["k"], obj["decision"], Delta))
                 done = max(done, obj["k"] + 1)
                 if progress is not None and done - told >= 2000:
                     progress(done)
                     told = done
             elif m.kind == "state":
-                st = obj if isinstance(obj, dict) else json.loads(obj)
-                by = pending.setdefault(st["k"], {})
-                by[st["id"]] = st
-                if len(by) == n:
-                    del pending[st["k"]]
-                    for s in by.values():
-                        if s["q_x_min"] <= s["q_x_max"]:
-                            qr[0], qr[1] = min(qr[0], s["q_x_min"]), max(qr[1], s["q_x_max"])
-                        if s["q_y_min"] <= s["q_y_max"]:
-                            qr[2], qr[3] = min(qr[2], s["q_y_min"]), max(qr[3], s["q_y_max"])
-                    convergence(st["k"] + 1, [by[i]["x"] for i in range(1, n + 1)],
-                                by[1]["theta"], t_ns)
+                try:
+                    row = conv.add(json.loads(obj) if isinstance(obj, bytes) else obj)
+                except ValueError as e:
+                    raise TraceError(f"{trace.path}: {e}") from None
+                if row is not None:
+                    o.add(conv_key, "convergence", t_ns, row)
         o.finish()
     return {"file": str(out), "source": str(trace.path), "messages": o.written,
             "channels": len(o.channels), "mode": trace.mode, "skipped": skipped,
@@ -201,14 +237,14 @@ def _convert(m: Msg, n: int, R: int, Delta: float) -> tuple[int | None, dict | b
     """(round k or None, the message as a JSON object; a recorded state as its JSON bytes)."""
     if m.kind == "tx":
         i, k, q = wire.decode_tx(m.data, n, R)
-        return k, {"id": i, "k": k, "t": k * Delta, "Q": q, "Q_x": q[i - 1]}
+        return k, tx_row(i, k, q, Delta)
     if m.kind == "rx":
         k, b = wire.decode_rx(m.data, n, R)
         return k, {"k": k, "t": k * Delta, "delivered": b is not None,
                    "from": [{"id": int(l), "Q": list(q)} for l, q in (b or [])]}
     if m.kind == "round":
         k, code = wire.decode_round(m.data)
-        return k, {"k": k, "t": k * Delta, "decision": code, "name": wire.DECISIONS[code]}
+        return k, round_row(k, code, Delta)
     if m.kind == "tick":
         k = wire.decode_tick(m.data)
         return k, {"k": k}

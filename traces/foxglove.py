@@ -1,0 +1,161 @@
+"""`qnash monitor --foxglove`: a running (or replayed) run, live, in Foxglove.
+
+Served over Foxglove's WebSocket protocol by the foxglove-sdk server, on the channels of
+`qnash export --foxglove` (the same topics, JSON Schemas and objects, so one layout,
+configs/foxglove-layout.json, shows both): each player's state as the recorder writes it
+(x_i, theta, successes, max |Q|, Q ranges, saturations, t), its tx integers decoded, the
+medium's decision per round with the dos channel, and convergence (x(k), x*, ||x(k) - x*||,
+theta(k)). Time stamps: t = k Delta in lockstep (the paper's time axis: a lockstep run moves
+along it as fast as it computes), the wall clock in real time; each channel's metadata
+("log_time") and the line `monitor` prints say which.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import foxglove
+import zenoh
+
+from qnash import wire
+from qnash.wire import BATCH
+
+from .export import SCHEMAS, Convergence, dos_row, round_row, tx_row
+from .monitor import View, Watch
+
+HOST = "127.0.0.1"  # loopback only: the bus's data is not for the network at large
+
+
+class ServeError(RuntimeError):
+    """The server cannot start (the port is taken): one line."""
+
+
+class Live:
+    """The Foxglove server and the bus subscriptions that feed it (next to a Watch, which
+    asks for the config and follows who is on the bus)."""
+
+    def __init__(self, session: zenoh.Session, view: View, port: int,
+                 say=lambda line: None):
+        self.view, self.say = view, say
+        self._lock = threading.Lock()
+        self.ctx = foxglove.Context()
+        try:
+            self.server = foxglove.start_server(name=f"qnash {view.run}", host=HOST, port=port,
+                                                context=self.ctx)
+        except Exception as e:  # noqa: BLE001 (the SDK raises its own error types)
+            raise ServeError(f"--port {port}: cannot serve Foxglove there ({e})") from None
+        self.port = self.server.port
+        self.watch = Watch(session, view)
+        self._channels: dict[str, foxglove.Channel] = {}
+        self._conv: Convergence | None = None
+        self.log_time = ""
+        self.published = self.early = 0  # messages served; dropped before the config came
+        run = view.run
+
+        def guard(fn):
+            def cb(sample):
+                try:
+                    fn(str(sample.key_expr), sample.payload.to_bytes())
+                except (wire.WireError, ValueError, KeyError, TypeError):
+                    pass  # the coordinator counts bad messages; a viewer shows what it can
+            return cb
+
+        self._subs = [
+            session.declare_subscriber(wire.key(run, "**", "round"), guard(self._on_round)),
+            session.declare_subscriber(wire.key(run, "**", "state", "*"), guard(self._on_state)),
+            session.declare_subscriber(wire.key(run, "medium", "tx", "*"), guard(self._on_tx)),
+        ]
+
+    # -- bus callbacks (zenoh threads)
+    def _ready(self) -> bool:
+        cfg = self.view.cfg
+        if cfg is None:
+            self.early += 1
+            return False
+        if self._conv is None:
+            lockstep = self.view.mode == "lockstep"
+            self.log_time = "k*Delta" if lockstep else "wall clock"
+            self._conv = Convergence(cfg, keep=4 * BATCH)
+            self.say(f"run {self.view.run!r} is {self.view.mode}: time stamps are "
+                     + ("t = k*Delta (the paper's time axis)" if lockstep else
+                        "the wall clock (real time)"))
+            self._publish(wire.key(self.view.run, "convergence"), "convergence", 0,
+                          self._conv.initial())
+        return True
+
+    def _t(self, k: int) -> int:
+        if self.log_time == "k*Delta":
+            return round(k * self.view.cfg.Delta * 1e9)
+        return time.time_ns()
+
+    def _publish(self, topic: str, kind: str, t_ns: int, obj: dict | bytes) -> None:
+        ch = self._channels.get(topic)
+        if ch is None:
+            schema = foxglove.Schema(name=f"qnash.{kind}", encoding="jsonschema",
+                                     data=json.dumps(SCHEMAS[kind]).encode())
+            ch = self._channels[topic] = foxglove.Channel(
+                topic, schema=schema, message_encoding="json", context=self.ctx,
+                metadata={"log_time": self.log_time})
+        ch.log(obj if isinstance(obj, bytes) else json.dumps(obj).encode(), log_time=t_ns)
+        self.published += 1
+
+    def _on_round(self, topic: str, data: bytes) -> None:
+        k, code = wire.decode_round(data)  # the medium's bundle, or a replayed [k, decision]
+        m = wire.unpack(data)
+        count = m[4] if len(m) == 5 else 1  # a lockstep stretch of DoS, closed at once
+        with self._lock:
+            if not self._ready():
+                return
+            Delta = self.view.cfg.Delta
+            for j in range(k, k + count):
+                t = self._t(j)
+                self._publish(wire.round_key(self.view.run), "round", t, round_row(j, code, Delta))
+                self._publish(wire.key(self.view.run, "dos"), "dos", t, dos_row(j, code, Delta))
+
+    def _on_state(self, topic: str, data: bytes) -> None:
+        with self._lock:
+            if not self._ready():
+                return
+            assert self._conv is not None
+            Delta = self.view.cfg.Delta
+            for st in wire.decode_states(data):  # a player's batch, or one state (a replay)
+                t = self._t(st["k"] + 1)  # x(k+1) holds from (k + 1) Delta on
+                self._publish(topic, "state", t, wire.state_record(st, Delta))
+                try:
+                    row = self._conv.add(dict(st))
+                except ValueError:
+                    continue  # diverged: the player stops the run and says so
+                if row is not None:
+                    self._publish(wire.key(self.view.run, "convergence"), "convergence", t, row)
+
+    def _on_tx(self, topic: str, data: bytes) -> None:
+        with self._lock:
+            if not self._ready():
+                return
+            cfg = self.view.cfg
+            i, k, q = wire.decode_tx(data, cfg.n, cfg.algo.R)
+            self._publish(topic, "tx", self._t(k), tx_row(i, k, q, cfg.Delta))
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self.watch.close()
+        self.server.stop()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def serve(self) -> dict:
+        """Until Ctrl-C (or SIGTERM): the run may be replayed again, and a Foxglove window
+        keeps what it got. The last snapshot of the view."""
+        try:
+            while True:
+                time.sleep(0.25)
+        except KeyboardInterrupt:
+            pass
+        return self.view.snapshot()
