@@ -9,6 +9,7 @@ recorded wall clock in real-time ones; the original file is not changed and stil
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import shutil
@@ -34,6 +35,7 @@ NODE_DIR = ROOT / "tests" / "node"
 ROUNDS = 500  # the paper's schedule: rounds 0..321 partly delivered, then jammed
 
 
+@functools.cache  # a file is read (and validated) once however many tests look at it
 def read_all(path: Path) -> tuple[dict, list]:
     """(metadata, [(topic, encoding, schema dict, log_time, decoded message), ...]) in log-time
     order, every message validated against its schema with the draft's own validator."""
@@ -222,3 +224,38 @@ def test_a_recording_made_before_states_had_t_verifies_and_exports_with_t(lockst
     _, new = read_all(lockstep[2])
     states = sorted(data for topic, *_, data in exp if "/state/" in topic)
     assert states and states == sorted(data for topic, *_, data in new if "/state/" in topic)
+
+
+def test_the_shipped_layout_plots_fields_the_export_has(lockstep):
+    """configs/foxglove-layout.json (foxglove-sdk's layout format): every series names a
+    channel of the export of a run named "default" and a field its schema declares."""
+    import re
+
+    layout = json.loads((CONFIGS / "foxglove-layout.json").read_text())
+    assert layout["version"] == 1
+    values: list[str] = []
+
+    def walk(node):
+        if isinstance(node, dict):
+            if isinstance(node.get("value"), str) and "." in node["value"]:
+                values.append(node["value"])
+            for v in node.values():
+                walk(v)
+        elif isinstance(node, list):
+            for v in node:
+                walk(v)
+    walk(layout["content"])
+    panels = json.dumps(layout)
+    for title in ("x_i(t)", "theta(t), log10", "||x(t) - x*||, log10", "DoS", "range of Q"):
+        assert title in panels, title
+    _, msgs = read_all(lockstep[2])
+    schemas = {topic: s for topic, _, s, *_ in msgs}
+    last = {topic: v for topic, _, _, _, v, _ in msgs}
+    assert len(values) >= 20
+    for value in values:
+        topic, path = value.split(".", 1)
+        m = re.fullmatch(r"(\w+)(?:\[(\d+)\])?", path)
+        assert m and topic in schemas, value
+        assert m[1] in schemas[topic]["properties"], value
+        if m[2] is not None:
+            assert int(m[2]) < len(last[topic][m[1]]), value
