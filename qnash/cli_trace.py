@@ -214,21 +214,34 @@ def report(
     file: McapArg,
     out: Annotated[Path, typer.Option("--out", "-o", help="Directory for the figures and "
                                       "report.md (created).", show_default=False)],
+    format: Annotated[str, typer.Option(
+        "--format", help="The figures' file format: png, pdf or svg (vector, for a paper).",
+        metavar="png|pdf|svg")] = "png",
+    dpi: Annotated[int, typer.Option("--dpi", help="Resolution of PNGs (8 x 6 in: 100 gives "
+                                     "800 x 600 pixels); for PDF and SVG, of what is "
+                                     "rasterized.", min=10, max=1200)] = 100,
+    no_title: Annotated[bool, typer.Option("--no-title", help="No titles on the figures (a "
+                                           "paper's captions replace them).")] = False,
     json: JsonOpt = False,
 ) -> None:
-    """Figures like the paper's for FILE, as PNGs, and report.md with its summary table.
+    """Figures like the paper's for FILE, and report.md with its summary table.
 
-    fig1.png: x_i(k) with the DoS intervals as grey bands, and theta(k) on a log axis.
-    fig3.png: the quantized values Q for x and for y. fig4.png: ||x(k) - x*|| quantized
-    versus unquantized (the same config and deliveries re-run with exact values), its data
-    in fig4.csv."""
-    if out.exists() and not out.is_dir():
-        fail(f"qnash report: --out {out}: exists and is not a directory")
+    fig1: x_i(k) with x* and the DoS intervals as grey bands, and theta(k) on a log axis.
+    fig3: the integers Q that travelled for x and for y, held over each delivered round (one
+    row per player, up to 8 players; else their range over the players). fig4: ||x(k) - x*||
+    quantized versus unquantized (the same config and deliveries re-run with exact values),
+    its data in fig4.csv."""
+    from qnash.traces.report import FORMATS, Style
     from qnash.traces.report import report as write
 
+    if format not in FORMATS:
+        fail(f"qnash report: --format {format!r}: one of {', '.join(FORMATS)}")
+    if out.exists() and not out.is_dir():
+        fail(f"qnash report: --out {out}: exists and is not a directory")
+    style = Style(format, dpi, not no_title)
     trace = _trace("report", file)
     try:
-        res = _or_fail("report", lambda: write(trace, out), file)
+        res = _or_fail("report", lambda: write(trace, out, style), file)
     except OSError as e:
         fail(f"qnash report: --out {out}: {e.strerror}")
     if json:

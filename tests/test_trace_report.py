@@ -5,9 +5,12 @@ import struct
 import numpy as np
 import pytest
 
-from qnash.config import load
+from qnash.config import load, parse
+from qnash.coordinator.simrecord import record
 from qnash.coordinator.simulate import simulate
 from qnash.players.unquantized import unquantized
+from qnash.traces.report import Series, Style, _fig1, _fig3, report
+from qnash.traces.trace import Trace
 from tests.conftest import CONFIGS, cli_json, run_cli
 from tests.trace_recordings import recording
 
@@ -41,10 +44,10 @@ def test_report_writes_the_figures_and_report_md(paper, tmp_path):
     path, res = paper
     out = tmp_path / "report"
     r = cli_json("report", path, "--out", out)
-    for name in ("fig1", "fig3", "fig4"):
+    for name, size in (("fig1", (800, 600)), ("fig3", (800, 650)), ("fig4", (800, 600))):
         png = out / f"{name}.png"
         assert png.stat().st_size > 10_000  # a drawn figure, not an empty canvas
-        assert png_size(png) == (800, 600)
+        assert png_size(png) == size  # fig3: a row per player, 1.1 in each
         assert r["files"][name] == str(png)
     md = (out / "report.md").read_text()
     for needle in ("![Fig. 1](fig1.png)", "![Fig. 3](fig3.png)", "![Fig. 4](fig4.png)",
@@ -94,3 +97,108 @@ def test_unquantized_reference_converges_and_holds_under_dos():
     # with R = 2^18 - 1 the quantized run tracks it closely
     q = simulate(cfg, 3000, jammed=~delivered)
     assert abs(q["error_final"] - e[-1]) < 0.05
+
+
+# -- the figures, on simulated recordings (simulate --out records what a lockstep run does)
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory):
+    """paper.toml's first 600 rounds (delivered and jammed stretches) and a 20-player game."""
+    d = tmp_path_factory.mktemp("figs")
+    cfg = load(CONFIGS / "paper.toml")
+    record(cfg, 600, d / "paper.mcap")
+    n = 20
+    many = parse(f"""
+[game]
+kind = "hvac"
+rho = {[1.0] * n}
+xd = {[5.0 * (i + 1) for i in range(n)]}
+p0 = 0.1
+x0 = {[0.0] * n}
+[graph]
+kind = "ring"
+[dos]
+kind = "periodic"
+period_s = 2.0
+on_s = 0.5
+horizon_s = 10.0
+[algorithm]
+h = 0.3
+delta = 0.001
+gamma1 = 0.9995
+theta0 = 1.0
+R = 262143
+[run]
+Delta = 0.01
+rounds = 400
+""", "20 players")
+    record(many, 400, d / "many.mcap")
+    return d / "paper.mcap", d / "many.mcap"
+
+
+def _integer_ticks(fig) -> None:
+    for ax in fig.axes:
+        ticks = ax.get_yticks()
+        lo, hi = ax.get_ylim()
+        shown = [v for v in ticks if lo <= v <= hi]
+        assert len(shown) >= 2 and all(float(v).is_integer() for v in shown), shown
+
+
+def test_fig3_is_a_step_plot_per_player_with_integer_ticks(simulated):
+    s = Series(Trace(simulated[0]))
+    fig = _fig3(s, Style())
+    assert len(fig.axes) == 2 * 5  # Q_i and Q_ij for each player
+    _integer_ticks(fig)
+    left = fig.axes[0]  # player 1's Q_1: a line held over each delivered round
+    k = np.flatnonzero(s.delivered)
+    xs = np.concatenate([ln.get_xdata() for ln in left.get_lines()])
+    assert np.isnan(xs).any()  # broken where nothing was delivered
+    ys = np.concatenate([ln.get_ydata() for ln in left.get_lines()])
+    assert set(ys[~np.isnan(ys)].astype(int)) == set(s.Q[k, 0, 0].tolist())
+    assert [t.get_text() for t in fig.texts] == [
+        "Fig. 3: the values of $Q_R(\\cdot)$ for x and y (delivered rounds)"]
+    assert not _fig3(s, Style(titles=False)).texts
+
+
+def test_twenty_players_get_distinct_colours_and_a_legend(simulated):
+    s = Series(Trace(simulated[1]))
+    fig = _fig1(s, Style())
+    (legend,) = fig.legends
+    labels = [t.get_text() for t in legend.get_texts()]
+    assert labels[0] == "DoS" and labels[-1] == "$x^*$"
+    assert labels[1:-1] == [f"$x_{{{i}}}$" for i in range(1, 21)]  # x_10, not x_1 0
+    colours = [tuple(h.get_color()) for h in legend.legend_handles[1:-1]]
+    assert len(set(colours)) == 20
+    fig3 = _fig3(s, Style())
+    assert len(fig3.axes) == 2  # the range over the players, for x and for y
+    _integer_ticks(fig3)
+
+
+def test_report_format_dpi_and_no_title_at_the_command_line(simulated, tmp_path):
+    out = tmp_path / "svg"
+    r = cli_json("report", simulated[0], "--out", out, "--format", "svg", "--dpi", 50,
+                 "--no-title")
+    for name in ("fig1", "fig3", "fig4"):
+        f = out / f"{name}.svg"
+        assert r["files"][name] == str(f) and f.read_bytes()[:5] == b"<?xml"
+    md = (out / "report.md").read_text()
+    assert "![Fig. 3](fig3.svg)" in md and not list(out.glob("*.png"))
+    svg = (out / "fig1.svg").read_text()  # text stays text: no title, the axis labels
+    assert "Fig. 1" not in svg and "(s)" in svg
+    p = run_cli("report", simulated[0], "--out", tmp_path / "e", "--format", "jpg")
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert p.stderr.strip() == "qnash report: --format 'jpg': one of png, pdf, svg"
+
+
+@pytest.mark.slow
+def test_report_pdf_png_dpi_and_the_same_files_again(simulated, tmp_path):
+    trace = Trace(simulated[0])
+    report(trace, tmp_path / "pdf", Style("pdf"))
+    assert (tmp_path / "pdf" / "fig3.pdf").read_bytes()[:4] == b"%PDF"
+    report(trace, tmp_path / "pdf2", Style("pdf"))
+    for name in ("fig1", "fig3", "fig4"):  # no dates inside: a pure function of the file
+        assert ((tmp_path / "pdf" / f"{name}.pdf").read_bytes()
+                == (tmp_path / "pdf2" / f"{name}.pdf").read_bytes())
+    report(trace, tmp_path / "png", Style("png", dpi=50))
+    assert png_size(tmp_path / "png" / "fig1.png") == (400, 300)
+    assert "Fig. 1" in (tmp_path / "png" / "report.md").read_text()

@@ -10,6 +10,7 @@ fig4.csv holds the data of Fig. 4, one row per k.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -83,31 +84,77 @@ class Series:
         self.error_unquantized = np.linalg.norm(xu - x_star, axis=1)
 
 
-def report(trace: Trace, out: Path) -> dict:
-    """Write fig1.png, fig3.png, fig4.png, fig4.csv and report.md into out."""
+FORMATS = ("png", "pdf", "svg")
+SMALL_MULTIPLES = 8  # Fig. 3: one row per player up to this many, else ranges over players
+
+
+class Style(NamedTuple):
+    """How the figures are written: file format, resolution, and whether they carry titles
+    (a paper's captions replace them)."""
+
+    format: str = "png"
+    dpi: int = DPI
+    titles: bool = True
+
+
+def report(trace: Trace, out: Path, style: Style | None = None) -> dict:
+    """Write fig1, fig3, fig4 (style.format), fig4.csv and report.md into out."""
+    style = style or Style()
+    if style.format not in FORMATS:
+        raise ValueError(f"format {style.format!r}: one of {', '.join(FORMATS)}")
     out.mkdir(parents=True, exist_ok=True)
     s = Series(trace)
-    paths = {"fig1": out / "fig1.png", "fig3": out / "fig3.png", "fig4": out / "fig4.png",
-             "fig4_csv": out / "fig4.csv", "report": out / "report.md"}
-    _fig1(s, paths["fig1"])
-    _fig3(s, paths["fig3"])
-    _fig4(s, paths["fig4"])
+    ext = style.format
+    paths = {"fig1": out / f"fig1.{ext}", "fig3": out / f"fig3.{ext}",
+             "fig4": out / f"fig4.{ext}", "fig4_csv": out / "fig4.csv",
+             "report": out / "report.md"}
+    _save(_fig1(s, style), paths["fig1"], style)
+    _save(_fig3(s, style), paths["fig3"], style)
+    _save(_fig4(s, style), paths["fig4"], style)
     np.savetxt(paths["fig4_csv"], np.column_stack([np.arange(s.K + 1), s.t, s.error,
                                                    s.error_unquantized]),
                delimiter=",", header="k,t_s,quantized,unquantized", comments="", fmt="%.17g")
     numbers = _numbers(trace, s)
-    paths["report"].write_text(_markdown(trace, s, numbers))
+    paths["report"].write_text(_markdown(trace, s, numbers, ext))
     return {"rounds": s.K, "of": trace.rounds, "stops": s.stops, **numbers,
             "files": {k: str(v) for k, v in paths.items()}}
+
+
+def _save(fig: Figure, path: Path, style: Style) -> None:
+    import matplotlib
+
+    # no creation date in PDF and SVG: the same recording gives the same files; SVG text
+    # stays text (editable in a paper's figure, and searchable)
+    meta = {"png": {}, "pdf": {"CreationDate": None}, "svg": {"Date": None}}[style.format]
+    with matplotlib.rc_context({"svg.fonttype": "none", "svg.hashsalt": "qnash"}):
+        fig.savefig(path, dpi=style.dpi, metadata=meta)
 
 
 def _stride(K: int) -> int:
     return max(1, -(-K // MAX_POINTS))
 
 
-def _figure(rows: int) -> tuple[Figure, list]:
-    fig = Figure(figsize=FIGSIZE, dpi=DPI, layout="constrained")
+def _figure(rows: int, size: tuple[float, float] = FIGSIZE) -> tuple[Figure, list]:
+    fig = Figure(figsize=size, dpi=DPI, layout="constrained")
     return fig, [fig.add_subplot(rows, 1, r + 1) for r in range(rows)]
+
+
+def _colours(n: int) -> list:
+    """n distinguishable colours, none repeated: tab10, tab20, else a sampled colormap."""
+    from matplotlib import colormaps
+
+    if n <= 10:
+        return [colormaps["tab10"](i) for i in range(n)]
+    if n <= 20:
+        return [colormaps["tab20"](i) for i in range(n)]
+    return [colormaps["turbo"](v) for v in np.linspace(0.05, 0.95, n)]
+
+
+def _legend(fig: Figure, ax, n: int) -> None:
+    """Outside the axes, on the right (inside, it would cover some curve: they fill the
+    plot), in columns of at most 12 entries."""
+    fig.legend(*ax.get_legend_handles_labels(), loc="outside right center", fontsize=8,
+               ncol=-(-n // 12))
 
 
 def _bands(ax, s: Series) -> None:
@@ -120,44 +167,121 @@ def _bands(ax, s: Series) -> None:
                        label=label if q == 0 else None)
 
 
-def _fig1(s: Series, path: Path) -> None:
+def _fig1(s: Series, style: Style) -> Figure:
     fig, (top, bottom) = _figure(2)
     st = _stride(s.K)
+    n = s.cfg.n
     _bands(top, s)
-    for i in range(s.cfg.n):
-        top.plot(s.t[::st], s.x[::st, i], lw=1.2, label=f"$x_{i + 1}$")
+    for i, c in enumerate(_colours(n)):
+        top.plot(s.t[::st], s.x[::st, i], lw=1.2, color=c, label=f"$x_{{{i + 1}}}$")
     for v in s.cfg.game.x_star:
         top.axhline(v, color="k", lw=0.5, ls=":")
+    top.plot([], [], color="k", lw=0.5, ls=":", label="$x^*$")
     top.set_ylabel("$x_i(k)$")
-    top.legend(loc="best", fontsize=8, ncol=2)
+    _legend(fig, top, n + 2)
     _bands(bottom, s)
     bottom.semilogy(s.t[::st], s.theta[::st], color="C3", lw=1.2)
     bottom.set_ylabel(r"$\theta(k)$")
     bottom.set_xlabel("t = k $\\Delta$ (s)")
-    top.set_title("Fig. 1: time responses of x(k) (top) and $\\theta$(k) (bottom)")
-    fig.savefig(path)
+    if style.titles:
+        fig.suptitle("Fig. 1: time responses of x(k) (top) and $\\theta$(k) (bottom)")
+    return fig
 
 
-def _fig3(s: Series, path: Path) -> None:
-    """Only delivered rounds: under DoS nothing travels, so there is no Q to show."""
-    fig, (top, bottom) = _figure(2)
+def _runs(k: np.ndarray) -> np.ndarray:
+    """Where a new stretch of consecutive rounds starts in the sorted rounds k."""
+    return np.flatnonzero(np.diff(k) != 1) + 1
+
+
+def _steps(ax, t: np.ndarray, v: np.ndarray, breaks: np.ndarray, Delta: float,
+           lo: np.ndarray | None = None, **kw) -> None:
+    """A step plot of integers: v held over each delivered round [t, t + Delta) (bold, a dot
+    on each, so that an isolated round shows too), the risers between rounds faint (dense
+    rounds would make them a solid block, hiding which integers occur), broken where rounds
+    were not delivered (nothing travelled then); with lo, the band between lo and v."""
+    tt = np.insert(np.column_stack([t, t + Delta]).ravel(), 2 * breaks, np.nan)
+    flat = np.column_stack([t, t + Delta, np.full(len(t), np.nan)]).ravel()
+
+    def held(a):
+        return np.insert(np.repeat(a.astype(float), 2), 2 * breaks, np.nan)
+
+    def levels(a):
+        return np.column_stack([a, a, np.full(len(a), np.nan)]).ravel()
+    for a in (v,) if lo is None else (v, lo):
+        line, = ax.plot(tt, held(a), lw=0.5, alpha=0.35, **kw)
+        kw["color"] = line.get_color()
+        ax.plot(flat, levels(a), lw=1.2, solid_capstyle="butt", **kw)
+        ax.plot(t, a, ".", ms=2.5, **kw)
+    if lo is not None:
+        ax.fill_between(tt, held(lo), held(v), color=kw["color"], alpha=0.2, lw=0)
+
+
+def _integer_axis(ax) -> None:
+    """Integer ticks only: every integer when there are a few levels, else integer steps."""
+    from matplotlib.ticker import MaxNLocator
+
+    lo, hi = ax.get_ylim()
+    a, b = int(np.ceil(lo)), int(np.floor(hi))
+    if b - a <= 6:
+        ax.set_yticks(range(a, b + 1))
+        ax.set_ylim(a - 0.5, b + 0.5)
+    else:
+        ax.yaxis.set_major_locator(MaxNLocator(integer=True, nbins=6))
+    ax.tick_params(axis="y", labelsize=8)
+
+
+def _fig3(s: Series, style: Style) -> Figure:
+    """The integers that travelled, for x (Q_i) and for y (Q_ij), on the delivered rounds
+    only (under DoS nothing travels), each held over its round. Up to SMALL_MULTIPLES
+    players: one row per player (its colour in Fig. 1), Q_i on the left, the range of its
+    Q_ij over j on the right; more: per round, the range of the integers over all players.
+    """
     k = np.flatnonzero(s.delivered)
-    t = k * s.Delta
-    n = s.cfg.n
-    for i in range(n):
-        top.plot(t, s.Q[k, i, i], ".", ms=2, label=f"$Q_{i + 1}$")
-        for j in range(n):
-            if j != i:
-                bottom.plot(t, s.Q[k, i, j], ".", ms=1.5)
-    top.set_ylabel("Q for x")
-    top.legend(loc="best", fontsize=8, ncol=n)
-    bottom.set_ylabel("Q for y")
-    bottom.set_xlabel("t = k $\\Delta$ (s)")
-    top.set_title("Fig. 3: the values of $Q_R(\\cdot)$ for x (top) and y (bottom)")
-    fig.savefig(path)
+    t, n = k * s.Delta, s.cfg.n
+    breaks = _runs(k)
+    colours = _colours(n)
+    if n > SMALL_MULTIPLES:
+        fig, (top, bottom) = _figure(2)
+        off = ~np.eye(n, dtype=bool)
+        for ax, q, what in ((top, np.diagonal(s.Q[k], axis1=1, axis2=2), "x"),
+                            (bottom, s.Q[k][:, off], "y")):
+            if len(k):
+                _steps(ax, t, q.max(axis=1), breaks, s.Delta, lo=q.min(axis=1), color="C0")
+            ax.set_ylabel(f"Q for {what}")
+            _integer_axis(ax)
+        top.set_title(f"per round, from the smallest to the largest over the {n} players",
+                      fontsize=9)
+        bottom.set_xlabel("t = k $\\Delta$ (s)")
+    else:
+        size = (FIGSIZE[0], max(FIGSIZE[1], 1.1 * n + 1.0))
+        fig = Figure(figsize=size, dpi=DPI, layout="constrained")
+        axes = fig.subplots(n, 2, sharex=True, sharey="col", squeeze=False)
+        off = ~np.eye(n, dtype=bool)
+        for i in range(n):
+            left, right = axes[i]
+            if len(k):
+                _steps(left, t, s.Q[k, i, i], breaks, s.Delta, color=colours[i])
+                y = s.Q[k, i][:, off[i]]
+                _steps(right, t, y.max(axis=1), breaks, s.Delta, lo=y.min(axis=1),
+                       color=colours[i])
+            left.set_ylabel(f"$Q_{{{i + 1}}}$", rotation=0, ha="right", va="center")
+            right.set_ylabel(f"$Q_{{{i + 1}j}}$", rotation=0, ha="left", va="center")
+            right.yaxis.set_label_position("right")
+            right.yaxis.tick_right()
+        for ax in axes.ravel():
+            _integer_axis(ax)
+            ax.grid(axis="y", lw=0.3, color="0.85")
+        axes[0, 0].set_title("for x: $Q_i$", fontsize=10)
+        axes[0, 1].set_title("for y: $Q_{ij}$, from the smallest to the largest over j",
+                             fontsize=10)
+        for ax in axes[-1]:
+            ax.set_xlabel("t = k $\\Delta$ (s)")
+    if style.titles:
+        fig.suptitle("Fig. 3: the values of $Q_R(\\cdot)$ for x and y (delivered rounds)")
+    return fig
 
 
-def _fig4(s: Series, path: Path) -> None:
+def _fig4(s: Series, style: Style) -> Figure:
     fig = Figure(figsize=FIGSIZE, dpi=DPI, layout="constrained")
     ax = fig.add_subplot()
     st = _stride(s.K)
@@ -166,8 +290,9 @@ def _fig4(s: Series, path: Path) -> None:
     ax.set_xlabel("t = k $\\Delta$ (s)")
     ax.set_ylabel(r"$\|x(k) - x^*\|$")
     ax.legend()
-    ax.set_title("Fig. 4: dynamics of $\\|x(k) - x^*\\|$ without and under quantization")
-    fig.savefig(path)
+    if style.titles:
+        fig.suptitle("Fig. 4: dynamics of $\\|x(k) - x^*\\|$ without and under quantization")
+    return fig
 
 
 def _numbers(trace: Trace, s: Series) -> dict:
@@ -186,7 +311,7 @@ def _numbers(trace: Trace, s: Series) -> dict:
     }
 
 
-def _markdown(trace: Trace, s: Series, v: dict) -> str:
+def _markdown(trace: Trace, s: Series, v: dict, ext: str = "png") -> str:
     cfg, table, summ = s.cfg, trace.config_table, trace.summary
     d = v["decisions"]
     dos = table.get("dos", {})
@@ -215,6 +340,10 @@ def _markdown(trace: Trace, s: Series, v: dict) -> str:
         rows.append(("wall (s), rounds/s", f"{wall:.3g}, {rate:.4g}"))
     late = "; orange: rounds dropped as late" if d["incomplete"] else ""
     table_md = "\n".join(f"| {k} | {_fmt(x) if not isinstance(x, str) else x} |" for k, x in rows)
+    fig3_how = ("one row per player: Q_i for x on the left, the range of Q_ij over j for y on "
+                "the right"
+                if cfg.n <= SMALL_MULTIPLES else
+                f"per round, from the smallest to the largest over the {cfg.n} players")
     return f"""# qnash report: {trace.path.name}
 
 Quantized distributed NE seeking under DoS (Feng, Ye, Xie, Xu), as recorded by the emulation.
@@ -227,18 +356,18 @@ Quantized distributed NE seeking under DoS (Feng, Ye, Xie, Xu), as recorded by t
 
 Grey bands: rounds the DoS schedule jammed{late}.
 
-![Fig. 1](fig1.png)
+![Fig. 1](fig1.{ext})
 
-## Fig. 3: the values of Q_R(·) for x (top) and y (bottom)
+## Fig. 3: the values of Q_R(·) for x and y
 
-The integers that travelled in delivered rounds.
+The integers that travelled, in delivered rounds ({fig3_how}).
 
-![Fig. 3](fig3.png)
+![Fig. 3](fig3.{ext})
 
 ## Fig. 4: ‖x(k) − x*‖ without and under quantization
 
 The unquantized curve re-runs the same config with the same deliveries, exact values on
 the wire. Data: [fig4.csv](fig4.csv).
 
-![Fig. 4](fig4.png)
+![Fig. 4](fig4.{ext})
 """
