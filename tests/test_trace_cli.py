@@ -15,9 +15,13 @@ def realtime(tmp_path_factory):
     ("info", ["channels", "--json"]),
     ("replay", ["--verify", "--rate", "--loop", "--start-offset", "--topics", "--connect",
                 "bit for bit", "ros2 bag play"]),
-    ("report", ["--out", "fig1.png", "fig4.csv", "report.md", "unquantized"]),
+    ("report", ["--out", "fig1", "fig4.csv", "report.md", "unquantized", "--format",
+                "png|pdf|svg", "--dpi", "--no-title"]),
+    ("export", ["--foxglove", "OUT.mcap", "json", "k*Delta", "dos", "foxglove-layout.json",
+                "--force"]),
     ("recover", ["-o", "no footer", "last flush"]),
-    ("monitor", ["--connect", "--run", "--once", "--json", "saturations", "rounds/s"]),
+    ("monitor", ["--connect", "--run", "--once", "--json", "saturations", "rounds/s",
+                 "--foxglove", "--port", "k*Delta"]),
 ])
 def test_help_explains(cmd, words):
     p = run_cli(cmd, "--help")
