@@ -67,7 +67,8 @@ def sub(router):
 
 def recorded(path, keep=lambda m: True):
     """(key, bytes) as they were on the wire: states go back from JSON to msgpack."""
-    return [(topic, wire.state(*json.loads(data).values()) if kind == "state" else data)
+    return [(topic, wire.state(*(json.loads(data)[f] for f in wire.STATE_FIELDS))
+             if kind == "state" else data)
             for topic, kind, i, t, data in messages(path) if keep((kind, i, t))]
 
 
