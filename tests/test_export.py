@@ -182,6 +182,12 @@ def test_export_refuses_bad_paths(lockstep, tmp_path):
         p = run_cli("export", src, "--foxglove", target)
         assert p.returncode == 2 and p.stdout == "" and "Traceback" not in p.stderr
         assert p.stderr.startswith("qnash export: --foxglove ") and needle in p.stderr, p.stderr
+    for cmd in (["export", out, "--foxglove", tmp_path / "y.mcap"], ["report", out, "--out",
+                tmp_path / "r"], ["replay", out, "--verify"]):
+        p = run_cli(*cmd)
+        assert p.returncode == (1 if cmd[0] == "replay" else 2) and "Traceback" not in p.stderr
+        assert p.stderr.strip().endswith(f"{out}: a Foxglove view (qnash export) of {src.name}, "
+                                         "not a recording: use that"), p.stderr
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(b"not an mcap file")
     p = run_cli("export", bad, "--foxglove", tmp_path / "x.mcap")

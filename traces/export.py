@@ -170,8 +170,17 @@ class _Out:
         self.w.finish()
 
 
+def not_an_export(trace: Trace) -> None:
+    """TraceError if trace is an export (its channels are json, not the wire's bytes)."""
+    m = trace.metadata.get(FOXGLOVE)
+    if m is not None:
+        raise TraceError(f"{trace.path}: a Foxglove view (qnash export) of "
+                         f"{m.get('source', 'a recording')}, not a recording: use that")
+
+
 def export(trace: Trace, out: Path, progress: Callable[[int], None] | None = None) -> dict:
     """Write the Foxglove view of `trace` into `out`: {"messages", "channels", "time", ...}."""
+    not_an_export(trace)
     trace.check()
     cfg, rounds, run = trace.config, trace.rounds, trace.run
     n, R, Delta = cfg.n, cfg.algo.R, cfg.Delta

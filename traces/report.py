@@ -34,6 +34,9 @@ class Series:
     """
 
     def __init__(self, trace: Trace):
+        from .export import not_an_export
+
+        not_an_export(trace)
         cfg = trace.config
         n, rounds = cfg.n, trace.rounds
         self.cfg, self.Delta = cfg, cfg.Delta

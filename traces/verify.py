@@ -56,6 +56,12 @@ def verify(trace: Trace) -> dict:
     edited after the run shows as "config altered" when the summary is there to tell; in a
     killed run (no summary) it shows as its first differing message.
     """
+    from .export import not_an_export
+
+    try:
+        not_an_export(trace)
+    except TraceError as e:
+        raise NotVerified(str(e)) from None
     cfg = _config(trace)
     try:
         return _replay(trace, cfg)
