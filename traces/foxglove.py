@@ -15,6 +15,8 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections import deque
+from collections.abc import Callable
 
 import foxglove
 import zenoh
@@ -26,6 +28,7 @@ from .export import SCHEMAS, Convergence, dos_row, round_row, tx_row
 from .monitor import View, Watch
 
 HOST = "127.0.0.1"  # loopback only: the bus's data is not for the network at large
+EARLY = 200_000  # messages kept while the config is on its way (then the oldest go)
 
 
 class ServeError(RuntimeError):
@@ -39,7 +42,7 @@ class Live:
     def __init__(self, session: zenoh.Session, view: View, port: int,
                  say=lambda line: None):
         self.view, self.say = view, say
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # the backlog's handlers run inside _ready
         self.ctx = foxglove.Context()
         try:
             self.server = foxglove.start_server(name=f"qnash {view.run}", host=HOST, port=port,
@@ -51,7 +54,9 @@ class Live:
         self._channels: dict[str, foxglove.Channel] = {}
         self._conv: Convergence | None = None
         self.log_time = ""
-        self.published = self.early = 0  # messages served; dropped before the config came
+        self.published = 0
+        # what came before the config (x*, Delta, the mode): served once it is here
+        self._early: deque[tuple[Callable[[str, bytes], None], str, bytes]] = deque(maxlen=EARLY)
         run = view.run
 
         def guard(fn):
@@ -69,10 +74,10 @@ class Live:
         ]
 
     # -- bus callbacks (zenoh threads)
-    def _ready(self) -> bool:
+    def _ready(self, handler: Callable[[str, bytes], None], topic: str, data: bytes) -> bool:
         cfg = self.view.cfg
         if cfg is None:
-            self.early += 1
+            self._early.append((handler, topic, data))
             return False
         if self._conv is None:
             lockstep = self.view.mode == "lockstep"
@@ -83,6 +88,12 @@ class Live:
                         "the wall clock (real time)"))
             self._publish(wire.key(self.view.run, "convergence"), "convergence", 0,
                           self._conv.initial())
+            while self._early:
+                fn, t, d = self._early.popleft()
+                try:
+                    fn(t, d)
+                except (wire.WireError, ValueError, KeyError, TypeError):
+                    pass
         return True
 
     def _t(self, k: int) -> int:
@@ -106,7 +117,7 @@ class Live:
         m = wire.unpack(data)
         count = m[4] if len(m) == 5 else 1  # a lockstep stretch of DoS, closed at once
         with self._lock:
-            if not self._ready():
+            if not self._ready(self._on_round, topic, data):
                 return
             Delta = self.view.cfg.Delta
             for j in range(k, k + count):
@@ -116,7 +127,7 @@ class Live:
 
     def _on_state(self, topic: str, data: bytes) -> None:
         with self._lock:
-            if not self._ready():
+            if not self._ready(self._on_state, topic, data):
                 return
             assert self._conv is not None
             Delta = self.view.cfg.Delta
@@ -132,7 +143,7 @@ class Live:
 
     def _on_tx(self, topic: str, data: bytes) -> None:
         with self._lock:
-            if not self._ready():
+            if not self._ready(self._on_tx, topic, data):
                 return
             cfg = self.view.cfg
             i, k, q = wire.decode_tx(data, cfg.n, cfg.algo.R)
