@@ -175,6 +175,7 @@ def test_a_real_time_recording_keeps_its_wall_clock(tmp_path):
     assert {topic for topic, *_ in exp} >= {"qnash/default/dos", "qnash/default/convergence"}
 
 
+@pytest.mark.slow  # seven commands, each a new interpreter
 def test_export_refuses_bad_paths(lockstep, tmp_path):
     _, src, out, _ = lockstep
     for target, needle in ((out, "exists; pass --force"), (src, "is FILE itself"),
