@@ -1,7 +1,8 @@
 """CLI commands that work on recorded MCAP traces. qnash.cli registers them (COMMANDS) on
 its app; this module imports qnash.cli_common, never qnash.cli.
 
-info, replay (--verify, or republish on Zenoh), report, recover, and monitor (a live view
+info, replay (--verify, or republish on Zenoh), report, export (for Foxglove), recover, and
+monitor (a live view
 of a running or replayed run). A bad file or flag is one line and exit code 2.
 """
 
@@ -213,21 +214,34 @@ def report(
     file: McapArg,
     out: Annotated[Path, typer.Option("--out", "-o", help="Directory for the figures and "
                                       "report.md (created).", show_default=False)],
+    format: Annotated[str, typer.Option(
+        "--format", help="The figures' file format: png, pdf or svg (vector, for a paper).",
+        metavar="png|pdf|svg")] = "png",
+    dpi: Annotated[int, typer.Option("--dpi", help="Resolution of PNGs (8 x 6 in: 100 gives "
+                                     "800 x 600 pixels); for PDF and SVG, of what is "
+                                     "rasterized.", min=10, max=1200)] = 100,
+    no_title: Annotated[bool, typer.Option("--no-title", help="No titles on the figures (a "
+                                           "paper's captions replace them).")] = False,
     json: JsonOpt = False,
 ) -> None:
-    """Figures like the paper's for FILE, as PNGs, and report.md with its summary table.
+    """Figures like the paper's for FILE, and report.md with its summary table.
 
-    fig1.png: x_i(k) with the DoS intervals as grey bands, and theta(k) on a log axis.
-    fig3.png: the quantized values Q for x and for y. fig4.png: ||x(k) - x*|| quantized
-    versus unquantized (the same config and deliveries re-run with exact values), its data
-    in fig4.csv."""
-    if out.exists() and not out.is_dir():
-        fail(f"qnash report: --out {out}: exists and is not a directory")
+    fig1: x_i(k) with x* and the DoS intervals as grey bands, and theta(k) on a log axis.
+    fig3: the integers Q that travelled for x and for y, held over each delivered round (one
+    row per player, up to 8 players; else their range over the players). fig4: ||x(k) - x*||
+    quantized versus unquantized (the same config and deliveries re-run with exact values),
+    its data in fig4.csv."""
+    from qnash.traces.report import FORMATS, Style
     from qnash.traces.report import report as write
 
+    if format not in FORMATS:
+        fail(f"qnash report: --format {format!r}: one of {', '.join(FORMATS)}")
+    if out.exists() and not out.is_dir():
+        fail(f"qnash report: --out {out}: exists and is not a directory")
+    style = Style(format, dpi, not no_title)
     trace = _trace("report", file)
     try:
-        res = _or_fail("report", lambda: write(trace, out), file)
+        res = _or_fail("report", lambda: write(trace, out, style), file)
     except OSError as e:
         fail(f"qnash report: --out {out}: {e.strerror}")
     if json:
@@ -238,6 +252,47 @@ def report(
         print(f"  {name:<8}  {p}")
     if res["stops"]:
         print(f"  warning: {res['stops']}")
+
+
+def export(
+    file: McapArg,
+    foxglove: Annotated[Path, typer.Option(
+        "--foxglove", help="The MCAP to write: every channel as json (with a JSON Schema), log "
+        "time k*Delta for lockstep recordings (real-time ones keep their wall clock), plus a "
+        "dos channel (0/1 per round) and a convergence channel (x(k), x*, ||x(k) - x*||, "
+        "theta(k)). Open it in Foxglove with configs/foxglove-layout.json.",
+        show_default=False, metavar="OUT.mcap")],
+    force: Annotated[bool, typer.Option("--force", help="Overwrite an existing OUT.mcap.")] = False,
+    json: JsonOpt = False,
+) -> None:
+    """A view of FILE that Foxglove (and any MCAP tool) can show: the same run, every channel
+    json; FILE itself is not changed (its msgpack channels are what `replay --verify` checks)."""
+    out = foxglove
+    if out.exists() or out.is_symlink():
+        if out.resolve() == file.resolve():
+            fail(f"qnash export: --foxglove {out} is FILE itself; give the export another name")
+        if out.is_dir():
+            fail(f"qnash export: --foxglove {out} is a directory; give a file name, e.g. "
+                 f"{out}/foxglove.mcap")
+        if not out.is_file():
+            fail(f"qnash export: --foxglove {out} is not a regular file")
+        if not force:
+            fail(f"qnash export: --foxglove {out} exists; pass --force to overwrite it")
+    from qnash.progress import Progress
+    from qnash.traces.export import export as write
+
+    trace = _trace("export", file)
+    rounds = _or_fail("export", lambda: trace.rounds, file)
+    with Progress("export", rounds, min_total=5000) as bar:  # ~20 k messages a second
+        try:
+            res = _or_fail("export", lambda: write(trace, out, bar.update), file)
+        except OSError as e:
+            out.unlink(missing_ok=True)
+            fail(f"qnash export: --foxglove {out}: {e.strerror or e}")
+    if json:
+        return output.emit_json(res)
+    print(f"exported {res['messages']} messages on {res['channels']} json channels -> {out} "
+          f"(log time: {res['log_time']})")
 
 
 def recover(
@@ -284,13 +339,27 @@ def monitor(
     timeout: Annotated[float, typer.Option("--timeout", help="With --once/--json: seconds to "
                                            "wait for the run's first message.", min=0,
                                            metavar="S")] = 30.0,
+    foxglove: Annotated[bool, typer.Option(
+        "--foxglove", help="Serve the run to Foxglove over its WebSocket protocol (on "
+        "127.0.0.1, until Ctrl-C) instead of the terminal view: each player's state, its tx "
+        "integers, the DoS decision per round and ||x - x*||, on the channels of `qnash export "
+        "--foxglove` (configs/foxglove-layout.json shows them); time stamps t = k*Delta in "
+        "lockstep, the wall clock in real time.")] = False,
+    port: Annotated[int, typer.Option("--port", help="With --foxglove: the WebSocket port "
+                                      "(0: any free one).", min=0, max=65535)] = 8765,
 ) -> None:
     """A live view of a running (or replayed) emulation: round, DoS state, ||x - x*||, theta,
-    rounds/s and each player's saturations. --json prints one snapshot (implies --once)."""
+    rounds/s and each player's saturations. --json prints one snapshot (implies --once);
+    --foxglove serves the run to Foxglove instead."""
     from qnash.bus import open_session
     from qnash.traces.monitor import View, Watch, table
 
     signal.signal(signal.SIGTERM, interrupt)
+    if foxglove:
+        if once or json:
+            fail("qnash monitor: --foxglove serves until Ctrl-C; drop "
+                 + " and ".join(f for f, v in (("--once", once), ("--json", json)) if v))
+        return _serve_foxglove(connect, run, zenoh_config, wait, port)
 
     def watch(connect):
         with open_session(connect=connect, user_config=zenoh_config, wait_s=_wait(wait)) as s:
@@ -307,4 +376,25 @@ def monitor(
         Console().print(table(snap))
 
 
-COMMANDS = (info, replay, report, recover, monitor)  # in this order in `qnash --help`
+def _serve_foxglove(connect, run: str, zenoh_config, wait, port: int) -> None:
+    from qnash.bus import open_session
+    from qnash.traces.foxglove import Live, ServeError
+    from qnash.traces.monitor import View
+
+    def say(line: str) -> None:
+        print(f"qnash monitor: {line}", file=sys.stderr, flush=True)
+
+    def serve(connect):
+        with open_session(connect=connect, user_config=zenoh_config, wait_s=_wait(wait)) as s:
+            try:
+                live = Live(s, View(run), port, say)
+            except ServeError as e:
+                fail(f"qnash monitor: {e}")
+            with live:
+                say(f"serving run {run!r} to Foxglove at ws://127.0.0.1:{live.port} (in "
+                    "Foxglove: Open connection, Foxglove WebSocket); Ctrl-C stops")
+                return live.serve()
+    _find_run("monitor", run, connect, zenoh_config, serve)
+
+
+COMMANDS = (info, replay, report, export, recover, monitor)  # in this order in `qnash --help`
