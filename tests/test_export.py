@@ -266,3 +266,18 @@ def test_the_shipped_layout_plots_fields_the_export_has(lockstep):
         assert m[1] in schemas[topic]["properties"], value
         if m[2] is not None:
             assert int(m[2]) < len(last[topic][m[1]]), value
+
+
+def test_the_separate_reading_exports_its_wider_messages(tmp_path):
+    """self_estimate = "separate": each tx carries N + 1 integers (Q_ii last); the export
+    reads them as the recording has them, and its messages validate."""
+    cfg = load(CONFIGS / "paper-reconstructed.toml")
+    src, out = tmp_path / "sep.mcap", tmp_path / "sep.foxglove.mcap"
+    record(cfg, 400, src)
+    cli_json("export", src, "--foxglove", out)
+    _, orig = read_all(src)
+    _, exp = read_all(out)
+    tx = [v for topic, _, _, _, v, _ in exp if "/tx/" in topic]
+    assert tx and all(len(v["Q"]) == cfg.n + 1 for v in tx)
+    assert sorted((v["id"], v["k"], v["Q"]) for v in tx) == sorted(
+        (v[0], v[1], v[2]) for topic, _, _, _, v, _ in orig if "/tx/" in topic)

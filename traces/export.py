@@ -205,7 +205,7 @@ def export(trace: Trace, out: Path, progress: Callable[[int], None] | None = Non
         first = True
         for m in trace.messages():
             try:
-                k, obj = _convert(m, n, R, Delta)
+                k, obj = _convert(m, n, R, Delta, cfg.width)
             except _Foreign:
                 skipped += 1
                 continue
@@ -242,13 +242,15 @@ def export(trace: Trace, out: Path, progress: Callable[[int], None] | None = Non
             "log_time": "k*Delta" if lockstep else "recorded wall clock"}
 
 
-def _convert(m: Msg, n: int, R: int, Delta: float) -> tuple[int | None, dict | bytes]:
-    """(round k or None, the message as a JSON object; a recorded state as its JSON bytes)."""
+def _convert(m: Msg, n: int, R: int, Delta: float, width: int
+             ) -> tuple[int | None, dict | bytes]:
+    """(round k or None, the message as a JSON object; a recorded state as its JSON bytes);
+    width: integers in a message (N, or N + 1 in the separate reading)."""
     if m.kind == "tx":
-        i, k, q = wire.decode_tx(m.data, n, R)
+        i, k, q = wire.decode_tx(m.data, n, R, width)
         return k, tx_row(i, k, q, Delta)
     if m.kind == "rx":
-        k, b = wire.decode_rx(m.data, n, R)
+        k, b = wire.decode_rx(m.data, n, R, width)
         return k, {"k": k, "t": k * Delta, "delivered": b is not None,
                    "from": [{"id": int(l), "Q": list(q)} for l, q in (b or [])]}
     if m.kind == "round":

@@ -146,7 +146,7 @@ class Live:
             if not self._ready(self._on_tx, topic, data):
                 return
             cfg = self.view.cfg
-            i, k, q = wire.decode_tx(data, cfg.n, cfg.algo.R)
+            i, k, q = wire.decode_tx(data, cfg.n, cfg.algo.R, cfg.width)
             self._publish(topic, "tx", self._t(k), tx_row(i, k, q, cfg.Delta))
 
     def close(self) -> None:
