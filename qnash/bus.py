@@ -208,9 +208,10 @@ class ZenohBus:
         self.session = session
         self._keep: list[object] = []  # declared entities: undeclared when the session closes
         self._closed = False
-        # Calls from threads other than the loop's (the coordinator watch's linked(), a
-        # callback's put) against close(): a thread still inside zenoh while the process
-        # exits crashes it (SIGSEGV/SIGABRT as the runtime is torn down; tests/test_bus.py)
+        # The coordinator watch's linked(), on a thread of its own, against close(): a thread
+        # still inside zenoh while the process exits crashes it (SIGSEGV/SIGABRT as the
+        # runtime is torn down; tests/test_bus.py). Not around put: a zenoh callback's put
+        # (the coordinator's wake) waiting on a lock the loop holds inside zenoh could deadlock
         self._use = threading.Lock()
 
     @property
@@ -226,10 +227,9 @@ class ZenohBus:
         return self.session.declare_publisher(key, **opts)
 
     def put(self, key: str, data: bytes) -> None:
-        with self._use:
-            if self._closed:
-                raise BusError("the bus is closed")
-            self.session.put(key, data)
+        if self._closed:
+            raise BusError("the bus is closed")
+        self.session.put(key, data)
 
     def subscribe(self, keyexpr: str, capacity: int) -> _Inbox:
         sub = self.session.declare_subscriber(keyexpr, zenoh.handlers.FifoChannel(capacity))
