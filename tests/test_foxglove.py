@@ -78,13 +78,23 @@ def test_foxglove_serves_the_run_as_recorded(tmp_path):
         wait_for(lambda: _listening(port), 30, "the Foxglove server")
         info, channels, got = asyncio.run(listen(url, want, time.monotonic() + 8))
         assert up.wait(300) == 0
-    finally:
-        if up.poll() is None:
-            up.send_signal(signal.SIGINT)
-            up.wait(60)
-        if mon is not None:
-            mon.send_signal(signal.SIGINT)
-            err = mon.communicate(timeout=30)[1]
+    finally:  # nothing left running, whatever failed
+        try:
+            if up.poll() is None:
+                up.send_signal(signal.SIGINT)
+                try:
+                    up.wait(60)
+                except subprocess.TimeoutExpired:
+                    up.kill()  # its children die with it (up's _die_with)
+                    raise
+        finally:
+            if mon is not None:
+                mon.send_signal(signal.SIGINT)
+                try:
+                    err = mon.communicate(timeout=30)[1]
+                except subprocess.TimeoutExpired:
+                    mon.kill()
+                    raise
     assert mon.returncode in (0, 130), err
     assert "Traceback" not in err and f"at ws://127.0.0.1:{port}" in err, err
     assert "time stamps are t = k*Delta" in err, err
