@@ -1,4 +1,5 @@
 import json
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -7,6 +8,15 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"
+
+# The Ctrl-C tests send SIGINT to the processes they start, which inherit an ignored signal:
+# a suite started in the background by a shell without job control (`sh -c 'pytest &'`)
+# ignores SIGINT and SIGQUIT, and so would every `qnash up` it starts. A handler of ours is
+# reset to the default in a child at exec.
+for _sig in (signal.SIGINT, signal.SIGQUIT):
+    if signal.getsignal(_sig) == signal.SIG_IGN:
+        signal.signal(_sig, signal.default_int_handler if _sig == signal.SIGINT
+                      else signal.SIG_DFL)
 
 
 def run_cli(*args, timeout=600, **kw) -> subprocess.CompletedProcess:
