@@ -545,8 +545,36 @@ def _print_summary(title: str, res: dict) -> None:
                                "repaired", "lost") if k in res], res.get("warnings", []))
 
 
+# The roles of a run: a Zenoh session's threads live in them until the end
+ROLES = ("player", "jammer", "coordinator", "router")
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Entry point: usage and config errors are one line on stderr and exit code 2."""
+    """Entry point: usage and config errors are one line on stderr and exit code 2.
+
+    A role's process (argv None: sys.argv) ends with os._exit once the command has
+    returned, its recording, summary and session closed: zenoh's threads outlive the
+    session's close, and one that enters Python while the interpreter is torn down aborts
+    the process ("FATAL: exception not rethrown", -6) or crashes it (-11) after a run that
+    finished well. CI saw both, once each in about 30 runs of a few hundred processes."""
+    if argv is not None or len(sys.argv) < 2 or sys.argv[1] not in ROLES:
+        return _main(argv)
+    try:
+        _main(argv)
+        code = 0
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        if not isinstance(e.code, (int, type(None))):
+            print(e.code, file=sys.stderr)
+    for f in (sys.stdout, sys.stderr):
+        try:
+            f.flush()
+        except Exception:  # a closed pipe: nothing more can be said
+            pass
+    os._exit(code)
+
+
+def _main(argv: list[str] | None) -> None:
     cmd = typer.main.get_command(app)
     try:
         rc = cmd.main(args=argv, prog_name="qnash", standalone_mode=False)

@@ -391,9 +391,9 @@ def _serve_foxglove(connect, run: str, zenoh_config, wait, port: int) -> None:
             except ServeError as e:
                 fail(f"qnash monitor: {e}")
             with live:
-                say(f"serving run {run!r} to Foxglove at ws://127.0.0.1:{live.port} (in "
-                    "Foxglove: Open connection, Foxglove WebSocket); Ctrl-C stops")
-                return live.serve()
+                return live.serve(lambda: say(
+                    f"serving run {run!r} to Foxglove at ws://127.0.0.1:{live.port} (in "
+                    "Foxglove: Open connection, Foxglove WebSocket); Ctrl-C stops"))
     _find_run("monitor", run, connect, zenoh_config, serve)
 
 

@@ -161,10 +161,13 @@ class Live:
     def __exit__(self, *exc):
         self.close()
 
-    def serve(self) -> dict:
+    def serve(self, ready: Callable[[], None] | None = None) -> dict:
         """Until Ctrl-C (or SIGTERM): the run may be replayed again, and a Foxglove window
-        keeps what it got. The last snapshot of the view."""
+        keeps what it got. The last snapshot of the view. `ready` (the "Ctrl-C stops" line)
+        is called where a Ctrl-C is already this loop's to take."""
         try:
+            if ready is not None:
+                ready()
             while True:
                 time.sleep(0.25)
         except KeyboardInterrupt:
