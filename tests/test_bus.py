@@ -33,3 +33,29 @@ def test_a_thread_inside_zenoh_at_close_does_not_crash_the_exit():
         p = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True,
                            timeout=60)
         assert (p.returncode, p.stdout.strip()) == (0, "closed"), p.stderr[-2000:]
+
+
+ROLE = textwrap.dedent("""
+    import atexit, sys
+    atexit.register(lambda: print("teardown"))
+    sys.argv = ["qnash", *sys.argv[1:]]
+    from qnash.cli import main
+    main()
+""")
+
+
+def test_a_role_process_ends_without_interpreter_teardown():
+    """player, jammer, coordinator and router leave by os._exit once their command is done
+    (zenoh's threads outlive the session: one entering Python during teardown aborted a
+    finished player, -6): no atexit handler runs, the exit code and the one line stay."""
+    p = subprocess.run([sys.executable, "-c", ROLE, "player", "--id", "1", "--connect",
+                        "tcp/127.0.0.1:9", "--wait", "0.5"], capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 1, (p.returncode, p.stderr)  # no router: BusError's code
+    assert "cannot open a Zenoh session" in p.stderr
+    assert "teardown" not in p.stdout and "Traceback" not in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1, p.stderr
+    # any other command tears down as usual
+    p = subprocess.run([sys.executable, "-c", ROLE, "schedule", "--help"], capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 0 and "teardown" in p.stdout
