@@ -90,7 +90,7 @@ def schedule(config: ConfigArg, json: JsonOpt = False, rounds: RoundsOpt = None,
     jammed = cfg.jammed(k)
     s = stats(cfg.schedule, k * cfg.Delta, cfg.Delta)
     ok = k - int(jammed.sum())
-    out = {"rounds": k, "jammed_rounds": int(jammed.sum()), "transitions": s.transitions,
+    out = {"rounds": k, "jammed_rounds": k - ok, "transitions": s.transitions,
            "dos_duration_s": s.dos_duration_s, "tau_D": s.tau_D, "inv_T": s.inv_T, "eta": s.eta,
            "kappa": s.kappa, "resilience": s.resilience, "within_bound": s.within_bound,
            "horizon_s": s.horizon_s, "seed": cfg.dos.get("seed"), "successful_rounds": ok,

@@ -24,11 +24,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import cast
 
-import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from qnash import wire
 from qnash.config import Config
+from qnash.coordinator.summary import error
 from qnash.recording import DRAFT
 
 from .trace import Msg, Trace, TraceError
@@ -112,7 +112,7 @@ class Convergence:
         return self.row(st["k"] + 1, [by[i]["x"] for i in range(1, self.n + 1)], by[1]["theta"])
 
     def row(self, k: int, x: list[float], theta: float) -> dict:
-        e = float(np.linalg.norm(np.array(x) - self.cfg.game.x_star))
+        e = error(x, self.x_star)  # the summary's ||x - x*||, the same bits
         if not (math.isfinite(e) and math.isfinite(theta)):
             raise ValueError(f"x({k}) or theta({k}) is not finite")
         q = self.qr
