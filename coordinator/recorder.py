@@ -16,6 +16,7 @@ from mcap.writer import CompressionType, Writer
 
 from qnash.config import Config, game_origin
 from qnash.errors import QnashError
+from qnash.interrupts import held
 from qnash.recording import CONFIG, DOS, SCHEMAS
 
 
@@ -27,6 +28,8 @@ class Recorder:
     def __init__(self, path: Path, cfg: Config, rounds: int, mode: str, run: str,
                  flush_s: float = 1.0):
         self.path, self.broken = path, False
+        self._flush_s, self._last_flush = flush_s, time.monotonic()
+        self.counts: dict[str, int] = {}
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             self._f = open(path, "wb")
@@ -35,6 +38,18 @@ class Recorder:
         # the data section's CRC too: then `qnash info` notices any flipped byte, metadata
         # included (a crc32 over what is written anyway: no cost measurable here)
         self._w = Writer(self._f, compression=CompressionType.ZSTD, enable_data_crcs=True)
+        try:
+            with held:  # a Ctrl-C here comes after the header: then the file is finished
+                self._start(cfg, rounds, mode, run)
+        except OSError as e:
+            err = self._failed(e)
+            self.close()
+            raise err from None
+        except BaseException:
+            self.close()
+            raise
+
+    def _start(self, cfg: Config, rounds: int, mode: str, run: str) -> None:
         self._w.start(profile="qnash", library="qnash")
         self._schema = {
             kind: self._w.register_schema(f"qnash.{kind}", "jsonschema", json.dumps(s).encode())
@@ -42,7 +57,6 @@ class Recorder:
         }
         self._channels: dict[str, int] = {}
         self._seq = 0
-        self._flush_s, self._last_flush = flush_s, time.monotonic()
         self._w.add_metadata(CONFIG, {
             "toml": cfg.text, "rounds": str(rounds), "mode": mode, "run": run,
             "Delta": repr(cfg.Delta), "seed": str(cfg.dos.get("seed")),
@@ -51,7 +65,6 @@ class Recorder:
         })
         self._w.add_metadata(DOS, {"intervals": json.dumps(cfg.schedule.intervals()),
                                            "kind": str(cfg.dos.get("kind", "none"))})
-        self.counts: dict[str, int] = {}
 
     def _failed(self, e: OSError) -> RecorderError:
         """A write failed: stop writing (what was flushed stays readable: `qnash recover`)."""
@@ -68,18 +81,20 @@ class Recorder:
     def record(self, topic: str, kind: str, data: bytes, t_ns: int | None = None) -> None:
         """kind: tick | tx | rx | round | drops (msgpack wire bytes) | state (JSON)."""
         t = time.time_ns() if t_ns is None else t_ns
-        self._seq += 1
-        try:
-            self._w.add_message(self._channel(topic, kind), log_time=t, data=data,
-                                publish_time=t, sequence=self._seq)
-            self.counts[kind] = self.counts.get(kind, 0) + 1
-            now = time.monotonic()
-            if now - self._last_flush >= self._flush_s:
-                self._w.flush()
-                self._f.flush()
-                self._last_flush = now
-        except OSError as e:
-            raise self._failed(e) from None
+        # whole or not at all, even under Ctrl-C (held: about 0.2 us a message)
+        with held:
+            try:
+                self._seq += 1
+                self._w.add_message(self._channel(topic, kind), log_time=t, data=data,
+                                    publish_time=t, sequence=self._seq)
+                self.counts[kind] = self.counts.get(kind, 0) + 1
+                now = time.monotonic()
+                if now - self._last_flush >= self._flush_s:
+                    self._w.flush()
+                    self._f.flush()
+                    self._last_flush = now
+            except OSError as e:
+                raise self._failed(e) from None
 
     @property
     def sequence(self) -> int:
@@ -87,12 +102,17 @@ class Recorder:
         return self._seq
 
     def metadata(self, name: str, data: dict[str, str]) -> None:
-        try:
-            self._w.add_metadata(name, data)
-        except OSError as e:
-            raise self._failed(e) from None
+        with held:
+            try:
+                self._w.add_metadata(name, data)
+            except OSError as e:
+                raise self._failed(e) from None
 
     def close(self) -> None:
+        with held:
+            self._close()
+
+    def _close(self) -> None:
         if self._f.closed:
             return
         try:

@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from . import cli_trace, output
+from . import cli_trace, interrupts, output
 from .cli_common import (
     ConnectOpt,
     JsonOpt,
@@ -21,7 +21,6 @@ from .cli_common import (
     ZenohOpt,
     bus_errors,
     fail,
-    interrupt,
     one_line,
 )
 from .config import MAX_ROUNDS, Config, ConfigError, load
@@ -147,11 +146,15 @@ def simulate(config: ConfigArg, rounds: RoundsOpt = None, json: JsonOpt = False,
         from qnash.coordinator.simrecord import record
 
         _check_out("simulate", out, config, force)
-        with Progress("simulate", k) as bar:
-            try:
+        interrupts.install()  # Ctrl-C finishes the MCAP, between two records
+        try:
+            with Progress("simulate", k) as bar:
                 res = record(cfg, k, out, progress=bar.update)
-            except RecorderError as e:
-                fail(f"qnash simulate: {e}", 1)
+        except RecorderError as e:
+            fail(f"qnash simulate: {e}", 1)
+        except KeyboardInterrupt:
+            fail(f"qnash simulate: interrupted; {out} holds the rounds so far, whole "
+                 f"(qnash replay {out} --verify)", INTERRUPTED)
     else:
         with Progress("simulate", k) as bar:
             res = run(cfg, k, progress=bar.update)
@@ -389,8 +392,6 @@ def coordinator(
     """The clock and the recorder: serve CONFIG, wait for all players and the jammer, tick,
     record every message and state into MCAP, then tell everyone to stop. Exit code 1 when
     the recording lacks anything after asking again (the summary's `lost` says what)."""
-    import signal
-
     from qnash.bus import native_stdout_to_stderr, warn_if_open
     from qnash.coordinator.process import run_coordinator
     from qnash.coordinator.summary import describe_lost
@@ -404,12 +405,16 @@ def coordinator(
     _check_out("coordinator", out, config, force)
     native_stdout_to_stderr()  # before the progress bar: Zenoh's own log must not reach stdout
     warn_if_open(listen or _listen_of(zenoh_config), zenoh_config)
-    signal.signal(signal.SIGTERM, interrupt)  # finish the MCAP on SIGTERM too
-    with Progress(f"{mode.value} {config.name}", k, min_total=1 if progress else 10**18) as bar:
-        res = bus_errors(lambda: run_coordinator(cfg, k, mode.value, run, listen, connect,
-                                                 zenoh_config, out, wait, progress=bar.update,
-                                                 on_missing=on_missing.value,
-                                                 summary_file=summary_file))
+    interrupts.install()  # Ctrl-C and SIGTERM finish the MCAP, between two records
+    try:
+        with Progress(f"{mode.value} {config.name}", k,
+                      min_total=1 if progress else 10**18) as bar:
+            res = bus_errors(lambda: run_coordinator(
+                cfg, k, mode.value, run, listen, connect, zenoh_config, out, wait,
+                progress=bar.update, on_missing=on_missing.value, summary_file=summary_file))
+    except KeyboardInterrupt:
+        fail(f"qnash coordinator: interrupted; {out} holds what was recorded, whole "
+             f"(qnash replay {out} --verify)", INTERRUPTED)
     if json:
         output.emit_json(res)
     else:

@@ -67,11 +67,6 @@ def fail(line: str, code: int = BAD_INPUT) -> NoReturn:
     sys.exit(code)
 
 
-def interrupt(signum, frame):
-    """A signal handler: SIGTERM ends a command as Ctrl-C does (a recording is finished)."""
-    raise KeyboardInterrupt
-
-
 # -- options shared by qnash.cli and qnash.cli_trace
 
 def zenoh_config_file(path: Optional[Path]) -> Optional[Path]:

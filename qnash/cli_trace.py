@@ -24,8 +24,8 @@ from .cli_common import (
     ZenohOpt,
     bus_errors,
     fail,
-    interrupt,
 )
+from .interrupts import interrupt
 
 McapArg = Annotated[Path, typer.Argument(
     metavar="FILE", help="A recording written by `qnash up` or `qnash coordinator`.",

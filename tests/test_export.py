@@ -281,3 +281,29 @@ def test_the_separate_reading_exports_its_wider_messages(tmp_path):
     assert tx and all(len(v["Q"]) == cfg.n + 1 for v in tx)
     assert sorted((v["id"], v["k"], v["Q"]) for v in tx) == sorted(
         (v[0], v[1], v[2]) for topic, _, _, _, v, _ in orig if "/tx/" in topic)
+
+
+def test_an_export_stopped_midway_leaves_no_half_file(lockstep, tmp_path):
+    """A malformed message past the first chunk ends the export with one line; no OUT and no
+    OUT.part are left, and an OUT that was there (--force) stays as it was. (Ctrl-C takes
+    the same path: qnash.interrupts.whole_file.)"""
+    from qnash.traces.recover import rewrite
+
+    _, src, out, _ = lockstep
+    bad, target = tmp_path / "bad.mcap", tmp_path / "view.mcap"
+    seen = [0]
+
+    def spoil(topic: str, data: bytes) -> bytes:
+        seen[0] += "/tx/" in topic
+        return b"\xc1" if "/tx/" in topic and seen[0] == 200 else data
+    rewrite(src, bad, message=spoil)
+    p = run_cli("export", bad, "--foxglove", target)
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    assert "is malformed" in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert not target.exists() and not (tmp_path / "view.mcap.part").exists()
+    shutil.copy(out, target)
+    before = hashlib.sha256(target.read_bytes()).hexdigest()
+    p = run_cli("export", bad, "--foxglove", target, "--force")
+    assert p.returncode == 2 and "is malformed" in p.stderr, p.stderr
+    assert hashlib.sha256(target.read_bytes()).hexdigest() == before
+    assert not (tmp_path / "view.mcap.part").exists()

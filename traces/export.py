@@ -29,6 +29,7 @@ from mcap.writer import CompressionType, Writer
 from qnash import wire
 from qnash.config import Config
 from qnash.coordinator.summary import error
+from qnash.interrupts import whole_file
 from qnash.recording import DRAFT
 
 from .trace import Msg, Trace, TraceError
@@ -194,7 +195,7 @@ def export(trace: Trace, out: Path, progress: Callable[[int], None] | None = Non
 
     last_ns = 0  # the time of the latest message before this one (for drops and the stop)
     done = told = skipped = 0
-    with open(out, "wb") as f:
+    with whole_file(out) as f:  # an error or Ctrl-C midway leaves no half export
         o = _Out(f, at(WINDOW) if lockstep else WINDOW * 10**9)
         for name, meta in sorted(trace.metadata.items()):
             o.w.add_metadata(name, meta)

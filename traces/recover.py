@@ -30,6 +30,7 @@ from mcap.records import (
 from mcap.writer import CompressionType, Writer
 
 from qnash import wire
+from qnash.interrupts import whole_file
 
 from .trace import MAGIC, Damage, TraceError, held, magic, read_records, read_summary, topic_kind
 
@@ -62,8 +63,8 @@ def rewrite(src: Path, dst: Path, message: MessageFn | None = None,
     skipped: list[Damage] = []
     after: dict[int, int] = {}  # messages the index records after a skip name, by skip
     read = orphans = 0  # messages read on a known channel, and on none
-    part = Path(dst).with_name(Path(dst).name + ".part")  # dst appears only when whole
-    with open(src, "rb") as f, open(part, "wb") as g:
+    # dst appears only when whole (and an error or Ctrl-C midway leaves nothing)
+    with open(src, "rb") as f, whole_file(Path(dst)) as g:
         w = Writer(g, compression=CompressionType.ZSTD)
         started, seen, pending = False, 0, None
 
@@ -143,7 +144,6 @@ def rewrite(src: Path, dst: Path, message: MessageFn | None = None,
             gaps.append({"start": d.start, "end": d.end, "why": d.why, "kind": d.kind,
                          "chunks": chunks, "messages": held_ if d.kind == "skipped" else 0,
                          "metadata": meta if d.kind == "skipped" else 0})
-    part.replace(dst)
     total = s.statistics.message_count if s is not None and s.statistics is not None else None
     if total is not None:
         lost = max(0, total - read)
