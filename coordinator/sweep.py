@@ -85,7 +85,9 @@ def parse_grid(given: str) -> Grid:
     key, eq, spec = given.partition("=")
     if not eq or not key.strip() or not spec.strip():
         raise SweepError(f"--grid {given!r}: expected KEY=V1,V2,... or KEY=START:STOP:STEP")
-    raw = _range(spec, given) if spec.count(":") == 2 and "[" not in spec else _split(spec)
+    # a range is three bare numbers: colons inside quotes or brackets are a value's own
+    ranged = spec.count(":") == 2 and not any(c in spec for c in "\"'[{")
+    raw = _range(spec, given) if ranged else _split(spec)
     try:
         values = tuple(parse_set(f"{key.strip()}={v.strip()}").value for v in raw)
     except ConfigError as e:  # parse_set's line names --set KEY=V: this one was --grid's

@@ -36,7 +36,7 @@ app = typer.Typer(
 )
 
 ConfigArg = Annotated[Path, typer.Argument(help="Run config (TOML), e.g. configs/paper.toml.",
-                                           show_default=False)]
+                                           show_default=False, metavar="CONFIG")]
 RoundsOpt = Annotated[Optional[int], typer.Option("--rounds", min=1, max=MAX_ROUNDS,
                                                   help="Rounds to run (default: [run].rounds).")]
 
@@ -362,7 +362,7 @@ def _listen_of(zenoh_config: Optional[Path]) -> list[str]:
 @app.command()
 def coordinator(
     config: Annotated[Path, typer.Argument(envvar="QNASH_CONFIG", help="Run config (TOML).",
-                                           show_default=False)],
+                                           show_default=False, metavar="CONFIG")],
     listen: Annotated[Optional[list[str]], typer.Option(
         "--listen", help="Also be the Zenoh router, listening here, e.g. tcp/0.0.0.0:7447.",
         show_default=False)] = None,

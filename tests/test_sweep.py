@@ -161,6 +161,9 @@ def wait_until(cond, timeout: float, what: str):
     ("dos.kind=periodic,random,none", "dos.kind", ("periodic", "random", "none")),
     ('algorithm.quantizer="half",uniform', "algorithm.quantizer", ("half", "uniform")),
     ('dos.kind="a,b",c', "dos.kind", ("a,b", "c")),  # a comma inside quotes is the value's
+    ('game.module="a:b:c"', "game.module", ("a:b:c",)),  # so are colons: not a range
+    ("game.module='x:y:z','p'", "game.module", ("x:y:z", "p")),
+    ('game.params={a="1:2:3"}', "game.params", ({"a": "1:2:3"},)),
     ("dos.intervals=[[0,5],[7,9]]", "dos.intervals", ([[0, 5], [7, 9]],)),
     ("dos.intervals=[[0,5],[7,9]],[[1, 2]]", "dos.intervals", ([[0, 5], [7, 9]], [[1, 2]])),
     ("game.x0=[0,0,0,0,0],[1.5,1,1,1,1]", "game.x0", ([0, 0, 0, 0, 0], [1.5, 1, 1, 1, 1])),

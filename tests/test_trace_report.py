@@ -9,7 +9,7 @@ from qnash.config import load, parse
 from qnash.coordinator.simrecord import record
 from qnash.coordinator.simulate import simulate
 from qnash.players.unquantized import unquantized
-from qnash.traces.report import Series, Style, _fig1, _fig3, report
+from qnash.traces.report import Series, Style, _fig1, _fig3, _numbers, report
 from qnash.traces.trace import Trace
 from tests.conftest import CONFIGS, cli_json, run_cli
 from tests.trace_recordings import recording
@@ -158,6 +158,27 @@ def test_fig3_is_a_step_plot_per_player_with_integer_ticks(simulated):
     assert [t.get_text() for t in fig.texts] == [
         "Fig. 3: the values of $Q_R(\\cdot)$ for x and y (delivered rounds)"]
     assert not _fig3(s, Style(titles=False)).texts
+
+
+def test_fig3_draws_q_ii_in_the_separate_reading(tmp_path):
+    """self_estimate = "separate": a player's message has Q_ii (for y_ii) last; its y panel
+    spans Q_ij over every j, i included (Q_ii leaves the j != i range in about a third of
+    the delivered rounds here), and the report's Q_y_range covers it."""
+    cfg = load(CONFIGS / "paper-reconstructed.toml")
+    res = record(cfg, 600, tmp_path / "sep.mcap")
+    trace = Trace(tmp_path / "sep.mcap")
+    s = Series(trace)
+    k = np.flatnonzero(s.delivered)
+    assert s.Q_self is not None and s.Q_self.shape == (600, 5)
+    fig = _fig3(s, Style())
+    for i in range(5):
+        right = fig.axes[2 * i + 1]
+        hi, lo = (ln.get_ydata() for ln in right.get_lines() if ln.get_marker() == ".")
+        y = np.column_stack([np.delete(s.Q[k, i], i, axis=1), s.Q_self[k, i]])
+        assert np.array_equal(hi, y.max(axis=1)) and np.array_equal(lo, y.min(axis=1))
+    assert "(j = i too)" in fig.axes[1].get_title()
+    top = max(abs(v) for v in res["q_y_range"])
+    assert _numbers(trace, s)["Q_y_range"] == [-top, top]
 
 
 def test_twenty_players_get_distinct_colours_and_a_legend(simulated):

@@ -45,6 +45,8 @@ class Series:
         theta = np.full(rounds + 1, np.nan)
         x[0], theta[0] = cfg.game.x0, cfg.algo.theta0
         self.Q = np.zeros((rounds, n, n), dtype=np.int64)
+        # Q_ii, for y_ii: only in the separate reading (the N + 1-th integer of a tx)
+        self.Q_self = np.zeros((rounds, n), dtype=np.int64) if cfg.width > n else None
         seen = np.zeros((rounds, n), dtype=bool)
         for m in trace.messages(("tx", "state", "round")):
             try:
@@ -54,8 +56,10 @@ class Series:
                         self.decisions[k] = code
                 elif m.kind == "tx":
                     i, k, q = wire.decode_tx(m.data, n, cfg.algo.R, cfg.width)
-                    if k < rounds:  # Q_ii (self_estimate = "separate") is not in the figures
+                    if k < rounds:
                         self.Q[k, i - 1] = q[:n]
+                        if self.Q_self is not None:
+                            self.Q_self[k, i - 1] = q[n]
                 else:
                     st = wire.decode_state_record(m.data)
                     k, i = st["k"], st["id"]
@@ -79,6 +83,8 @@ class Series:
             self.stops = f"the figures stop at round {K} of {rounds}: {cause}"
         self.x, self.theta = x[: K + 1], theta[: K + 1]
         self.decisions, self.Q = self.decisions[:K], self.Q[:K]
+        if self.Q_self is not None:
+            self.Q_self = self.Q_self[:K]
         self.t = np.arange(K + 1) * self.Delta
         self.delivered = self.decisions == wire.DELIVERED
         x_star = cfg.game.x_star
@@ -233,11 +239,20 @@ def _integer_axis(ax) -> None:
     ax.tick_params(axis="y", labelsize=8)
 
 
+def _q_y(s: Series, k: np.ndarray) -> np.ndarray:
+    """The integers for y on rounds k, (len(k), N, N - 1 or N): each player's Q_ij for
+    j != i, and in the separate reading its Q_ii too."""
+    n = s.cfg.n
+    y = s.Q[k][:, ~np.eye(n, dtype=bool)].reshape(len(k), n, n - 1)
+    return y if s.Q_self is None else np.concatenate([y, s.Q_self[k][:, :, None]], axis=2)
+
+
 def _fig3(s: Series, style: Style) -> Figure:
-    """The integers that travelled, for x (Q_i) and for y (Q_ij), on the delivered rounds
-    only (under DoS nothing travels), each held over its round. Up to SMALL_MULTIPLES
-    players: one row per player (its colour in Fig. 1), Q_i on the left, the range of its
-    Q_ij over j on the right; more: per round, the range of the integers over all players.
+    """The integers that travelled, for x (Q_i) and for y (Q_ij; and Q_ii in the separate
+    reading), on the delivered rounds only (under DoS nothing travels), each held over its
+    round. Up to SMALL_MULTIPLES players: one row per player (its colour in Fig. 1), Q_i on
+    the left, the range of its Q_ij over j on the right; more: per round, the range of the
+    integers over all players.
     """
     k = np.flatnonzero(s.delivered)
     t, n = k * s.Delta, s.cfg.n
@@ -245,9 +260,8 @@ def _fig3(s: Series, style: Style) -> Figure:
     colours = _colours(n)
     if n > SMALL_MULTIPLES:
         fig, (top, bottom) = _figure(2)
-        off = ~np.eye(n, dtype=bool)
         for ax, q, what in ((top, np.diagonal(s.Q[k], axis1=1, axis2=2), "x"),
-                            (bottom, s.Q[k][:, off], "y")):
+                            (bottom, _q_y(s, k).reshape(len(k), -1), "y")):
             if len(k):
                 _steps(ax, t, q.max(axis=1), breaks, s.Delta, lo=q.min(axis=1), color="C0")
             ax.set_ylabel(f"Q for {what}")
@@ -259,12 +273,12 @@ def _fig3(s: Series, style: Style) -> Figure:
         size = (FIGSIZE[0], max(FIGSIZE[1], 1.1 * n + 1.0))
         fig = Figure(figsize=size, dpi=DPI, layout="constrained")
         axes = fig.subplots(n, 2, sharex=True, sharey="col", squeeze=False)
-        off = ~np.eye(n, dtype=bool)
+        q_y = _q_y(s, k)
         for i in range(n):
             left, right = axes[i]
             if len(k):
                 _steps(left, t, s.Q[k, i, i], breaks, s.Delta, color=colours[i])
-                y = s.Q[k, i][:, off[i]]
+                y = q_y[:, i]
                 _steps(right, t, y.max(axis=1), breaks, s.Delta, lo=y.min(axis=1),
                        color=colours[i])
             left.set_ylabel(f"$Q_{{{i + 1}}}$", rotation=0, ha="right", va="center")
@@ -275,7 +289,8 @@ def _fig3(s: Series, style: Style) -> Figure:
             _integer_axis(ax)
             ax.grid(axis="y", lw=0.3, color="0.85")
         axes[0, 0].set_title("for x: $Q_i$", fontsize=10)
-        axes[0, 1].set_title("for y: $Q_{ij}$, from the smallest to the largest over j",
+        axes[0, 1].set_title("for y: $Q_{ij}$, from the smallest to the largest over j"
+                             + (" (j = i too)" if s.Q_self is not None else " $\\neq$ i"),
                              fontsize=10)
         for ax in axes[-1]:
             ax.set_xlabel("t = k $\\Delta$ (s)")
@@ -300,8 +315,7 @@ def _fig4(s: Series, style: Style) -> Figure:
 
 def _numbers(trace: Trace, s: Series) -> dict:
     q_x = np.abs(np.diagonal(s.Q[s.delivered], axis1=1, axis2=2))
-    off = ~np.eye(s.cfg.n, dtype=bool)
-    q_y = np.abs(s.Q[s.delivered][:, off])
+    q_y = np.abs(_q_y(s, np.flatnonzero(s.delivered)))
     return {
         "decisions": wire.tally(s.decisions),
         "x_final": [float(v) for v in s.x[-1]], "x_star": [float(v) for v in s.cfg.game.x_star],
