@@ -22,11 +22,30 @@ def digest(source: bytes) -> str:
     return "sha256:" + hashlib.sha256(source).hexdigest()
 
 
-def load(module: str | None, path: str | None, base: Path) -> tuple[ModuleType, str, str]:
+def find(path: str, base: Path) -> Path:
+    """base/path; where there is none (the folder another host or a container named: a
+    served config, a recording), the same file under the current folder, base's trailing
+    folders taken from here, the longest first: /app/configs/../games/g.py is found as
+    ./configs/../games/g.py in a checkout. The digest that travels with the config says
+    whether it is the same module, so a wrong guess is refused, never run."""
+    first = (base / path).resolve()
+    if first.exists() or Path(path).is_absolute():
+        return first
+    parts = base.parts[1:] if base.is_absolute() else base.parts
+    for i in range(len(parts) + 1):
+        here = Path.cwd().joinpath(*parts[i:], path).resolve()
+        if here.exists():
+            return here
+    return first
+
+
+def load(module: str | None, path: str | None, base: Path,
+         elsewhere: bool = False) -> tuple[ModuleType, str, str]:
     """The game's module, its file and the digest of its source. path: relative to base (the
-    config file's folder), or absolute; module: imported as Python imports it here."""
+    config file's folder; with elsewhere, a folder another host named: as `find` finds it),
+    or absolute; module: imported as Python imports it here."""
     if path is not None:
-        file = (base / path).resolve()
+        file = find(path, base) if elsewhere else (base / path).resolve()
         try:
             source = file.read_bytes()
         except OSError as e:

@@ -112,7 +112,7 @@ def load(path: str | Path, sets: Sequence[str | Override] = ()) -> Config:
 
 
 def parse(text: str, where: str = "config", sets: Sequence[str | Override] = (),
-          base: str | Path | None = None) -> Config:
+          base: str | Path | None = None, elsewhere: bool = False) -> Config:
     """The config of the TOML text (where: its name in errors). sets: overrides, each a
     `--set` string SECTION.KEY=VALUE (parse_set) or an Override, applied in order (the last
     of one key wins) and validated as the file's own keys are; an error on a key that was
@@ -121,17 +121,19 @@ def parse(text: str, where: str = "config", sets: Sequence[str | Override] = (),
     naming where and the overrides), which is what is served and recorded: parse(cfg.text)
     gives the same config again. base: the folder a python game's [game].path is relative
     to (the config file's; from the bus or a recording, the one the coordinator used);
-    default the current directory."""
+    default the current directory. elsewhere: base was named by another host or a
+    container (a served config, a recording): where it holds no such file, the same file
+    is looked for under the current folder (players.gamemodule.find; the digest decides)."""
     raw = _toml(text, where)
     folder = Path.cwd() if base is None else Path(base)
     if not sets:
-        return _config(raw, where, text, {}, folder)
+        return _config(raw, where, text, {}, folder, elsewhere)
     overrides = [o if isinstance(o, Override) else parse_set(o) for o in sets]
     effective = (f"# {_printable(where)} with "
                  f"{' '.join(f'--set {_quoted(o.given)}' for o in overrides)}\n"
                  + tomli_w.dumps(apply(raw, overrides, where)))
     given = {o.path[:2]: o.given for o in overrides}
-    return _config(_toml(effective, where), where, effective, given, folder)
+    return _config(_toml(effective, where), where, effective, given, folder, elsewhere)
 
 
 @dataclass(frozen=True)
@@ -237,7 +239,7 @@ def _toml(text: str, where: str) -> dict[str, Any]:
 
 
 def _config(raw: dict[str, Any], where: str, text: str,
-            given: dict[tuple[str, ...], str], base: Path) -> Config:
+            given: dict[tuple[str, ...], str], base: Path, elsewhere: bool = False) -> Config:
     """The Config of the TOML document raw, whose text is text; given: the overrides in it
     (a --set string by (section, key)), which errors name."""
     for k in raw:
@@ -247,7 +249,7 @@ def _config(raw: dict[str, Any], where: str, text: str,
     t = {s: _Table(raw.get(s), s, where, given) for s in SECTIONS}
     for tab in t.values():
         tab.check_keys()
-    game = _game(t["game"], base)
+    game = _game(t["game"], base, elsewhere)
     n = game.n
     graph = _graph(t["graph"], n)
     algo = _algorithm(t["algorithm"])
@@ -349,14 +351,14 @@ PYTHON_KEYS = {"kind", "module", "path", "gradient", "gradient_batch", "params",
                "l", "box"}
 
 
-def _game(t: _Table, base: Path) -> Game | PythonGame:
+def _game(t: _Table, base: Path, elsewhere: bool = False) -> Game | PythonGame:
     kind = t.string("kind", ("hvac", "quadratic", "python"))
     big: dict[str, Any] = {"magnitude": MAX_GAME}
     for k in t.data:
         if (k in PYTHON_KEYS - {"kind", "x0"}) != (kind == "python") and k not in ("kind", "x0"):
             raise t.err(k, f"not used with kind = {kind!r}")
     if kind == "python":
-        return _python_game(t, base)
+        return _python_game(t, base, elsewhere)
     if kind == "hvac":
         rho = t.vector("rho", positive=True, **big)
         n = _players(t, "rho", len(rho))
@@ -386,7 +388,7 @@ class GameModuleError(ConfigError):
     run's coordinator has (transport.fetch: a process refuses to start)."""
 
 
-def _python_game(t: _Table, base: Path) -> PythonGame:
+def _python_game(t: _Table, base: Path, elsewhere: bool = False) -> PythonGame:
     """[game] kind = "python": the user's gradient, x* found and mu, l sampled (PythonGame)."""
     n = t.integer("n", minimum=2, maximum=MAX_PLAYERS)
     big: dict[str, Any] = {"magnitude": MAX_GAME}
@@ -400,7 +402,7 @@ def _python_game(t: _Table, base: Path) -> PythonGame:
         raise t.err(key, f"expected a non-empty string, got {_short(name)}")
     try:
         mod, file, dg = gamemodule.load(name if key == "module" else None,
-                                        name if key == "path" else None, base)
+                                        name if key == "path" else None, base, elsewhere)
     except gamemodule.ModuleLoadError as e:
         raise GameModuleError(t.err(key, str(e)).args[0]) from None
     funcs: list[Any] = []  # gradient, gradient_batch (None: absent)

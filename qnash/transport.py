@@ -119,7 +119,7 @@ def fetch(bus: Bus, run: str, wait_s: float, who: str = "qnash") -> RunInfo:
             try:
                 toml, rounds, mode, game = wire.decode_run(data)
                 cfg = parse(toml, "the coordinator's config",
-                            base=None if game is None else game["base"])
+                            base=None if game is None else game["base"], elsewhere=True)
             except GameModuleError as e:
                 raise GameMismatch(f"{who}: the run's game is not on this host: {e}") from None
             except (wire.WireError, ConfigError) as e:

@@ -344,6 +344,41 @@ def test_monitor_and_replay_take_the_game_from_where_the_run_has_it(failing, tmp
     assert Trace(out).game == load(failing).game.origin  # what a replay serves
 
 
+def test_a_recording_made_elsewhere_finds_its_game_here_by_its_digest(tmp_path):
+    """A recording from a container (base /app/configs) or another host names a folder that
+    is not here: verify finds the same file under the current folder (./configs/../games/),
+    runs it when its digest is the recorded one, and refuses it in one line when not. A
+    config file of one's own gets no such search: its path is relative to itself."""
+    import shutil
+
+    there = tmp_path / "host1" / "app"
+    (there / "configs").mkdir(parents=True)
+    (there / "games").mkdir()
+    shutil.copy(ROOT / "games" / "cournot.py", there / "games" / "cournot.py")
+    shutil.copy(CONFIGS / "cournot.toml", there / "configs" / "cournot.toml")
+    out = tmp_path / "x.mcap"
+    record(load(there / "configs" / "cournot.toml"), 30, out)
+    here = tmp_path / "host2" / "checkout"
+    here.parent.mkdir()
+    there.rename(here)  # the recorded folder is gone; the same files are under here
+    r = run_cli("replay", out, "--verify", cwd=here)
+    assert r.returncode == 0 and r.stdout.startswith("verified 30 rounds"), r.stdout + r.stderr
+    r = run_cli("replay", out, "--verify", cwd=tmp_path)  # nothing of the kind here
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "cannot read" in r.stderr, r.stderr
+    g = here / "games" / "cournot.py"
+    g.write_text(g.read_text() + "\n# changed\n")
+    r = run_cli("replay", out, "--verify", cwd=here)
+    assert r.returncode == 1 and "is not the one recorded" in r.stderr, r.stderr
+    (tmp_path / "games").mkdir()  # ./configs/../games/cournot.py exists, x/games/ does not
+    (tmp_path / "configs").mkdir()
+    shutil.copy(ROOT / "games" / "cournot.py", tmp_path / "games" / "cournot.py")
+    (tmp_path / "x" / "configs").mkdir(parents=True)
+    shutil.copy(CONFIGS / "cournot.toml", tmp_path / "x" / "configs" / "own.toml")
+    one_line_exit_2(run_cli("design", tmp_path / "x" / "configs" / "own.toml", cwd=tmp_path),
+                    "cannot read")
+
+
 def test_compose_mounts_the_games_into_every_service():
     yaml = pytest.importorskip("yaml")
     services = yaml.safe_load((ROOT / "docker-compose.yml").read_text())["services"]

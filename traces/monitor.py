@@ -73,7 +73,8 @@ class View:
 
     def on_config(self, toml: str, rounds: int, mode: str,
                   game: dict[str, str] | None = None) -> None:
-        cfg = parse(toml, "the run's config", base=None if game is None else game["base"])
+        cfg = parse(toml, "the run's config", base=None if game is None else game["base"],
+                    elsewhere=True)
         with self._lock:
             self.cfg, self.rounds, self.mode = cfg, rounds, mode
 

@@ -494,7 +494,7 @@ class Trace:
         game = self.game
         try:
             cfg = parse(self.config_text, f"{self.path.name} ({CONFIG})",
-                        base=None if game is None else game["base"])
+                        base=None if game is None else game["base"], elsewhere=True)
         except ConfigError as e:
             raise TraceError(str(e)) from None
         mine = game_origin(cfg)
