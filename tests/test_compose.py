@@ -18,7 +18,6 @@ from mcap.reader import make_reader
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / ".ci" / "docker.sh"
-CONFIG = "configs/paper-nodos.toml"
 ROUNDS = 2000
 CANNOT_RUN = 77  # docker.sh's exit code for "this machine cannot run it"
 
@@ -32,17 +31,20 @@ def not_here(reason: str) -> None:
     pytest.skip(reason)
 
 
-def compose_summary(runs: Path) -> dict:
+def compose_summary(runs: Path) -> tuple[Path, dict]:
     mcaps = sorted(runs.glob("*.mcap"), key=lambda p: p.stat().st_mtime)
     assert mcaps, f"no MCAP in {runs}"
     with mcaps[-1].open("rb") as f:
         for m in make_reader(f).iter_metadata():
             if m.name == "qnash.summary":
-                return json.loads(m.metadata["json"])
+                return mcaps[-1], json.loads(m.metadata["json"])
     raise AssertionError(f"no qnash.summary metadata in {mcaps[-1]}")
 
 
-def test_compose_matches_simulate(tmp_path):
+# the paper's game, and a python game whose module every container reads from the mounted
+# ./games (the second run reuses the image: about 20 s)
+@pytest.mark.parametrize("config", ["configs/paper-nodos.toml", "configs/cournot.toml"])
+def test_compose_matches_simulate(tmp_path, config):
     if os.geteuid() != 0:
         not_here("needs root: installs docker.io and runs its own dockerd")
     if not shutil.which("apt-get") and not (shutil.which("dockerd") and shutil.which("docker-compose")
@@ -53,7 +55,7 @@ def test_compose_matches_simulate(tmp_path):
     with socket.socket() as s:  # the coordinator's published port: a free one, not 7447
         s.bind(("127.0.0.1", 0))
         host_port = s.getsockname()[1]
-    env = {**os.environ, "QNASH_CONFIG": CONFIG, "QNASH_ROUNDS": str(ROUNDS),
+    env = {**os.environ, "QNASH_CONFIG": config, "QNASH_ROUNDS": str(ROUNDS),
            "QNASH_RUNS_DIR": str(runs), "QNASH_HOST_PORT": str(host_port)}
     p = subprocess.run(["bash", str(SCRIPT)], cwd=ROOT, env=env, stdin=subprocess.DEVNULL,
                        capture_output=True, text=True, timeout=1500)
@@ -61,8 +63,8 @@ def test_compose_matches_simulate(tmp_path):
         not_here(p.stderr.strip().splitlines()[-1])
     assert p.returncode == 0, f"docker.sh exited {p.returncode}\n{p.stderr[-4000:]}"
 
-    got = compose_summary(runs)
-    sim = subprocess.run([sys.executable, "-m", "qnash", "simulate", CONFIG, "--rounds",
+    mcap, got = compose_summary(runs)
+    sim = subprocess.run([sys.executable, "-m", "qnash", "simulate", config, "--rounds",
                           str(ROUNDS), "--json"], cwd=ROOT, capture_output=True, text=True,
                          timeout=600)
     assert sim.returncode == 0, sim.stderr
@@ -72,3 +74,9 @@ def test_compose_matches_simulate(tmp_path):
         assert got[key] == want[key], key
     # The summary the script printed is the one in the MCAP.
     assert json.loads(p.stdout.strip().splitlines()[-1])["x_final"] == want["x_final"]
+    # and the recording is whole, verified on the host (a python game's module found here
+    # by its digest, though the containers named /app/configs)
+    v = subprocess.run([sys.executable, "-m", "qnash", "replay", str(mcap), "--verify"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert v.returncode == 0 and v.stdout.startswith(f"verified {ROUNDS} rounds"), \
+        v.stdout + v.stderr
