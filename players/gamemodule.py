@@ -29,12 +29,13 @@ def find(path: str, base: Path) -> Path:
     ./configs/../games/g.py in a checkout. The digest that travels with the config says
     whether it is the same module, so a wrong guess is refused, never run."""
     first = (base / path).resolve()
-    if first.exists() or Path(path).is_absolute():
+    if (base.is_dir() and first.exists()) or Path(path).is_absolute():
         return first
     parts = base.parts[1:] if base.is_absolute() else base.parts
     for i in range(len(parts) + 1):
-        here = Path.cwd().joinpath(*parts[i:], path).resolve()
-        if here.exists():
+        # only folders that are here: resolve() takes "x/.." away even when x is not
+        folder = Path.cwd().joinpath(*parts[i:])
+        if folder.is_dir() and (here := (folder / path).resolve()).exists():
             return here
     return first
 

@@ -8,20 +8,15 @@ damaged or lacks its config (checked by hand)."""
 
 from __future__ import annotations
 
-import errno
-import os
-import select
-import signal
 import subprocess
 import sys
-import time
 
 import pytest
 from mcap.reader import make_reader
 
 from tests.conftest import ROOT
 from tests.emulation import QNASH, verify
-from tests.test_terminal import Screen, _reap, spawn
+from tests.test_terminal import ctrl_c_at_terminal
 
 SCRIPT = r'''
 import signal, sys
@@ -95,37 +90,9 @@ def test_ctrl_c_of_simulate_out_at_a_terminal_leaves_a_recording_that_verifies(t
     """`qnash simulate CONFIG --out F` and Ctrl-C once the file grows: exit 130 with one
     line, and F holds the rounds done so far, whole (replay --verify)."""
     out = tmp_path / "sim.mcap"
-    pid, fd = spawn([*QNASH, "simulate", "configs/paper.toml", "--out", str(out)], ROOT, None)
-    chunks: list[bytes] = []
-    status = pressed = None
-    deadline = time.monotonic() + 120
-    try:
-        while time.monotonic() < deadline:
-            if pressed is None and out.exists() and out.stat().st_size > 2_000_000:
-                os.write(fd, b"\x03")  # Ctrl-C, mid-recording
-                pressed = time.monotonic()
-                deadline = min(deadline, pressed + 30)
-            r, _, _ = select.select([fd], [], [], 0.05)
-            if not r:
-                continue
-            try:
-                data = os.read(fd, 65536)
-            except OSError as e:
-                if e.errno == errno.EIO:  # every slave end closed: it has gone
-                    break
-                raise
-            if not data:
-                break
-            chunks.append(data)
-        status = _reap(pid, 10)
-    finally:
-        if status is None:
-            os.kill(pid, signal.SIGKILL)
-            _reap(pid, 10)
-        os.close(fd)
-    text = Screen(b"".join(chunks).decode("utf-8", "replace"))
-    assert pressed is not None, f"the recording never grew; the screen:\n{text}"
-    assert status is not None and os.waitstatus_to_exitcode(status) == 130, text
+    argv = [*QNASH, "simulate", "configs/paper.toml", "--out", str(out)]
+    rc, text, _, _ = ctrl_c_at_terminal(argv, lambda: out.exists() and out.stat().st_size > 2e6)
+    assert rc == 130, text
     assert "Traceback" not in text, text
     assert text.lines and text.lines[-1].startswith(
         f"qnash simulate: interrupted; {out} holds the rounds so far"), repr(text)

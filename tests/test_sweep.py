@@ -9,10 +9,8 @@ computed here, bit for bit.
 from __future__ import annotations
 
 import csv
-import errno
 import json
 import os
-import select
 import signal
 import struct
 import subprocess
@@ -27,7 +25,7 @@ from qnash.coordinator import sweep as sw
 from qnash.coordinator.simulate import simulate
 from qnash.jammer.dos import stats
 from tests.conftest import CONFIGS, ROOT, run_cli
-from tests.test_terminal import Screen, _reap, spawn
+from tests.test_terminal import ctrl_c_at_terminal
 
 NODOS = CONFIGS / "paper-nodos.toml"
 PAPER = CONFIGS / "paper.toml"
@@ -445,45 +443,10 @@ def test_ctrl_c_at_a_terminal(tmp_path):
     and its workers); the screen keeps one line."""
     out = tmp_path / "rows.csv"
     argv = [sys.executable, "-m", "qnash", "sweep", *map(str, LONG), "--out", str(out)]
-    pid, fd = spawn(argv)
-    chunks: list[bytes] = []
-    pressed = status = None
-    deadline = time.monotonic() + 120
-    try:
-        while time.monotonic() < deadline:
-            if pressed is None and data_rows(out) >= 2:
-                os.write(fd, b"\x03")  # Ctrl-C
-                pressed = time.monotonic()
-                deadline = min(deadline, pressed + 30)
-            r, _, _ = select.select([fd], [], [], 0.05)
-            if not r:
-                continue
-            try:
-                data = os.read(fd, 65536)
-            except OSError as e:
-                if e.errno == errno.EIO:  # every slave end closed: it has gone
-                    break
-                raise
-            if not data:
-                break
-            chunks.append(data)
-        gone = time.monotonic()  # the screen closed: the sweep and its workers have left
-        status = _reap(pid, 10)
-    finally:
-        if status is None:
-            for sig in (signal.SIGINT, signal.SIGKILL):
-                try:
-                    os.killpg(pid, sig)
-                except ProcessLookupError:
-                    pass
-                if (status := _reap(pid, 10)) is not None:
-                    break
-        os.close(fd)
-    text = Screen(b"".join(chunks).decode("utf-8", "replace"))
-    assert pressed is not None, f"no 2 rows within 120 s; the screen:\n{text}"
-    assert gone - pressed < 10, text
+    rc, text, after, pid = ctrl_c_at_terminal(argv, lambda: data_rows(out) >= 2)
+    assert after is not None and after < 10, text
     assert "Traceback" not in text and "KeyboardInterrupt" not in text, text
-    assert os.waitstatus_to_exitcode(status) == 130, text
+    assert rc == 130, text
     assert len(text.lines) == 1 and text.lines[0].startswith("qnash sweep: interrupted"), text
     assert_whole_rows(out)
     wait_until(lambda: not session(pid), 10, "end of every process of the sweep")

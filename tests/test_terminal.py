@@ -21,6 +21,7 @@ import subprocess
 import termios
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import pytest
 
@@ -175,6 +176,60 @@ def at_terminal(argv, timeout: float, cwd=ROOT, env: dict | None = None) -> tupl
         raise AssertionError(f"{' '.join(argv)} ran over {timeout} s at a terminal; the "
                              f"screen so far:\n{text}")
     return os.waitstatus_to_exitcode(status), text
+
+
+class Pressed(NamedTuple):
+    """What `ctrl_c_at_terminal` saw: the exit code, the screen, how long after the Ctrl-C
+    the terminal closed, and the pid (its process group's too)."""
+    rc: int
+    screen: Screen
+    after: float | None
+    pid: int
+
+
+def ctrl_c_at_terminal(argv, when, within: float = 120, cwd=ROOT) -> Pressed:
+    """Run argv at a terminal and press Ctrl-C once when() is true (the terminal sends
+    SIGINT to the foreground group, as for a person); past `within` s, or 30 s after the
+    press, its process group is interrupted, then killed (by pid), and the test fails."""
+    pid, fd = spawn(argv, cwd)
+    chunks: list[bytes] = []
+    pressed = status = after = None
+    deadline = time.monotonic() + within
+    try:
+        while time.monotonic() < deadline:
+            if pressed is None and when():
+                os.write(fd, b"\x03")  # Ctrl-C
+                pressed = time.monotonic()
+                deadline = min(deadline, pressed + 30)
+            r, _, _ = select.select([fd], [], [], 0.05)
+            if not r:
+                continue
+            try:
+                data = os.read(fd, 65536)
+            except OSError as e:
+                if e.errno == errno.EIO:  # every slave end closed: it has gone
+                    break
+                raise
+            if not data:
+                break
+            chunks.append(data)
+        if pressed is not None:  # the screen closed: the command and its children left
+            after = time.monotonic() - pressed
+        status = _reap(pid, 10)
+    finally:
+        if status is None:
+            for sig in (signal.SIGINT, signal.SIGKILL):
+                try:
+                    os.killpg(pid, sig)
+                except ProcessLookupError:
+                    pass
+                if (status := _reap(pid, 10)) is not None:
+                    break
+        os.close(fd)
+    screen = Screen(b"".join(chunks).decode("utf-8", "replace"))
+    assert pressed is not None, f"the moment to press Ctrl-C never came; the screen:\n{screen}"
+    assert status is not None
+    return Pressed(os.waitstatus_to_exitcode(status), screen, after, pid)
 
 
 def _reap(pid: int, within: float) -> int | None:
