@@ -20,6 +20,7 @@ from .cli_common import (
     WaitCoordinatorOpt,
     ZenohOpt,
     bus_errors,
+    check_out,
     fail,
     one_line,
 )
@@ -145,7 +146,7 @@ def simulate(config: ConfigArg, rounds: RoundsOpt = None, json: JsonOpt = False,
         from qnash.coordinator.recorder import RecorderError
         from qnash.coordinator.simrecord import record
 
-        _check_out("simulate", out, config, force)
+        check_out("simulate", out, config, force)
         interrupts.install()  # Ctrl-C finishes the MCAP, between two records
         try:
             with Progress("simulate", k) as bar:
@@ -210,7 +211,7 @@ def sweep(config: ConfigArg,
     except ConfigError as e:
         fail(f"qnash sweep: {e}")
     ts = sw.tasks(base.text, str(config), pts, seeds, rounds, base)
-    _check_out("sweep", out, config, force)
+    check_out("sweep", out, config, force)
     t0 = time.monotonic()
     n = workers or os.cpu_count() or 1
     try:
@@ -243,29 +244,6 @@ ModeOpt = Annotated[bool, typer.Option("--realtime/--lockstep", help="Tick every
 
 ForceOpt = Annotated[bool, typer.Option("--force", help="Overwrite an existing --out file "
                                         "(without it, an existing file is refused).")]
-
-
-def _check_out(cmd: str, out: Path, config: Path, force: bool) -> None:
-    """The recording's path, checked before anything runs: not the config, not a directory
-    or device, not an existing file unless --force, and in a folder we can write."""
-    if out.exists() or out.is_symlink():
-        if out.resolve() == config.resolve():
-            fail(f"qnash {cmd}: --out {out} is the config itself; give the recording another name")
-        if out.is_dir():
-            fail(f"qnash {cmd}: --out {out} is a directory; give a file name, e.g. {out}/run.mcap")
-        if not out.is_file():
-            fail(f"qnash {cmd}: --out {out} is not a regular file")
-        if not force:
-            fail(f"qnash {cmd}: --out {out} exists; pass --force to overwrite it, or another --out")
-        if not os.access(out, os.W_OK):
-            fail(f"qnash {cmd}: --out {out}: not writable")
-        return
-    try:  # the one true test (root passes os.access checks that /proc then refuses)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.open("xb").close()
-        out.unlink()
-    except OSError as e:
-        fail(f"qnash {cmd}: --out {out}: cannot write it ({e.strerror or e})")
 
 
 @app.command()
@@ -402,7 +380,7 @@ def coordinator(
     k = rounds or cfg.rounds
     mode = Mode.realtime if realtime else Mode.lockstep
     out = out or Path("runs") / f"{run}.mcap"
-    _check_out("coordinator", out, config, force)
+    check_out("coordinator", out, config, force)
     native_stdout_to_stderr()  # before the progress bar: Zenoh's own log must not reach stdout
     warn_if_open(listen or _listen_of(zenoh_config), zenoh_config)
     interrupts.install()  # Ctrl-C and SIGTERM finish the MCAP, between two records
@@ -459,7 +437,7 @@ def up(
 
     cfg = _load(config, sets)
     out = out or Path("runs") / f"{config.stem}.mcap"
-    _check_out("up", out, config, force)
+    check_out("up", out, config, force)
     if secure_dir and not secure:
         fail("qnash up: error: --secure-dir needs --secure (see qnash up --help)")
     files, fds, endpoint = None, None, None

@@ -11,6 +11,7 @@ resort); anything else is a bug and shows as one, a traceback.
 from __future__ import annotations
 
 import enum
+import os
 import sys
 from contextlib import contextmanager
 from pathlib import Path
@@ -65,6 +66,34 @@ def fail(line: str, code: int = BAD_INPUT) -> NoReturn:
     """One line on stderr and exit with code (default 2: bad input)."""
     sys.stderr.write(line + "\n")
     sys.exit(code)
+
+
+def check_out(cmd: str, out: Path, source: Path, force: bool, flag: str = "--out",
+              source_is: str = "the config", what: str = "the recording",
+              example: str = "run.mcap") -> None:
+    """A file a command will write, checked before anything runs: not its source (the config,
+    or the recording read), not a directory or device, not an existing file unless --force,
+    and in a folder we can write."""
+    if out.exists() or out.is_symlink():
+        if out.resolve() == source.resolve():
+            fail(f"qnash {cmd}: {flag} {out} is {source_is} itself; give {what} another name")
+        if out.is_dir():
+            fail(f"qnash {cmd}: {flag} {out} is a directory; give a file name, e.g. "
+                 f"{out}/{example}")
+        if not out.is_file():
+            fail(f"qnash {cmd}: {flag} {out} is not a regular file")
+        if not force:
+            fail(f"qnash {cmd}: {flag} {out} exists; pass --force to overwrite it, or another "
+                 f"{flag}")
+        if not os.access(out, os.W_OK):
+            fail(f"qnash {cmd}: {flag} {out}: not writable")
+        return
+    try:  # the one true test (root passes os.access checks that /proc then refuses)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.open("xb").close()
+        out.unlink()
+    except OSError as e:
+        fail(f"qnash {cmd}: {flag} {out}: cannot write it ({e.strerror or e})")
 
 
 # -- options shared by qnash.cli and qnash.cli_trace

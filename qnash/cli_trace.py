@@ -23,6 +23,7 @@ from .cli_common import (
     WaitRouterOpt,
     ZenohOpt,
     bus_errors,
+    check_out,
     fail,
 )
 from .interrupts import interrupt
@@ -268,16 +269,7 @@ def export(
     """A view of FILE that Foxglove (and any MCAP tool) can show: the same run, every channel
     json; FILE itself is not changed (its msgpack channels are what `replay --verify` checks)."""
     out = foxglove
-    if out.exists() or out.is_symlink():
-        if out.resolve() == file.resolve():
-            fail(f"qnash export: --foxglove {out} is FILE itself; give the export another name")
-        if out.is_dir():
-            fail(f"qnash export: --foxglove {out} is a directory; give a file name, e.g. "
-                 f"{out}/foxglove.mcap")
-        if not out.is_file():
-            fail(f"qnash export: --foxglove {out} is not a regular file")
-        if not force:
-            fail(f"qnash export: --foxglove {out} exists; pass --force to overwrite it")
+    check_out("export", out, file, force, "--foxglove", "FILE", "the export", "foxglove.mcap")
     from qnash.progress import Progress
     from qnash.traces.export import export as write
 
@@ -286,8 +278,7 @@ def export(
     with Progress("export", rounds, min_total=5000) as bar:  # ~20 k messages a second
         try:
             res = _or_fail("export", lambda: write(trace, out, bar.update), file)
-        except OSError as e:
-            out.unlink(missing_ok=True)
+        except OSError as e:  # export.whole_file left no OUT.part, and any OUT as it was
             fail(f"qnash export: --foxglove {out}: {e.strerror or e}")
     if json:
         return output.emit_json(res)
