@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from qnash.errors import BAD_INPUT, QnashError
+from qnash.errors import BAD_INPUT, QnashError, said
 
 
 @dataclass(frozen=True)
@@ -145,12 +145,12 @@ class PythonGame:
             raise GameError(f"{self._where(k)}{e}") from None
         except Exception as e:  # the user's code: any exception is the game's failure
             if self._fb is not None:  # which row: each alone, in order (the first that fails)
-                p = next((q for q in range(len(ids)) 
+                p = next((q for q in range(len(ids))
                           if not self._works(ids[q:q + 1], Z[q:q + 1])), 0)
             hint = (" (i is 0-based: player 1 is i = 0)"
                     if isinstance(e, (TypeError, IndexError)) else "")
             raise GameError(f"{self._where(k)}the gradient of player {int(ids[p]) + 1} "
-                            f"({self.source}) raised {type(e).__name__}: {_one_line(e)}"
+                            f"({self.source}) raised {type(e).__name__}: {said(e)}"
                             f"{hint}") from None
         bad = ~np.isfinite(out)
         if bad.any():
@@ -224,7 +224,7 @@ class PythonGame:
                     g = float(self._f(i, Z[i].copy(), **self.params))
                 except Exception as e:
                     raise GameError(f"the gradient of player {i + 1} ({self.source}) raised "
-                                    f"{type(e).__name__}: {_one_line(e)}") from None
+                                    f"{type(e).__name__}: {said(e)}") from None
                 if not abs(g - b[i]) <= 1e-9 * (1 + abs(g)):
                     raise GameError(f"gradient_batch disagrees with gradient for player {i + 1} "
                                     f"at x = {_vec(z)}: {b[i]!r} against {g!r} ({self.source})")
@@ -269,11 +269,6 @@ class PythonGame:
     @staticmethod
     def _where(k: int | None) -> str:
         return "" if k is None else f"round {k}: "
-
-
-def _one_line(e: BaseException) -> str:
-    s = " ".join(str(e).split())
-    return s if len(s) <= 200 else s[:197] + "..."
 
 
 def _vec(x: ArrayLike) -> str:

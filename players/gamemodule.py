@@ -11,6 +11,8 @@ import sys
 from pathlib import Path
 from types import ModuleType
 
+from qnash.errors import said
+
 _LOADED: dict[tuple[str, str], ModuleType] = {}  # (file, digest) -> module: each executed once
 
 
@@ -65,14 +67,14 @@ def load(module: str | None, path: str | None, base: Path,
             except Exception as e:
                 del sys.modules[name]
                 raise ModuleLoadError(f"importing {file} raised {type(e).__name__}: "
-                                      f"{_line(e)}") from None
+                                      f"{said(e)}") from None
             _LOADED[(str(file), d)] = mod
         return mod, str(file), d
     assert module is not None
     try:
         mod = importlib.import_module(module)
     except Exception as e:
-        raise ModuleLoadError(f"cannot import {module!r} ({type(e).__name__}: {_line(e)})") from None
+        raise ModuleLoadError(f"cannot import {module!r} ({type(e).__name__}: {said(e)})") from None
     src = getattr(mod, "__file__", None)
     if src is None:
         raise ModuleLoadError(f"{module!r} has no source file to take a digest of")
@@ -80,8 +82,3 @@ def load(module: str | None, path: str | None, base: Path,
         return mod, src, digest(Path(src).read_bytes())
     except OSError as e:
         raise ModuleLoadError(f"cannot read {src} ({e.strerror})") from None
-
-
-def _line(e: BaseException) -> str:
-    s = " ".join(str(e).split())
-    return s if len(s) <= 200 else s[:197] + "..."

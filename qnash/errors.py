@@ -30,3 +30,10 @@ class QnashError(Exception):
         super().__init_subclass__(**kw)
         if exit_code is not None:
             cls.exit_code = exit_code
+
+
+def said(e: BaseException, limit: int = 200) -> str:
+    """What an exception says (one raised by the user's code: a game's), on one line of at
+    most `limit` characters."""
+    s = " ".join(str(e).split())
+    return s if len(s) <= limit else s[:limit - 3] + "..."
