@@ -237,13 +237,12 @@ class _Machine:
         st = self.steady(early)
         n = len(st)
         starts = [a for a, _, _, _ in st] + [K]
-        # need[j]: G T needed at start j to jam every round from it to the horizon
         best_total = sum(e - a + 1 for a, e, _, _ in st)
         best_c, best_e = n, None  # no end phase
         done = [0] * (n + 1)  # rounds jammed by the steady intervals before j
         for j, (a, e, _, _) in enumerate(st):
             done[j + 1] = done[j] + e - a + 1
-        need = 0
+        need = 0  # G T needed at start j + 1 to jam every round from it to the horizon
         for j in range(n - 1, -1, -1):
             a, a2 = starts[j], starts[j + 1]
             cost = self._cost(a, a2 - 1)

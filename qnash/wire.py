@@ -310,11 +310,17 @@ def bundle(k: int, decision: int, tx_bytes: list[bytes | None], rx_bytes: list[b
 
 def decode_round(data: bytes) -> tuple[int, int]:
     """(k, decision) of a round message: a bundle, or the recorded [k, decision]."""
+    return round_span(data)[:2]
+
+
+def round_span(data: bytes) -> tuple[int, int, int]:
+    """(k, decision, count) of a round message: count > 1 for a lockstep bundle that closes
+    the jammed rounds k .. k+count-1 at once, else 1."""
     m = unpack(data)
     if not (isinstance(m, list) and len(m) in (2, 4, 5) and _int(m[0]) and m[0] >= 0
             and _int(m[1]) and m[1] in DECISIONS):
         raise WireError("round: expected [k, decision, ...]")
-    return m[0], m[1]
+    return m[0], m[1], m[4] if len(m) == 5 else 1
 
 
 def decode_bundle(data: bytes, n: int) -> tuple[int, int, list[bytes | None], list[bytes], int]:

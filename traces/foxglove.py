@@ -113,9 +113,9 @@ class Live:
         self.published += 1
 
     def _on_round(self, topic: str, data: bytes) -> None:
-        k, code = wire.decode_round(data)  # the medium's bundle, or a replayed [k, decision]
-        m = wire.unpack(data)
-        count = m[4] if len(m) == 5 else 1  # a lockstep stretch of DoS, closed at once
+        # the medium's bundle (count > 1: a lockstep stretch of DoS, closed at once), or a
+        # replayed [k, decision]
+        k, code, count = wire.round_span(data)
         with self._lock:
             if not self._ready(self._on_round, topic, data):
                 return
