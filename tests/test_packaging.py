@@ -3,9 +3,12 @@ qnash.traces), never as generic top-level names; a source tree also runs uninsta
 
 from __future__ import annotations
 
+import os
+import pathlib
 import shutil
 import subprocess
 import sys
+import sysconfig
 import zipfile
 
 import pytest
@@ -20,7 +23,8 @@ def test_a_source_tree_uses_its_own_roles(tmp_path):
     qnash's, and a run works."""
     src = tmp_path / "src"
     shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".git", "*.egg-info", "runs",
-                                                             "__pycache__", "wheels"))
+                                                             "__pycache__", "wheels", ".venv",
+                                                             "node_modules"))
     probe = "import qnash.players.game as g, qnash.traces.trace as t; print(g.__file__, t.__file__)"
     p = subprocess.run([sys.executable, "-c", probe], cwd=src, capture_output=True, text=True,
                        timeout=60)
@@ -45,14 +49,19 @@ def test_the_wheel_holds_only_qnash(tmp_path):
     assert {n.split("/")[0] for n in names} == {"qnash", wheel.name.split("-py")[0] + ".dist-info"}
     assert all(any(n.startswith(f"qnash/{r}/") for n in names) for r in ROLES)
     venv = tmp_path / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], check=True,
-                   timeout=120)
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
     py = venv / "bin" / "python"
+    # the dependencies from the suite's own environment (a venv of its own on a fresh
+    # machine, whose base Python has none), after the venv's own site-packages: a .pth line
+    # adds a folder without running that folder's .pth files, so the suite's editable qnash
+    # stays out
+    site = subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    outer = {sysconfig.get_path("purelib"), sysconfig.get_path("platlib")}
+    (pathlib.Path(site) / "_suite_deps.pth").write_text("\n".join(sorted(outer)) + "\n")
     p = subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", str(wheel)],
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
-    site = subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
-                          capture_output=True, text=True, check=True).stdout.strip()
     for r in ROLES:
         assert not (tmp_path / site / r).exists()
     p = subprocess.run([str(venv / "bin" / "qnash"), "simulate", str(ROOT / "configs" / "paper-nodos.toml"),
@@ -63,3 +72,57 @@ def test_the_wheel_holds_only_qnash(tmp_path):
     p = subprocess.run([str(py), "-c", probe], cwd=tmp_path, capture_output=True, text=True,
                        timeout=60)
     assert p.stdout.strip().startswith(site), (p.stdout, site)
+
+
+def _declared() -> set[str]:
+    """The distributions pyproject.toml declares: dependencies and every extra (normalized)."""
+    import re
+    import tomllib
+
+    proj = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    reqs = list(proj["dependencies"])
+    for extra in proj.get("optional-dependencies", {}).values():
+        reqs += extra
+    out = set()
+    for r in reqs:
+        out.add(re.split(r"[\s<>=!~;\[(]", r.strip(), maxsplit=1)[0])
+        m = re.search(r"\[([^\]]*)\]", r)  # dask[distributed]: the extra's own distribution
+        out |= set(m.group(1).split(",")) if m else set()
+    return {re.sub(r"[-_.]+", "-", d).lower() for d in out}
+
+
+def test_every_import_is_declared():
+    """Every module the code, the tests and the benchmarks import is the standard library's,
+    this project's, or a distribution pyproject.toml declares: one this machine merely has
+    would pass here and fail on a fresh one (README's test command, `.ci/run`'s venv)."""
+    import ast
+    import importlib.metadata as md
+    import re
+
+    declared = _declared()
+    dists = md.packages_distributions()
+    local = {p.name for p in ROOT.iterdir() if p.is_dir()} | {p.stem for p in ROOT.glob("*.py")}
+    bad = []
+    sources = []
+    for top, dirs, files in os.walk(ROOT):  # pruned: .venv, .git, node_modules are not ours
+        dirs[:] = [d for d in dirs if not d.startswith(".")
+                   and d not in ("node_modules", "build", "wheels", "runs")]
+        sources += [pathlib.Path(top, f) for f in files if f.endswith(".py")]
+    for path in sorted(sources):
+        rel = path.relative_to(ROOT)
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                mods = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                mods = [node.module]
+            else:
+                continue
+            for m in mods:
+                top = m.split(".")[0]
+                if top in sys.stdlib_module_names or top in local or top == "__future__":
+                    continue
+                owners = {re.sub(r"[-_.]+", "-", d).lower() for d in dists.get(top, ())}
+                if not owners & declared:
+                    bad.append(f"{rel}:{node.lineno} imports {top} "
+                               f"({', '.join(sorted(owners)) or 'not installed'})")
+    assert not bad, "undeclared in pyproject.toml:\n" + "\n".join(bad)
