@@ -242,13 +242,18 @@ class CoordinatorNode:
             if tx[i] is not None:
                 self.rec.record(self.tx_keys[i], "tx", cast(bytes, tx[i]))
         # the trace keeps one rx per player and one decision per round, also in a stretch
-        per_round = [rx] if count == 1 else [[wire.rx(j, None)] * self.n for j in range(k, end)]
-        for j, rx_j in enumerate(per_round, start=k):
-            for i, (key, r) in enumerate(zip(self.rx_keys, rx_j), start=1):
+        if count == 1:
+            for i, (key, r) in enumerate(zip(self.rx_keys, rx), start=1):
                 self.rec.record(key, "rx", r)
                 if code == wire.DELIVERED:  # the history keeps what carries integers
-                    self.history.add(i, j, r)
-            self.rec.record(self.round_key, "round", wire.round_(j, code))
+                    self.history.add(i, k, r)
+            self.rec.record(self.round_key, "round", wire.round_(k, code))
+        else:  # nothing delivered: each channel's rounds in one call
+            rxs = [wire.rx(j, None) for j in range(k, end)]
+            for key in self.rx_keys:
+                self.rec.record_many(key, "rx", rxs)
+            self.rec.record_many(self.round_key, "round",
+                                 [wire.round_(j, code) for j in range(k, end)])
         self.recent[end - 1] = data
         self.decisions[k:end] = code
         self.closed = max(self.closed, end - 1)

@@ -10,14 +10,15 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Sequence
 from pathlib import Path
-
-from mcap.writer import CompressionType, Writer
 
 from qnash.config import Config, game_origin
 from qnash.errors import QnashError
 from qnash.interrupts import held
 from qnash.recording import CONFIG, DOS, SCHEMAS
+
+from .mcapwriter import McapWriter
 
 
 class RecorderError(QnashError, RuntimeError):
@@ -35,9 +36,11 @@ class Recorder:
             self._f = open(path, "wb")
         except OSError as e:
             raise RecorderError(f"cannot write the recording {path}: {e.strerror or e}") from None
-        # the data section's CRC too: then `qnash info` notices any flipped byte, metadata
-        # included (a crc32 over what is written anyway: no cost measurable here)
-        self._w = Writer(self._f, compression=CompressionType.ZSTD, enable_data_crcs=True)
+        self._channels: dict[str, int] = {}
+        self._seq = 0
+        # with the data section's CRC: then `qnash info` notices any flipped byte, metadata
+        # included
+        self._w = McapWriter(self._f, profile="qnash", library="qnash")
         try:
             with held:  # a Ctrl-C here comes after the header: then the file is finished
                 self._start(cfg, rounds, mode, run)
@@ -50,13 +53,11 @@ class Recorder:
             raise
 
     def _start(self, cfg: Config, rounds: int, mode: str, run: str) -> None:
-        self._w.start(profile="qnash", library="qnash")
+        self._w.start()
         self._schema = {
             kind: self._w.register_schema(f"qnash.{kind}", "jsonschema", json.dumps(s).encode())
             for kind, s in SCHEMAS.items()
         }
-        self._channels: dict[str, int] = {}
-        self._seq = 0
         self._w.add_metadata(CONFIG, {
             "toml": cfg.text, "rounds": str(rounds), "mode": mode, "run": run,
             "Delta": repr(cfg.Delta), "seed": str(cfg.dos.get("seed")),
@@ -85,16 +86,30 @@ class Recorder:
         with held:
             try:
                 self._seq += 1
-                self._w.add_message(self._channel(topic, kind), log_time=t, data=data,
-                                    publish_time=t, sequence=self._seq)
+                self._w.add_message(self._channel(topic, kind), t, data, self._seq)
                 self.counts[kind] = self.counts.get(kind, 0) + 1
-                now = time.monotonic()
-                if now - self._last_flush >= self._flush_s:
-                    self._w.flush()
-                    self._f.flush()
-                    self._last_flush = now
+                self._maybe_flush()
             except OSError as e:
                 raise self._failed(e) from None
+
+    def record_many(self, topic: str, kind: str, datas: Sequence[bytes],
+                    t_ns: int | None = None) -> None:
+        """Messages on one topic at one time, in this order: as many record() calls, in one."""
+        t = time.time_ns() if t_ns is None else t_ns
+        with held:
+            try:
+                self._w.add_messages(self._channel(topic, kind), t, datas, self._seq + 1)
+                self._seq += len(datas)
+                self.counts[kind] = self.counts.get(kind, 0) + len(datas)
+                self._maybe_flush()
+            except OSError as e:
+                raise self._failed(e) from None
+
+    def _maybe_flush(self) -> None:
+        now = time.monotonic()
+        if now - self._last_flush >= self._flush_s:
+            self._w.flush()
+            self._last_flush = now
 
     @property
     def sequence(self) -> int:

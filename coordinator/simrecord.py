@@ -43,6 +43,7 @@ def record(cfg: Config, rounds: int, out: Path, run: str = "default",
     rx_keys = [wire.rx_key(run, i) for i in range(1, n + 1)]
     state_keys = [wire.state_key(run, i) for i in range(1, n + 1)]
     round_key = wire.round_key(run)
+    keys = (rx_keys, state_keys, round_key)
     team = Players(cfg.game, cfg.graph, cfg.algo, range(n))
     decisions = np.full(rounds, -1, dtype=np.int8)
     rows: list = []
@@ -57,22 +58,23 @@ def record(cfg: Config, rounds: int, out: Path, run: str = "default",
                 count = min(wire.STRETCH, int(free[np.searchsorted(free, k)]) - k) \
                     if jammed[k] else 1
                 code = decision(bool(jammed[k]), True)
-                for j in range(k, k + count):
-                    q = team.encode(j)
+                q = team.encode(k)
+                for i in range(1, n + 1):
+                    rec.record(tx_keys[i - 1], "tx", wire.tx(i, k, q[i - 1].tolist()))
+                if code == wire.DELIVERED:
                     sent = {i: q[i - 1].tolist() for i in range(1, n + 1)}
-                    if j == k:
-                        for i in range(1, n + 1):
-                            rec.record(tx_keys[i - 1], "tx", wire.tx(i, j, sent[i]))
-                    delivered = code == wire.DELIVERED
-                    for key, r in zip(rx_keys, deliveries(j, sent if delivered else None, nbrs)):
+                    for key, r in zip(rx_keys, deliveries(k, sent, nbrs)):
                         rec.record(key, "rx", r)
-                    rec.record(round_key, "round", wire.round_(j, code))
-                    team.step(j, q if delivered else None)
-                    if delivered or j == 0:
-                        rows.append((j, team.x))
+                    rec.record(round_key, "round", wire.round_(k, code))
+                    team.step(k, q)
+                    rows.append((k, team.x))
                     for i, values in enumerate(team.reports(), start=1):
-                        st = wire.state_json(i, j, *values, Delta=cfg.Delta)
-                        rec.record(state_keys[i - 1], "state", st)
+                        rec.record(state_keys[i - 1], "state",
+                                   wire.state_json(i, k, *values, Delta=cfg.Delta))
+                else:
+                    _record_held(rec, team, k, count, code, keys, cfg.Delta)
+                    if k == 0:
+                        rows.append((0, team.x))
                 decisions[k:k + count] = code
                 if k // CHECK_EVERY != (k + count) // CHECK_EVERY and team.nonfinite() is not None:
                     raise _diverged(cfg, jammed, 0, k + count)
@@ -88,3 +90,31 @@ def record(cfg: Config, rounds: int, out: Path, run: str = "default",
     finally:
         rec.close()
     return res
+
+
+def _record_held(rec: Recorder, team: Players, k: int, count: int, code: int,
+                 keys: tuple[list[str], list[str], str], Delta: float) -> None:
+    """Rounds k .. k+count-1, none delivered (round k encoded and its tx recorded): each
+    player's rx and state and the round's decision for every one of them, each channel's in
+    one call. Nothing moves but the saturations (Players.hold), so the states are one
+    template per player."""
+    rx_keys, state_keys, round_key = keys
+    team.step(k, None)
+    first = team.reports()
+    if count > 1:
+        team.hold(k + 1, count - 1)
+    last = team.reports()
+    rxs = [wire.rx(j, None) for j in range(k, k + count)]
+    for key in rx_keys:
+        rec.record_many(key, "rx", rxs)
+    rec.record_many(round_key, "round", [wire.round_(j, code) for j in range(k, k + count)])
+    s = 5  # saturations in a report (x, theta, successes, max|Q_x|, max|Q_y|, saturations, ...)
+    for i, (a, b) in enumerate(zip(first, last), start=1):
+        # round k as reported (round 0 encodes nothing, so its max |Q| may differ), then
+        # each later round adds the one encoding's saturations
+        states = [wire.state_json(i, k, *a, Delta=Delta)]
+        if count > 1:
+            per = (b[s] - a[s]) // (count - 1)
+            sats = [a[s] + per * j for j in range(1, count)]
+            states += wire.held_state_jsons(i, k + 1, count - 1, b[0], b[1], b[2:], sats, Delta)
+        rec.record_many(state_keys[i - 1], "state", states)

@@ -38,6 +38,7 @@ Player ids on the wire are 1-based, as in configs and the paper.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable, Collection, Sequence
 from enum import Enum
 from typing import (
@@ -407,11 +408,39 @@ def state_time(k: int, Delta: float) -> float:
 def state_record(st: State, Delta: float | None) -> bytes:
     """A state as the recorder writes it (JSON, readable in any MCAP tool): a dict of
     STATE_FIELDS, from decode_states, with "t" = state_time(k, Delta) after "k" (Delta None:
-    without it, as recordings made before t was recorded)."""
-    if Delta is None:
-        return json.dumps(st).encode()
-    return json.dumps({"id": st["id"], "k": st["k"], "t": state_time(st["k"], Delta),
-                       **st}).encode()
+    without it, as recordings made before t was recorded). The bytes are json.dumps's of
+    that dict (tested), written by a template: json.dumps spent ~10 us a state."""
+    fields = cast(dict[str, Any], st)
+    if type(st["x"]) is not float or type(st["theta"]) is not float or not all(
+            type(fields[f]) is int for f in _INT_NAMES):  # not a decoded state: as json.dumps does
+        if Delta is None:
+            return json.dumps(st).encode()
+        return json.dumps({"id": st["id"], "k": st["k"], "t": state_time(st["k"], Delta),
+                           **st}).encode()
+    k = st["k"]
+    head = f'{{"id": {st["id"]}, "k": {k}, '
+    t = "" if Delta is None else f'"t": {_jfloat(state_time(k, Delta))}, '
+    return (head + t + _state_rest(st["x"], st["theta"], [fields[f] for f in _REST])).encode()
+
+
+# the fields after id, k (and t), in their order in a state record; those besides x, theta
+_REST = STATE_FIELDS[4:]
+_INT_NAMES = ("id", "k", *_REST)
+
+
+def _jfloat(v: float) -> str:
+    """A float as json.dumps writes it."""
+    if v != v:
+        return "NaN"
+    if v in (math.inf, -math.inf):
+        return "Infinity" if v > 0 else "-Infinity"
+    return float.__repr__(v)
+
+
+def _state_rest(x: float, theta: float, rest: Sequence[int]) -> str:
+    """`"x": ..., "theta": ..., "successes": ..., ...}`: a state record from its x on."""
+    return (f'"x": {_jfloat(x)}, "theta": {_jfloat(theta)}, '
+            + ", ".join(f'"{f}": {int(v)}' for f, v in zip(_REST, rest)) + "}")
 
 
 def state_json(i: int, k: int, x: SupportsFloat, theta: SupportsFloat,
@@ -421,6 +450,27 @@ def state_json(i: int, k: int, x: SupportsFloat, theta: SupportsFloat,
     simulator's recording and the verifier's expectation)."""
     st = dict(zip(STATE_FIELDS, [int(i), *_values(k, x, theta, rest)]))
     return state_record(cast(State, st), Delta)
+
+
+def held_state_jsons(i: int, k: int, count: int, x: float, theta: float,
+                     rest: Sequence[int], saturations: Sequence[int],
+                     Delta: float | None) -> list[bytes]:
+    """state_json(i, j, x, theta, *rest) for j = k .. k+count-1, with rest's saturations
+    (STATE_FIELDS' "saturations") taken from `saturations[j - k]`: a held player's states
+    through a stretch of DoS, where only k, t and the saturations move (one template)."""
+    if len(rest) != len(_REST) or len(saturations) != count:
+        raise ValueError(f"a state has {len(STATE_FIELDS)} fields; {count} saturations")
+    s = _REST.index("saturations")
+    fixed = [int(v) for v in rest]
+    fixed[s] = -1
+    body = _state_rest(float(x), float(theta), fixed)
+    before, after = body.split('"saturations": -1', 1)
+    before += '"saturations": '
+    out = []
+    for j, sat in zip(range(k, k + count), saturations):
+        t = "" if Delta is None else f'"t": {_jfloat(state_time(j, Delta))}, '
+        out.append(f'{{"id": {i}, "k": {j}, {t}{before}{int(sat)}{after}'.encode())
+    return out
 
 
 def decode_state_record(data: bytes) -> dict[str, Any]:

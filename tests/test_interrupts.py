@@ -1,8 +1,9 @@
 """Ctrl-C and SIGTERM end a recording between two records (qnash/interrupts.py).
 
-A KeyboardInterrupt raised inside mcap's writer left half a record in the open chunk, and
+A KeyboardInterrupt raised inside the MCAP writer left half a record in the open chunk, and
 the finished file read as damaged: one `qnash up` in five stopped by Ctrl-C, and once in
-CI. Here the signal is raised at a chosen write inside the writer, in a real process that
+CI. Here the signal is raised at a chosen write inside the writer (a record of the mcap
+package's, or a message's header in coordinator/mcapwriter.py), in a real process that
 records a real MCAP; with the old handler (raise at once) every one of these files is
 damaged or lacks its config (checked by hand)."""
 
@@ -26,20 +27,37 @@ import mcap.data_stream as ds
 
 from qnash import interrupts
 from qnash.config import load
+from qnash.coordinator import mcapwriter
 from qnash.coordinator.recorder import Recorder
 
 interrupts.install()
 write, calls, at = ds.RecordBuilder.write, [0], int(sys.argv[2])
 
 
-def write_then_signal(self, data):
+def tick():
     calls[0] += 1
     if calls[0] == at:  # Python runs the handler at its next bytecode: inside this record
         signal.raise_signal(signal.SIGTERM)
+
+
+def write_then_signal(self, data):
+    tick()
     write(self, data)
 
 
-ds.RecordBuilder.write = write_then_signal
+class Head:
+    """The writer's message header, packed: where a signal lands inside a message record."""
+
+    def __init__(self, s):
+        self.s = s
+
+    def pack(self, *v):
+        tick()
+        return self.s.pack(*v)
+
+
+ds.RecordBuilder.write = write_then_signal  # the header, metadata, chunks and the summary
+mcapwriter._MESSAGE = Head(mcapwriter._MESSAGE)  # each message
 n = -1  # the constructor did not return
 try:
     rec = Recorder(Path(sys.argv[1]), load("configs/paper.toml"), 100, "lockstep", "default")
@@ -55,9 +73,10 @@ except KeyboardInterrupt:
 '''
 
 
-@pytest.mark.parametrize("at", [10, 100, 1000, 5000])
+@pytest.mark.parametrize("at", [10, 100, 1000, 5000, 40000])
 def test_a_signal_inside_a_record_is_taken_once_the_record_is_whole(tmp_path, at):
-    """at 10: in the constructor's header; then in a message record, in a chunk's flush."""
+    """at 10: in the constructor's header; then in a message record; at 40000, past the
+    first chunk (~30,000 messages of 4 bytes fill 1 MiB) and its flush."""
     script, out = tmp_path / "rec.py", tmp_path / "r.mcap"
     script.write_text(SCRIPT)
     p = subprocess.run([sys.executable, str(script), str(out), str(at)], cwd=ROOT,

@@ -47,7 +47,7 @@ from mcap.records import (
     Statistics,
     SummaryOffset,
 )
-from mcap.stream_reader import breakup_chunk, get_chunk_data_stream
+from mcap.stream_reader import get_chunk_data_stream
 from mcap.summary import Summary
 
 from qnash import wire
@@ -140,12 +140,47 @@ def record(buf, pos: int, limit: int, records: bool = True):
             if r.uncompressed_size > MAX_RECORD:
                 raise ValueError(f"uncompressed size {r.uncompressed_size}")
             if records:
-                inner = breakup_chunk(r, validate_crc=True)
+                inner = _breakup(r)
             else:
                 get_chunk_data_stream(r, validate_crc=True)
     except Exception as e:  # noqa: BLE001 (whatever damaged bytes make a parser raise)
         raise _Bad(f"{kind} record: {type(e).__name__}: {e}".rstrip(": ")) from None
     return r, inner, end, pos + 9 + s.count
+
+
+_HEAD = struct.Struct("<BQ")
+_MESSAGE = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+
+def _breakup(chunk: Chunk) -> list:
+    """The records of a chunk whose CRC checks: its messages, channels and schemas (others
+    skipped), as mcap's breakup_chunk gives them, each read within the length it declares.
+    A loop of struct reads: mcap's reader spends ~4 us of Python on each message."""
+    stream, size = get_chunk_data_stream(chunk, validate_crc=True)
+    data = stream.read(size)
+    if len(data) != size:
+        raise ValueError(f"the chunk holds {len(data)} bytes, not {size}")
+    out: list = []
+    add, head, message = out.append, _HEAD.unpack_from, _MESSAGE.unpack_from
+    pos = 0
+    while pos < size:
+        if size - pos < 9:
+            raise ValueError(f"a record header at chunk byte {pos} runs past the chunk")
+        opcode, length = head(data, pos)
+        body, end = pos + 9, pos + 9 + length
+        if end > size:
+            raise ValueError(f"a record of {length} bytes at chunk byte {pos} runs past the chunk")
+        if opcode == Opcode.MESSAGE:
+            if length < 22:
+                raise ValueError(f"a message record of {length} bytes at chunk byte {pos}")
+            ch, seq, log_time, publish_time = message(data, body)
+            add(Message(ch, log_time, data[body + 22:end], publish_time, seq))
+        elif opcode in (Opcode.CHANNEL, Opcode.SCHEMA):
+            # fields past the known ones are a later version's: skipped, as the spec says
+            add((Channel if opcode == Opcode.CHANNEL else Schema).read(
+                _Exact(io.BytesIO(data[body:end]))))
+        pos = end
+    return out
 
 
 def _plausible(buf, pos: int, limit: int) -> bool:

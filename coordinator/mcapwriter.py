@@ -1,0 +1,251 @@
+"""An MCAP writer for many small messages, appended one at a time or many at once.
+
+The file is what `mcap.writer.Writer` writes (chunked, zstd, CRCs of chunks, of the data
+section and of the summary, message indexes, statistics, summary offsets), with the same
+records in the same places; the mcap package's record classes write every record but the
+two that come once per message. Why not that Writer: it spends ~5 us of Python on each
+message (a Message object, a BytesIO write per field, a MessageIndex entry written field by
+field), which bounded every recording (`simulate --out` of paper.toml: 1.67 M messages). Here
+a message is one struct.pack of its 31-byte header and two list appends (~0.5 us), and a
+chunk's message indexes are packed in one call per channel.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from collections.abc import Sequence
+from typing import IO
+
+import zstandard
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+
+MAGIC = b"\x89MCAP0\r\n"
+# a Message record's header: opcode, length, channel id, sequence, log time, publish time
+_MESSAGE = struct.Struct("<BQHIQQ")
+_MESSAGE_FIELDS = 2 + 4 + 8 + 8
+# a MessageIndex record's head: opcode, length, channel id, the records' byte length
+_INDEX = struct.Struct("<BQHI")
+
+
+def _end(b: RecordBuilder) -> bytes:
+    """What a RecordBuilder holds, taken (mcap's end() has no annotations)."""
+    return b.end()  # type: ignore[no-untyped-call, no-any-return]
+
+
+def _encoded(r: Header | Metadata | DataEnd | Schema | Channel | Chunk | Footer) -> bytes:
+    b = RecordBuilder()
+    r.write(b)
+    return _end(b)
+
+
+class _Open:
+    """The chunk being filled: its records as a list of byte strings, and its indexes."""
+
+    def __init__(self) -> None:
+        self.parts: list[bytes] = []
+        self.size = 0
+        self.start = self.end = 0  # message log times
+        self.messages = 0
+        self.index: dict[int, list[int]] = {}  # channel id -> [log_time, offset, ...]
+
+
+class McapWriter:
+    """Writes to `stream` (binary, positioned at 0) from `start` on; `finish` writes the
+    summary and footer (it does not close the stream)."""
+
+    def __init__(self, stream: IO[bytes], chunk_size: int = 1 << 20, profile: str = "",
+                 library: str = "") -> None:
+        self._out = stream
+        self._pos = 0  # bytes written to the stream
+        self._crc = 0  # of the data section so far
+        self._chunk_size = chunk_size
+        self._chunk = _Open()
+        self._schemas: list[Schema] = []
+        self._channels: list[Channel] = []
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self.message_count = 0
+        self.counts: dict[int, int] = {}  # messages per channel id, in order of the first
+        self._start = self._end = 0
+        self._chunks = 0
+        self._header = Header(profile=profile, library=library)
+
+    def start(self) -> None:
+        """The magic and the header record: first of all."""
+        self._write(MAGIC)
+        self._record(self._header)
+
+    # -- the stream
+    def _write(self, data: bytes) -> None:
+        self._out.write(data)
+        self._pos += len(data)
+        self._crc = zlib.crc32(data, self._crc)
+
+    def _record(self, r: Header | Metadata | DataEnd) -> None:
+        self._write(_encoded(r))
+
+    # -- schemas and channels: records in the open chunk, as mcap's Writer places them
+    def _in_chunk(self, r: Schema | Channel) -> None:
+        data = _encoded(r)
+        c = self._chunk
+        c.parts.append(data)
+        c.size += len(data)
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        s = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=data)
+        self._schemas.append(s)
+        self._in_chunk(s)
+        return s.id
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int) -> int:
+        ch = Channel(id=len(self._channels) + 1, topic=topic, message_encoding=message_encoding,
+                     schema_id=schema_id, metadata={})
+        self._channels.append(ch)
+        self._in_chunk(ch)
+        return ch.id
+
+    # -- messages
+    def add_message(self, channel_id: int, log_time: int, data: bytes, sequence: int) -> None:
+        c = self._chunk
+        head = _MESSAGE.pack(Opcode.MESSAGE, _MESSAGE_FIELDS + len(data), channel_id, sequence,
+                             log_time, log_time)
+        ix = c.index.get(channel_id)
+        if ix is None:
+            ix = c.index[channel_id] = []
+        ix += (log_time, c.size)
+        c.parts += (head, data)
+        c.size += 31 + len(data)
+        if c.messages:
+            if log_time < c.start:
+                c.start = log_time
+            if log_time > c.end:
+                c.end = log_time
+        else:
+            c.start = c.end = log_time
+        c.messages += 1
+        self.counts[channel_id] = self.counts.get(channel_id, 0) + 1
+        if c.size > self._chunk_size:
+            self.flush()
+
+    def add_messages(self, channel_id: int, log_time: int, datas: Sequence[bytes],
+                     first_sequence: int) -> None:
+        """Messages on one channel at one log time, sequence numbers from first_sequence on."""
+        c = self._chunk
+        ix = c.index.get(channel_id)
+        if ix is None:
+            ix = c.index[channel_id] = []
+        parts, size, pack, seq = c.parts, c.size, _MESSAGE.pack, first_sequence
+        for data in datas:
+            ix += (log_time, size)
+            parts += (pack(Opcode.MESSAGE, _MESSAGE_FIELDS + len(data), channel_id, seq,
+                           log_time, log_time), data)
+            size += 31 + len(data)
+            seq += 1
+        if not datas:
+            return
+        if c.messages:
+            c.start, c.end = min(c.start, log_time), max(c.end, log_time)
+        else:
+            c.start = c.end = log_time
+        c.size = size
+        c.messages += len(datas)
+        self.counts[channel_id] = self.counts.get(channel_id, 0) + len(datas)
+        if c.size > self._chunk_size:
+            self.flush()
+
+    # -- the chunk, written
+    def flush(self) -> None:
+        """Writes the open chunk (if it holds a message) and its message indexes, and flushes
+        the stream."""
+        c = self._chunk
+        if c.messages:
+            data = b"".join(c.parts)
+            compressed = zstandard.compress(data)
+            chunk = Chunk(compression="zstd", data=compressed, message_start_time=c.start,
+                          message_end_time=c.end, uncompressed_crc=zlib.crc32(data),
+                          uncompressed_size=len(data))
+            record = _encoded(chunk)
+            at = self._pos
+            self._write(record)
+            index_start = self._pos
+            offsets: dict[int, int] = {}
+            blobs: list[bytes] = []
+            n = 0
+            for ch, flat in c.index.items():
+                body = struct.pack(f"<{len(flat)}Q", *flat)
+                head = _INDEX.pack(Opcode.MESSAGE_INDEX, 2 + 4 + len(body), ch, len(body))
+                offsets[ch] = index_start + n
+                blobs += (head, body)
+                n += len(head) + len(body)
+            self._write(b"".join(blobs))
+            self._chunk_indexes.append(ChunkIndex(
+                message_start_time=c.start, message_end_time=c.end, chunk_start_offset=at,
+                chunk_length=len(record), message_index_offsets=offsets,
+                message_index_length=n, compression="zstd", compressed_size=len(compressed),
+                uncompressed_size=len(data)))
+            self._chunks += 1
+            self._start = c.start if self.message_count == 0 else min(self._start, c.start)
+            self._end = max(self._end, c.end)
+            self.message_count += c.messages
+            self._chunk = _Open()
+        self._out.flush()
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        at = self._pos
+        self._record(Metadata(name=name, metadata=data))
+        self._metadata_indexes.append(MetadataIndex(offset=at, length=self._pos - at, name=name))
+
+    def finish(self) -> None:
+        """The last chunk, the DataEnd record, the summary section and the footer."""
+        self.flush()  # schemas or channels with no message since stay out, as in mcap's Writer
+        self._record(DataEnd(data_section_crc=self._crc))
+        start = self._pos
+        b = RecordBuilder()
+        offsets: list[SummaryOffset] = []
+
+        def group(opcode: Opcode, records: Sequence[Schema | Channel | Statistics | ChunkIndex
+                                                    | MetadataIndex]) -> None:
+            g = b.count
+            for r in records:
+                r.write(b)
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=start + g,
+                                         group_length=b.count - g))
+
+        stats = Statistics(message_count=self.message_count, schema_count=len(self._schemas),
+                           channel_count=len(self._channels), attachment_count=0,
+                           metadata_count=len(self._metadata_indexes), chunk_count=self._chunks,
+                           message_start_time=self._start, message_end_time=self._end,
+                           channel_message_counts=dict(self.counts))
+        group(Opcode.SCHEMA, self._schemas)
+        group(Opcode.CHANNEL, self._channels)
+        group(Opcode.STATISTICS, [stats])
+        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
+        group(Opcode.ATTACHMENT_INDEX, [])
+        group(Opcode.METADATA_INDEX, self._metadata_indexes)
+        offset_start = start + b.count
+        for o in offsets:
+            o.write(b)
+        summary = _end(b)
+        crc = zlib.crc32(summary)
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4,
+                                     start if summary else 0, offset_start), crc)
+        self._out.write(summary)
+        self._out.write(_encoded(Footer(summary_start=start if summary else 0,
+                                        summary_offset_start=offset_start, summary_crc=crc)))
+        self._out.write(MAGIC)
+        self._out.flush()
