@@ -21,6 +21,8 @@ import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import (
+    Attachment,
+    AttachmentIndex,
     Channel,
     Chunk,
     ChunkIndex,
@@ -47,7 +49,8 @@ def _end(b: RecordBuilder) -> bytes:
     return b.end()  # type: ignore[no-untyped-call, no-any-return]
 
 
-def _encoded(r: Header | Metadata | DataEnd | Schema | Channel | Chunk | Footer) -> bytes:
+def _encoded(r: Header | Metadata | DataEnd | Schema | Channel | Chunk | Footer | Attachment
+             ) -> bytes:
     b = RecordBuilder()
     r.write(b)
     return _end(b)
@@ -79,16 +82,20 @@ class McapWriter:
         self._channels: list[Channel] = []
         self._chunk_indexes: list[ChunkIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
+        self._attachment_indexes: list[AttachmentIndex] = []
         self.message_count = 0
         self.counts: dict[int, int] = {}  # messages per channel id, in order of the first
         self._start = self._end = 0
         self._chunks = 0
         self._header = Header(profile=profile, library=library)
 
-    def start(self) -> None:
-        """The magic and the header record: first of all."""
+    def start(self, profile: str | None = None, library: str | None = None) -> None:
+        """The magic and the header record (profile and library: the constructor's unless
+        given): first of all."""
+        h = self._header
         self._write(MAGIC)
-        self._record(self._header)
+        self._record(Header(profile=h.profile if profile is None else profile,
+                            library=h.library if library is None else library))
 
     # -- the stream
     def _write(self, data: bytes) -> None:
@@ -96,7 +103,7 @@ class McapWriter:
         self._pos += len(data)
         self._crc = zlib.crc32(data, self._crc)
 
-    def _record(self, r: Header | Metadata | DataEnd) -> None:
+    def _record(self, r: Header | Metadata | DataEnd | Attachment) -> None:
         self._write(_encoded(r))
 
     # -- schemas and channels: records in the open chunk, as mcap's Writer places them
@@ -112,18 +119,20 @@ class McapWriter:
         self._in_chunk(s)
         return s.id
 
-    def register_channel(self, topic: str, message_encoding: str, schema_id: int) -> int:
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int,
+                         metadata: dict[str, str] | None = None) -> int:
         ch = Channel(id=len(self._channels) + 1, topic=topic, message_encoding=message_encoding,
-                     schema_id=schema_id, metadata={})
+                     schema_id=schema_id, metadata=dict(metadata or {}))
         self._channels.append(ch)
         self._in_chunk(ch)
         return ch.id
 
     # -- messages
-    def add_message(self, channel_id: int, log_time: int, data: bytes, sequence: int) -> None:
+    def add_message(self, channel_id: int, log_time: int, data: bytes, sequence: int,
+                    publish_time: int | None = None) -> None:
         c = self._chunk
         head = _MESSAGE.pack(Opcode.MESSAGE, _MESSAGE_FIELDS + len(data), channel_id, sequence,
-                             log_time, log_time)
+                             log_time, log_time if publish_time is None else publish_time)
         ix = c.index.get(channel_id)
         if ix is None:
             ix = c.index[channel_id] = []
@@ -210,6 +219,15 @@ class McapWriter:
         self._record(Metadata(name=name, metadata=data))
         self._metadata_indexes.append(MetadataIndex(offset=at, length=self._pos - at, name=name))
 
+    def add_attachment(self, create_time: int, log_time: int, name: str, media_type: str,
+                       data: bytes) -> None:
+        at = self._pos
+        self._record(Attachment(create_time=create_time, log_time=log_time, name=name,
+                                media_type=media_type, data=data))
+        self._attachment_indexes.append(AttachmentIndex(
+            offset=at, length=self._pos - at, log_time=log_time, create_time=create_time,
+            data_size=len(data), name=name, media_type=media_type))
+
     def finish(self) -> None:
         """The last chunk, the DataEnd record, the summary section and the footer."""
         self.flush()  # schemas or channels with no message since stay out, as in mcap's Writer
@@ -219,7 +237,7 @@ class McapWriter:
         offsets: list[SummaryOffset] = []
 
         def group(opcode: Opcode, records: Sequence[Schema | Channel | Statistics | ChunkIndex
-                                                    | MetadataIndex]) -> None:
+                                                    | AttachmentIndex | MetadataIndex]) -> None:
             g = b.count
             for r in records:
                 r.write(b)
@@ -227,7 +245,8 @@ class McapWriter:
                                          group_length=b.count - g))
 
         stats = Statistics(message_count=self.message_count, schema_count=len(self._schemas),
-                           channel_count=len(self._channels), attachment_count=0,
+                           channel_count=len(self._channels),
+                           attachment_count=len(self._attachment_indexes),
                            metadata_count=len(self._metadata_indexes), chunk_count=self._chunks,
                            message_start_time=self._start, message_end_time=self._end,
                            channel_message_counts=dict(self.counts))
@@ -235,7 +254,7 @@ class McapWriter:
         group(Opcode.CHANNEL, self._channels)
         group(Opcode.STATISTICS, [stats])
         group(Opcode.CHUNK_INDEX, self._chunk_indexes)
-        group(Opcode.ATTACHMENT_INDEX, [])
+        group(Opcode.ATTACHMENT_INDEX, self._attachment_indexes)
         group(Opcode.METADATA_INDEX, self._metadata_indexes)
         offset_start = start + b.count
         for o in offsets:

@@ -129,3 +129,30 @@ def test_a_new_recording_reads_alike_in_both_readers(tmp_path):
     with open(out, "rb") as f:
         seqs = [m.sequence for _, _, m in make_reader(f).iter_messages(log_time_order=False)]
     assert seqs == list(range(1, len(seqs) + 1))
+
+
+def test_mcap_core_in_node_reads_a_new_and_a_recovered_recording(tmp_path):
+    """@mcap/core's indexed reader (tests/node/read_mcap.mjs): no problem in a `simulate
+    --out` recording, nor in what `recover` makes of a truncated copy."""
+    import json
+    import shutil
+
+    node = shutil.which("node")
+    node_dir = ROOT / "tests" / "node"
+    if node is None or not (node_dir / "node_modules" / "@mcap" / "core").is_dir():
+        pytest.skip("node or tests/node/node_modules missing (.ci/run installs both)")
+    src, cut, rec = tmp_path / "s.mcap", tmp_path / "cut.mcap", tmp_path / "rec.mcap"
+    p = subprocess.run([*QNASH, "simulate", "configs/paper.toml", "--rounds", "2000", "--out",
+                        str(src)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    cut.write_bytes(src.read_bytes()[: src.stat().st_size // 2])
+    p = subprocess.run([*QNASH, "recover", str(cut), "-o", str(rec)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode in (0, 1) and rec.exists(), p.stdout + p.stderr
+    for path in (src, rec):
+        p = subprocess.run([node, node_dir / "read_mcap.mjs", path], capture_output=True,
+                           text=True, timeout=300, cwd=node_dir)
+        assert p.returncode == 0, p.stderr
+        d = json.loads(p.stdout)
+        assert d["problems"] == [], d["problems"]
+        assert d["messages"] == sum(len(v) for v in _by_mcap(path).values())

@@ -27,9 +27,9 @@ from mcap.records import (
     Metadata,
     Schema,
 )
-from mcap.writer import CompressionType, Writer
 
 from qnash import wire
+from qnash.coordinator.mcapwriter import McapWriter
 from qnash.interrupts import whole_file
 
 from .trace import MAGIC, Damage, TraceError, held, magic, read_records, read_summary, topic_kind
@@ -65,7 +65,7 @@ def rewrite(src: Path, dst: Path, message: MessageFn | None = None,
     read = orphans = 0  # messages read on a known channel, and on none
     # dst appears only when whole (and an error or Ctrl-C midway leaves nothing)
     with open(src, "rb") as f, whole_file(Path(dst)) as g:
-        w = Writer(g, compression=CompressionType.ZSTD)
+        w = McapWriter(g)
         started, seen, pending = False, 0, None
 
         def schema(r: Schema) -> int:
@@ -94,11 +94,11 @@ def rewrite(src: Path, dst: Path, message: MessageFn | None = None,
             pending = None
             if isinstance(r, Header):
                 if not started:
-                    w.start(profile=r.profile, library=r.library)
+                    w.start(r.profile, r.library)
                     started = True
                 continue
             if not started:  # the header did not read: keep the writer sane
-                w.start(profile="qnash", library="qnash recover")
+                w.start("qnash", "qnash recover")
                 started = True
             if isinstance(r, Schema):
                 schema(r)
@@ -115,8 +115,7 @@ def rewrite(src: Path, dst: Path, message: MessageFn | None = None,
                 data = message(topic, r.data) if message else r.data
                 if data is None:
                     continue
-                w.add_message(cid, log_time=r.log_time, data=data, publish_time=r.publish_time,
-                              sequence=r.sequence)
+                w.add_message(cid, r.log_time, data, r.sequence, r.publish_time)
                 out["messages"] += 1
                 if topic_kind(topic)[0] == "round":
                     try:
@@ -135,7 +134,7 @@ def rewrite(src: Path, dst: Path, message: MessageFn | None = None,
             elif isinstance(r, (DataEnd, Footer)):
                 out["complete"] = finished or isinstance(r, Footer)
         if not started:
-            w.start(profile="qnash", library="qnash recover")
+            w.start("qnash", "qnash recover")
         w.finish()
         gaps = []
         for q, d in enumerate(skipped):
