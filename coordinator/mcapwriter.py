@@ -17,6 +17,7 @@ import zlib
 from collections.abc import Sequence
 from typing import IO
 
+import numpy as np
 import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
@@ -35,6 +36,7 @@ from mcap.records import (
     Statistics,
     SummaryOffset,
 )
+from numpy.typing import NDArray
 
 MAGIC = b"\x89MCAP0\r\n"
 # a Message record's header: opcode, length, channel id, sequence, log time, publish time
@@ -42,6 +44,10 @@ _MESSAGE = struct.Struct("<BQHIQQ")
 _MESSAGE_FIELDS = 2 + 4 + 8 + 8
 # a MessageIndex record's head: opcode, length, channel id, the records' byte length
 _INDEX = struct.Struct("<BQHI")
+# the same header as numpy lays it out
+_HEAD_DTYPE = np.dtype([("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"),
+                        ("sequence", "<u4"), ("log_time", "<u8"), ("publish_time", "<u8")])
+assert _HEAD_DTYPE.itemsize == _MESSAGE.size == 31
 
 
 def _end(b: RecordBuilder) -> bytes:
@@ -64,7 +70,9 @@ class _Open:
         self.size = 0
         self.start = self.end = 0  # message log times
         self.messages = 0
-        self.index: dict[int, list[int]] = {}  # channel id -> [log_time, offset, ...]
+        # channel id -> [log_time, offset, ...] pieces, in order: lists (add_message) and
+        # arrays (add_messages)
+        self.index: dict[int, list[list[int] | NDArray[np.uint64]]] = {}
 
 
 class McapWriter:
@@ -134,9 +142,13 @@ class McapWriter:
         head = _MESSAGE.pack(Opcode.MESSAGE, _MESSAGE_FIELDS + len(data), channel_id, sequence,
                              log_time, log_time if publish_time is None else publish_time)
         ix = c.index.get(channel_id)
-        if ix is None:
-            ix = c.index[channel_id] = []
-        ix += (log_time, c.size)
+        last = None if ix is None else ix[-1]
+        if isinstance(last, list):
+            last += (log_time, c.size)
+        elif ix is None:
+            c.index[channel_id] = [[log_time, c.size]]
+        else:
+            ix.append([log_time, c.size])
         c.parts += (head, data)
         c.size += 31 + len(data)
         if c.messages:
@@ -153,27 +165,41 @@ class McapWriter:
 
     def add_messages(self, channel_id: int, log_time: int, datas: Sequence[bytes],
                      first_sequence: int) -> None:
-        """Messages on one channel at one log time, sequence numbers from first_sequence on."""
+        """Messages on one channel at one log time, sequence numbers from first_sequence on:
+        the headers packed by numpy in one array (~0.2 us a message, against ~1 us for one
+        struct.pack and two appends each)."""
+        n = len(datas)
+        if n == 0:
+            return
+        if not 0 <= first_sequence and first_sequence + n - 1 < 1 << 32:
+            raise ValueError(f"sequence numbers {first_sequence}.. do not fit in 32 bits")
         c = self._chunk
+        lengths = np.fromiter(map(len, datas), dtype=np.int64, count=n)
+        starts = np.zeros(n, dtype=np.int64)
+        np.cumsum(lengths[:-1] + 31, out=starts[1:])
+        total = int(starts[-1] + 31 + lengths[-1])
+        head = np.empty(n, dtype=_HEAD_DTYPE)
+        head["opcode"], head["length"] = Opcode.MESSAGE, lengths + _MESSAGE_FIELDS
+        head["channel"], head["sequence"] = channel_id, np.arange(first_sequence,
+                                                                   first_sequence + n)
+        head["log_time"] = head["publish_time"] = log_time
+        heads = head.tobytes()
+        records: list[bytes] = [b""] * (2 * n)  # header, data, header, data, ...
+        records[0::2] = [heads[a:a + 31] for a in range(0, 31 * n, 31)]
+        records[1::2] = datas
         ix = c.index.get(channel_id)
         if ix is None:
             ix = c.index[channel_id] = []
-        parts, size, pack, seq = c.parts, c.size, _MESSAGE.pack, first_sequence
-        for data in datas:
-            ix += (log_time, size)
-            parts += (pack(Opcode.MESSAGE, _MESSAGE_FIELDS + len(data), channel_id, seq,
-                           log_time, log_time), data)
-            size += 31 + len(data)
-            seq += 1
-        if not datas:
-            return
+        ix.append(np.column_stack((np.full(n, log_time, dtype=np.uint64),
+                                   (starts + c.size).astype(np.uint64))).ravel())
+        c.parts += records
+        c.size += total
         if c.messages:
             c.start, c.end = min(c.start, log_time), max(c.end, log_time)
         else:
             c.start = c.end = log_time
-        c.size = size
-        c.messages += len(datas)
-        self.counts[channel_id] = self.counts.get(channel_id, 0) + len(datas)
+        c.messages += n
+        self.counts[channel_id] = self.counts.get(channel_id, 0) + n
         if c.size > self._chunk_size:
             self.flush()
 
@@ -195,8 +221,8 @@ class McapWriter:
             offsets: dict[int, int] = {}
             blobs: list[bytes] = []
             n = 0
-            for ch, flat in c.index.items():
-                body = struct.pack(f"<{len(flat)}Q", *flat)
+            for ch, pieces in c.index.items():
+                body = b"".join(np.asarray(p, dtype="<u8").tobytes() for p in pieces)
                 head = _INDEX.pack(Opcode.MESSAGE_INDEX, 2 + 4 + len(body), ch, len(body))
                 offsets[ch] = index_start + n
                 blobs += (head, body)

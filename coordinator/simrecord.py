@@ -109,6 +109,7 @@ def _record_held(rec: Recorder, team: Players, k: int, count: int, code: int,
         rec.record_many(key, "rx", rxs)
     rec.record_many(round_key, "round", [wire.round_(j, code) for j in range(k, k + count)])
     s = 5  # saturations in a report (x, theta, successes, max|Q_x|, max|Q_y|, saturations, ...)
+    times = wire.state_times(k + 1, count - 1, Delta)
     for i, (a, b) in enumerate(zip(first, last), start=1):
         # round k as reported (round 0 encodes nothing, so its max |Q| may differ), then
         # each later round adds the one encoding's saturations
@@ -116,5 +117,5 @@ def _record_held(rec: Recorder, team: Players, k: int, count: int, code: int,
         if count > 1:
             per = (b[s] - a[s]) // (count - 1)
             sats = [a[s] + per * j for j in range(1, count)]
-            states += wire.held_state_jsons(i, k + 1, count - 1, b[0], b[1], b[2:], sats, Delta)
+            states += wire.held_state_jsons(i, k + 1, b[0], b[1], b[2:], sats, times)
         rec.record_many(state_keys[i - 1], "state", states)

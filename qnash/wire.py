@@ -452,12 +452,21 @@ def state_json(i: int, k: int, x: SupportsFloat, theta: SupportsFloat,
     return state_record(cast(State, st), Delta)
 
 
-def held_state_jsons(i: int, k: int, count: int, x: float, theta: float,
-                     rest: Sequence[int], saturations: Sequence[int],
-                     Delta: float | None) -> list[bytes]:
-    """state_json(i, j, x, theta, *rest) for j = k .. k+count-1, with rest's saturations
-    (STATE_FIELDS' "saturations") taken from `saturations[j - k]`: a held player's states
-    through a stretch of DoS, where only k, t and the saturations move (one template)."""
+def state_times(k: int, count: int, Delta: float | None) -> list[str]:
+    """The `"t": ..., ` of the state records after rounds k .. k+count-1 ("" without
+    Delta), for held_state_jsons: the same for every player, so written once."""
+    if Delta is None:
+        return [""] * count
+    return [f'"t": {_jfloat(state_time(j, Delta))}, ' for j in range(k, k + count)]
+
+
+def held_state_jsons(i: int, k: int, x: float, theta: float, rest: Sequence[int],
+                     saturations: Sequence[int], times: Sequence[str]) -> list[bytes]:
+    """state_json(i, j, x, theta, *rest) for j = k .. k+count-1 (count = len(times), from
+    state_times), with rest's saturations (STATE_FIELDS' "saturations") taken from
+    `saturations[j - k]`: a held player's states through a stretch of DoS, where only k, t
+    and the saturations move (one template)."""
+    count = len(times)
     if len(rest) != len(_REST) or len(saturations) != count:
         raise ValueError(f"a state has {len(STATE_FIELDS)} fields; {count} saturations")
     s = _REST.index("saturations")
@@ -466,11 +475,8 @@ def held_state_jsons(i: int, k: int, count: int, x: float, theta: float,
     body = _state_rest(float(x), float(theta), fixed)
     before, after = body.split('"saturations": -1', 1)
     before += '"saturations": '
-    out = []
-    for j, sat in zip(range(k, k + count), saturations):
-        t = "" if Delta is None else f'"t": {_jfloat(state_time(j, Delta))}, '
-        out.append(f'{{"id": {i}, "k": {j}, {t}{before}{int(sat)}{after}'.encode())
-    return out
+    return [f'{{"id": {i}, "k": {j}, {t}{before}{int(sat)}{after}'.encode()
+            for j, t, sat in zip(range(k, k + count), times, saturations)]
 
 
 def decode_state_record(data: bytes) -> dict[str, Any]:
