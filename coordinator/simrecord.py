@@ -31,10 +31,18 @@ from .recorder import Recorder
 from .simulate import CHECK_EVERY, _diverged, team_summary
 from .summary import first_below
 
+# emit(topic, kind, k, datas): the messages of one channel for rounds k, k+1, ... (a tx: one
+# message, of round k), in the order a recorder writes them
+Emit = Callable[[str, str, int, list[bytes]], None]
 
-def record(cfg: Config, rounds: int, out: Path, run: str = "default",
-           progress: Callable[[int], None] | None = None, every: int = 2000) -> dict:
-    """Simulate `rounds` rounds into the MCAP `out`; the summary (with "mcap")."""
+
+def play(cfg: Config, rounds: int, run: str, emit: Emit,
+         progress: Callable[[int], None] | None = None, every: int = 2000
+         ) -> tuple[Players, np.ndarray, list]:
+    """Every message a lockstep emulation of `rounds` rounds records on its tx, rx, round
+    and state channels, channel by channel through `emit`; (the players after the last
+    round, each round's decision, (k, x) after each round x moved: first_below's rows).
+    One owner for `simulate --out` (record) and `replay --verify`'s expectation."""
     n = cfg.n
     jammed = cfg.jammed(rounds)
     free = np.append(np.flatnonzero(~jammed), rounds)  # the next round not jammed, from k
@@ -47,41 +55,55 @@ def record(cfg: Config, rounds: int, out: Path, run: str = "default",
     team = Players(cfg.game, cfg.graph, cfg.algo, range(n))
     decisions = np.full(rounds, -1, dtype=np.int8)
     rows: list = []
-    rec = Recorder(out, cfg, rounds, "lockstep", run)
-    t0 = time.perf_counter()
     told = 0
+    with np.errstate(all="ignore"):
+        k = 0
+        while k < rounds:
+            # a lockstep medium closes a jammed stretch at once: one notice, one round's tx
+            count = min(wire.STRETCH, int(free[np.searchsorted(free, k)]) - k) \
+                if jammed[k] else 1
+            code = decision(bool(jammed[k]), True)
+            q = team.encode(k)
+            for i in range(1, n + 1):
+                emit(tx_keys[i - 1], "tx", k, [wire.tx(i, k, q[i - 1].tolist())])
+            if code == wire.DELIVERED:
+                sent = {i: q[i - 1].tolist() for i in range(1, n + 1)}
+                for key, r in zip(rx_keys, deliveries(k, sent, nbrs)):
+                    emit(key, "rx", k, [r])
+                emit(round_key, "round", k, [wire.round_(k, code)])
+                team.step(k, q)
+                rows.append((k, team.x))
+                for i, values in enumerate(team.reports(), start=1):
+                    emit(state_keys[i - 1], "state", k,
+                         [wire.state_json(i, k, *values, Delta=cfg.Delta)])
+            else:
+                _held(emit, team, k, count, code, keys, cfg.Delta)
+                if k == 0:
+                    rows.append((0, team.x))
+            decisions[k:k + count] = code
+            if k // CHECK_EVERY != (k + count) // CHECK_EVERY and team.nonfinite() is not None:
+                raise _diverged(cfg, jammed, 0, k + count)
+            k += count
+            if progress is not None and k - told >= every:
+                progress(k)
+                told = k
+    return team, decisions, rows
+
+
+def record(cfg: Config, rounds: int, out: Path, run: str = "default",
+           progress: Callable[[int], None] | None = None, every: int = 2000) -> dict:
+    """Simulate `rounds` rounds into the MCAP `out`; the summary (with "mcap")."""
+    rec = Recorder(out, cfg, rounds, "lockstep", run)
+
+    def emit(topic: str, kind: str, k: int, datas: list[bytes]) -> None:
+        if len(datas) == 1:
+            rec.record(topic, kind, datas[0])
+        else:
+            rec.record_many(topic, kind, datas)
+
+    t0 = time.perf_counter()
     try:
-        with np.errstate(all="ignore"):
-            k = 0
-            while k < rounds:
-                # a lockstep medium closes a jammed stretch at once: one notice, one round's tx
-                count = min(wire.STRETCH, int(free[np.searchsorted(free, k)]) - k) \
-                    if jammed[k] else 1
-                code = decision(bool(jammed[k]), True)
-                q = team.encode(k)
-                for i in range(1, n + 1):
-                    rec.record(tx_keys[i - 1], "tx", wire.tx(i, k, q[i - 1].tolist()))
-                if code == wire.DELIVERED:
-                    sent = {i: q[i - 1].tolist() for i in range(1, n + 1)}
-                    for key, r in zip(rx_keys, deliveries(k, sent, nbrs)):
-                        rec.record(key, "rx", r)
-                    rec.record(round_key, "round", wire.round_(k, code))
-                    team.step(k, q)
-                    rows.append((k, team.x))
-                    for i, values in enumerate(team.reports(), start=1):
-                        rec.record(state_keys[i - 1], "state",
-                                   wire.state_json(i, k, *values, Delta=cfg.Delta))
-                else:
-                    _record_held(rec, team, k, count, code, keys, cfg.Delta)
-                    if k == 0:
-                        rows.append((0, team.x))
-                decisions[k:k + count] = code
-                if k // CHECK_EVERY != (k + count) // CHECK_EVERY and team.nonfinite() is not None:
-                    raise _diverged(cfg, jammed, 0, k + count)
-                k += count
-                if progress is not None and k - told >= every:
-                    progress(k)
-                    told = k
+        team, decisions, rows = play(cfg, rounds, run, emit, progress, every)
         res = team_summary(cfg, rounds, team, time.perf_counter() - t0,
                            first_below(rows, cfg.game.x_star))
         res.update(mode="lockstep", simulated=True, decisions=wire.tally(decisions),
@@ -92,9 +114,9 @@ def record(cfg: Config, rounds: int, out: Path, run: str = "default",
     return res
 
 
-def _record_held(rec: Recorder, team: Players, k: int, count: int, code: int,
-                 keys: tuple[list[str], list[str], str], Delta: float) -> None:
-    """Rounds k .. k+count-1, none delivered (round k encoded and its tx recorded): each
+def _held(emit: Emit, team: Players, k: int, count: int, code: int,
+          keys: tuple[list[str], list[str], str], Delta: float) -> None:
+    """Rounds k .. k+count-1, none delivered (round k encoded and its tx emitted): each
     player's rx and state and the round's decision for every one of them, each channel's in
     one call. Nothing moves but the saturations (Players.hold), so the states are one
     template per player."""
@@ -106,8 +128,8 @@ def _record_held(rec: Recorder, team: Players, k: int, count: int, code: int,
     last = team.reports()
     rxs = [wire.rx(j, None) for j in range(k, k + count)]
     for key in rx_keys:
-        rec.record_many(key, "rx", rxs)
-    rec.record_many(round_key, "round", [wire.round_(j, code) for j in range(k, k + count)])
+        emit(key, "rx", k, rxs)
+    emit(round_key, "round", k, [wire.round_(j, code) for j in range(k, k + count)])
     s = 5  # saturations in a report (x, theta, successes, max|Q_x|, max|Q_y|, saturations, ...)
     times = wire.state_times(k + 1, count - 1, Delta)
     for i, (a, b) in enumerate(zip(first, last), start=1):
@@ -118,4 +140,4 @@ def _record_held(rec: Recorder, team: Players, k: int, count: int, code: int,
             per = (b[s] - a[s]) // (count - 1)
             sats = [a[s] + per * j for j in range(1, count)]
             states += wire.held_state_jsons(i, k + 1, b[0], b[1], b[2:], sats, times)
-        rec.record_many(state_keys[i - 1], "state", states)
+        emit(state_keys[i - 1], "state", k, states)

@@ -150,6 +150,7 @@ def record(buf, pos: int, limit: int, records: bool = True):
 
 _HEAD = struct.Struct("<BQ")
 _MESSAGE = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_HEAD_MESSAGE = struct.Struct("<BQHI")  # a message record's opcode, length, channel, sequence
 
 
 def _breakup(chunk: Chunk) -> list:
@@ -609,6 +610,60 @@ class Trace:
                     chans[r.id] = (r.topic, *topic_kind(r.topic))
                 elif isinstance(r, Footer):
                     return
+
+    def payloads(self, kinds) -> dict[str, tuple[list[bytes], list[int]]]:
+        """A finished file's messages of these kinds by topic: (their data, their sequence
+        numbers), each in file order, read chunk by chunk where the summary says the chunks
+        are, in one loop of struct reads (no object per message). TraceError if a chunk
+        does not read (messages() then says where); for a killed writer's file, messages()."""
+        if not self.complete:
+            raise TraceError(f"{self.path}: not finished; read it message by message")
+        kinds = set(kinds)
+        want = {cid: c.topic for cid, c in self.channels.items()
+                if topic_kind(c.topic)[0] in kinds}
+        if len(set(want.values())) != len(want):
+            raise TraceError(f"{self.path}: two channels of one topic; read it message by message")
+        datas: dict[int, list[bytes]] = {cid: [] for cid in want}
+        seqs: dict[int, list[int]] = {cid: [] for cid in want}
+        # by channel id, in lists (faster than a dict lookup a message); None: not wanted
+        top = max(self.channels, default=0) + 1
+        data_of: list[list[bytes] | None] = [datas.get(cid) for cid in range(top)]
+        seq_of: list[list[int] | None] = [seqs.get(cid) for cid in range(top)]
+        head, full = _HEAD.unpack_from, _HEAD_MESSAGE.unpack_from
+        with open(self.path, "rb") as f:
+            buf, release = _view(f)
+            try:
+                for at, length in self.chunks:
+                    try:
+                        c, _, end, _ = record(buf, at, self.data_end, records=False)
+                        if not isinstance(c, Chunk) or end - at != length:
+                            raise _Bad(f"not the chunk of {length} bytes the summary has there")
+                        stream, size = get_chunk_data_stream(c, validate_crc=True)
+                        data = stream.read(size)
+                    except (_Bad, ValueError) as e:
+                        raise TraceError(f"{self.path}: damaged at byte {at} ({e})") from None
+                    pos = 0
+                    while pos < size:
+                        if size - pos >= 15:  # a message's head and ids in one read
+                            opcode, n, ch, seq = full(data, pos)
+                        elif size - pos >= 9:
+                            (opcode, n), ch, seq = head(data, pos), 0, 0
+                        else:
+                            raise TraceError(f"{self.path}: damaged at byte {at} (a record "
+                                             f"runs past its chunk)")
+                        end = pos + 9 + n
+                        if opcode == Opcode.MESSAGE and n >= 22 and ch < top:
+                            d = data_of[ch]
+                            if d is not None:
+                                d.append(data[pos + 31:end])
+                                seq_of[ch].append(seq)  # type: ignore[union-attr]
+                        pos = end
+                    if pos != size:
+                        raise TraceError(f"{self.path}: damaged at byte {at} (a record runs "
+                                         f"past its chunk)")
+            finally:
+                release()
+        return {topic: (datas[cid], seqs[cid]) for cid, topic in want.items() if datas[cid]}
 
     def decisions(self) -> np.ndarray:
         """The medium's decision per round (wire.DELIVERED, JAMMED, INCOMPLETE), -1 if none."""

@@ -100,6 +100,59 @@ def _reproduces(trace: Trace, cfg: Config) -> bool:
 
 
 def _replay(trace: Trace, cfg: Config) -> dict:
+    fast = _whole(trace, cfg)
+    return fast if fast is not None else _by_round(trace, cfg)
+
+
+def _whole(trace: Trace, cfg: Config) -> dict | None:
+    """A finished lockstep recording, verified channel by channel: the lockstep recording
+    is a function of the config alone (coordinator/simrecord.py plays it), so each
+    channel's recorded payloads must be that list of byte strings, and each message may
+    trail the furthest round recorded before it by at most LAG rounds. None when it is not
+    such a file or anything differs: _by_round then names the first difference (this is ~10x
+    faster, and says nothing _by_round would not)."""
+    from collections import defaultdict
+
+    import numpy as np
+
+    from qnash.coordinator.simrecord import play
+
+    s = trace.summary
+    if (not trace.complete or s is None or s.get("lost") or trace.mode != "lockstep"
+            or REPAIR in trace.metadata or _state_delta(trace, cfg) != cfg.Delta):
+        return None
+    try:
+        trace.check()
+        got = trace.payloads(("tx", "rx", "state", "round"))
+    except TraceError:
+        return None
+    want: dict[str, list[bytes]] = defaultdict(list)
+    first: dict[str, list[tuple[int, int]]] = defaultdict(list)  # (k, how many) per emit
+
+    def emit(topic: str, kind: str, k: int, datas: list[bytes]) -> None:
+        want[topic] += datas
+        first[topic].append((k, len(datas)))
+
+    team, _, rows = play(cfg, trace.rounds, trace.run, emit)
+    if got.keys() != want.keys() or any(got[t][0] != want[t] for t in want):
+        return None
+    # each message's round (an emit's messages are rounds a, a+1, ...), in file order
+    kind = {t: wire.topic_kind(t)[0] for t in want}
+    seq = np.concatenate([np.asarray(got[t][1], dtype=np.int64) for t in want])
+    k = np.concatenate([np.arange(a, a + c) for t in want for a, c in first[t]])
+    k = k[np.argsort(seq, kind="stable")]
+    if (k < np.maximum.accumulate(k) - LAG).any():
+        return None
+    _check_summary(trace, cfg, team, trace.rounds, rows)
+    counts = {"tx": 0, "rx": 0, "state": 0, "round": 0}
+    for t, v in want.items():
+        counts[kind[t]] += len(v)
+    return {"rounds": trace.rounds, "of": trace.rounds, "complete": True, "messages": counts}
+
+
+def _by_round(trace: Trace, cfg: Config) -> dict:
+    """The re-run round by round against the recording grouped by round: any recording
+    (real time, killed, repaired), and the first difference named."""
     rounds, n = trace.rounds, cfg.n
     jammed = cfg.jammed(rounds)
     finished = trace.summary is not None
