@@ -9,6 +9,7 @@ fig4.csv holds the data of Fig. 4, one row per k.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import NamedTuple
 
@@ -22,6 +23,10 @@ from qnash.players.unquantized import unquantized
 
 from .trace import Trace, TraceError
 
+# a state record as wire.state_record writes it: id, k, (t,) x, theta, ...; anything else
+# (hand-made, altered) is read message by message
+_STATE = re.compile(rb'^\{"id": (\d+), "k": (\d+), (?:"t": [^,]+, )?"x": ([^,]+), '
+                    rb'"theta": ([^,]+), "successes": [^\n]*$', re.MULTILINE)
 FIGSIZE, DPI = (8.0, 6.0), 100  # every PNG is 800 x 600 pixels
 MAX_POINTS = 20000  # per plotted line; the CSV keeps every round
 
@@ -48,6 +53,61 @@ class Series:
         # Q_ii, for y_ii: only in the separate reading (the N + 1-th integer of a tx)
         self.Q_self = np.zeros((rounds, n), dtype=np.int64) if cfg.width > n else None
         seen = np.zeros((rounds, n), dtype=bool)
+        if not self._read_whole(trace, x, theta, seen):
+            self._read_each(trace, x, theta, seen)
+        self._cut(trace, x, theta, seen)
+
+    def _read_whole(self, trace: Trace, x, theta, seen) -> bool:
+        """A finished file's messages channel by channel (Trace.payloads), a player's states
+        parsed all at once by the pattern of their records (wire.state_record); False when
+        it is not such a file or a state does not match (then _read_each names it)."""
+        cfg, rounds, n = self.cfg, len(self.decisions), self.cfg.n
+        if not trace.complete:
+            return False
+        try:
+            got = trace.payloads(("tx", "state", "round"))
+        except TraceError:
+            return False
+        parsed = []
+        for topic, (datas, _) in got.items():
+            kind, i = wire.topic_kind(topic)
+            if kind == "state":
+                rows = _STATE.findall(b"\n".join(datas))
+                if len(rows) != len(datas):
+                    return False
+                parsed.append(rows)
+        try:
+            for topic, (datas, _) in got.items():
+                kind, i = wire.topic_kind(topic)
+                if kind == "round":
+                    for d in datas:
+                        k, code = wire.decode_round(d)
+                        if 0 <= k < rounds:
+                            self.decisions[k] = code
+                elif kind == "tx":
+                    for d in datas:
+                        i, k, q = wire.decode_tx(d, n, cfg.algo.R, cfg.width)
+                        if k < rounds:
+                            self.Q[k, i - 1] = q[:n]
+                            if self.Q_self is not None:
+                                self.Q_self[k, i - 1] = q[n]
+        except (wire.WireError, ValueError, KeyError, TypeError):
+            self.decisions[:] = -1
+            return False
+        for rows in parsed:
+            ids, ks, xs, thetas = (np.array(c) for c in zip(*rows)) if rows else [np.array([])] * 4
+            ids, ks = ids.astype(np.int64), ks.astype(np.int64)
+            xs, thetas = xs.astype(np.float64), thetas.astype(np.float64)
+            ok = (ks >= 0) & (ks < rounds) & (ids >= 1) & (ids <= n)
+            ks, ids = ks[ok], ids[ok] - 1
+            x[ks + 1, ids] = xs[ok]
+            theta[ks + 1] = thetas[ok]
+            seen[ks, ids] = True
+        return True
+
+    def _read_each(self, trace: Trace, x, theta, seen) -> None:
+        """Message by message: any recording, and the first malformed message named."""
+        cfg, rounds, n = self.cfg, len(self.decisions), self.cfg.n
         for m in trace.messages(("tx", "state", "round")):
             try:
                 if m.kind == "round":
@@ -69,6 +129,10 @@ class Series:
             except (wire.WireError, ValueError, KeyError, TypeError) as e:
                 raise TraceError(f"{trace.path}: {m.topic} message #{m.sequence} is malformed "
                                  f"({e}); `qnash replay --verify` says more") from None
+
+    def _cut(self, trace: Trace, x, theta, seen) -> None:
+        """The rounds every player reported, and what follows from them."""
+        cfg, rounds = self.cfg, len(self.decisions)
         full = seen.all(axis=1) & (self.decisions >= 0)
         self.K = int(np.argmin(full)) if not full.all() else rounds  # rounds held
         K = self.K

@@ -132,6 +132,8 @@ def record(buf, pos: int, limit: int, records: bool = True):
     if end > limit:
         cls = _Torn if length < MAX_RECORD else _Bad
         raise cls(f"a {kind} record of {length} bytes, {limit - pos - 9} left in the file")
+    if opcode == Opcode.MESSAGE_INDEX:  # a chunk has one per channel: read in one go
+        return _message_index(buf, pos, end)
     s = _Exact(io.BytesIO(buf[pos + 9:end]))
     try:
         r = Message.read(s, length) if opcode == Opcode.MESSAGE else RECORDS[opcode].read(s)
@@ -146,6 +148,19 @@ def record(buf, pos: int, limit: int, records: bool = True):
     except Exception as e:  # noqa: BLE001 (whatever damaged bytes make a parser raise)
         raise _Bad(f"{kind} record: {type(e).__name__}: {e}".rstrip(": ")) from None
     return r, inner, end, pos + 9 + s.count
+
+
+def _message_index(buf, pos: int, end: int):
+    """record()'s answer for the MessageIndex record at pos (ending at end): its entries
+    unpacked by one struct call, not two mcap reads each."""
+    if end - pos < 9 + 6:
+        raise _Bad("message index record: EndOfFile")
+    channel, size = struct.unpack_from("<HI", buf, pos + 9)
+    if size % 16 or pos + 15 + size > end:
+        raise _Bad(f"message index record: {size} bytes of entries in {end - pos - 15}")
+    flat = struct.unpack_from(f"<{size // 8}Q", buf, pos + 15)
+    it = iter(flat)
+    return MessageIndex(channel, list(zip(it, it))), None, end, pos + 15 + size
 
 
 _HEAD = struct.Struct("<BQ")
