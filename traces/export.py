@@ -24,10 +24,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import cast
 
-from mcap.writer import CompressionType, Writer
-
 from qnash import wire
 from qnash.config import Config
+from qnash.coordinator.mcapwriter import McapWriter
 from qnash.coordinator.summary import error
 from qnash.interrupts import whole_file
 from qnash.recording import DRAFT
@@ -139,8 +138,8 @@ class _Out:
     WINDOW rounds (the recorder writes states some rounds after their round)."""
 
     def __init__(self, f, reach_ns: int):
-        self.w = Writer(f, compression=CompressionType.ZSTD)
-        self.w.start(profile="", library="qnash export")
+        self.w = McapWriter(f, profile="", library="qnash export")
+        self.w.start()
         self.schema: dict[str, int] = {}
         self.channels: dict[str, int] = {}
         self.heap: list[tuple[int, int, int, bytes]] = []
@@ -162,7 +161,7 @@ class _Out:
             self._write(*heapq.heappop(self.heap))
 
     def _write(self, t: int, seq: int, ch: int, data: bytes) -> None:
-        self.w.add_message(ch, log_time=t, data=data, publish_time=t, sequence=seq)
+        self.w.add_message(ch, t, data, seq)
         self.written += 1
 
     def finish(self) -> None:
@@ -184,7 +183,7 @@ def export(trace: Trace, out: Path, progress: Callable[[int], None] | None = Non
     not_an_export(trace)
     trace.check()
     cfg, rounds, run = trace.config, trace.rounds, trace.run
-    n, R, Delta = cfg.n, cfg.algo.R, cfg.Delta
+    n, R, Delta, width = cfg.n, cfg.algo.R, cfg.Delta, cfg.width
     lockstep = trace.mode == "lockstep"
 
     def at(k: int) -> int:  # ns of the paper's t_k = k Delta
@@ -206,7 +205,7 @@ def export(trace: Trace, out: Path, progress: Callable[[int], None] | None = Non
         first = True
         for m in trace.messages():
             try:
-                k, obj = _convert(m, n, R, Delta, cfg.width)
+                k, obj, st = _convert(m, n, R, Delta, width)
             except _Foreign:
                 skipped += 1
                 continue
@@ -232,7 +231,7 @@ def export(trace: Trace, out: Path, progress: Callable[[int], None] | None = Non
                     told = done
             elif m.kind == "state":
                 try:
-                    row = conv.add(json.loads(obj) if isinstance(obj, bytes) else obj)
+                    row = conv.add(st)
                 except ValueError as e:
                     raise TraceError(f"{trace.path}: {e}") from None
                 if row is not None:
@@ -244,32 +243,33 @@ def export(trace: Trace, out: Path, progress: Callable[[int], None] | None = Non
 
 
 def _convert(m: Msg, n: int, R: int, Delta: float, width: int
-             ) -> tuple[int | None, dict | bytes]:
-    """(round k or None, the message as a JSON object; a recorded state as its JSON bytes);
-    width: integers in a message (N, or N + 1 in the separate reading)."""
+             ) -> tuple[int | None, dict | bytes, dict | None]:
+    """(round k or None, the message as a JSON object; a recorded state as its JSON bytes,
+    and a state, parsed); width: integers in a message (N, or N + 1 in the separate
+    reading)."""
     if m.kind == "tx":
         i, k, q = wire.decode_tx(m.data, n, R, width)
-        return k, tx_row(i, k, q, Delta)
+        return k, tx_row(i, k, q, Delta), None
     if m.kind == "rx":
         k, b = wire.decode_rx(m.data, n, R, width)
         return k, {"k": k, "t": k * Delta, "delivered": b is not None,
-                   "from": [{"id": int(l), "Q": list(q)} for l, q in (b or [])]}
+                   "from": [{"id": int(l), "Q": list(q)} for l, q in (b or [])]}, None
     if m.kind == "round":
         k, code = wire.decode_round(m.data)
-        return k, round_row(k, code, Delta)
+        return k, round_row(k, code, Delta), None
     if m.kind == "tick":
         k = wire.decode_tick(m.data)
-        return k, {"k": k}
+        return k, {"k": k}, None
     if m.kind == "state":
         st = wire.decode_state_record(m.data)
         if "t" in st:  # as recorded
-            return st["k"], m.data
+            return st["k"], m.data, st
         # recorded before states had t: as the recorder writes them now
         return st["k"], wire.state_record(cast(wire.State, {f: st[f] for f in wire.STATE_FIELDS}),
-                                          Delta)
+                                          Delta), st
     if m.kind == "drops":
         return None, {"drops": [{"key": a, "reason": b, "count": c}
-                                for a, b, c in wire.decode_drops(m.data)]}
+                                for a, b, c in wire.decode_drops(m.data)]}, None
     raise _Foreign()
 
 
