@@ -263,6 +263,15 @@ class CoordinatorNode:
             del self.recent[j]  # memory stays flat: the file has it
 
     def _on_states(self, i: int, topic: str, data: bytes, now: float) -> None:
+        records: list[bytes] = []  # a batch's states, recorded in one call
+        try:
+            self._take_states(i, topic, data, now, records)
+        finally:
+            if records:
+                self.rec.record_many(topic, "state", records)
+
+    def _take_states(self, i: int, topic: str, data: bytes, now: float,
+                     records: list[bytes]) -> None:
         for st in wire.decode_states(data):
             k = st["k"]
             if st["id"] != i:
@@ -279,7 +288,7 @@ class CoordinatorNode:
                 self.state_t = now
                 if self.repairing:
                     self.repaired[i] = self.repaired.get(i, 0) + 1
-                self.rec.record(topic, "state", wire.state_record(st, self.cfg.Delta))
+                records.append(wire.state_record(st, self.cfg.Delta))
                 if k == self.rounds - 1:
                     self.finals[i] = st
 

@@ -150,10 +150,28 @@ class PlayerNode:
             raise wire.WireError(f"rx: round {k} >= {self.rounds}", wire.OUT_OF_RANGE)
         if count > 1 and k + count > self.rounds:
             raise wire.WireError(f"rx: rounds {k}..{k + count - 1} beyond the run", wire.OUT_OF_RANGE)
-        for j in range(k, k + count):  # a stretch of DoS: every round is encoded and held
-            if self.sent is None:
-                self.me.encode(j)  # the round closed before our slot: it still counts
-            self._step(j, bundle, report=True)
+        if self.sent is None:
+            self.me.encode(k)  # the round closed before our slot: it still counts
+        self._step(k, bundle, report=True)
+        if count > 1:  # a stretch of DoS: every later round is encoded and held
+            self._hold(k + 1, count - 1)
+
+    def _hold(self, k: int, count: int) -> None:
+        """Rounds k .. k+count-1 jammed, after a jammed round k - 1 was stepped: nothing
+        moves but the saturations (Players.hold: one encode for all, as the simulator
+        does), so their states are the last one's with k and the saturations changed
+        (~1 us a round, against ~50 us for an encode, a step and a report each)."""
+        me, s = self.me, 6  # the saturations' place in a state entry [k, x, theta, ...]
+        before = self._states[-1][s]
+        me.hold(k, count)
+        last = wire.state_entry(k + count - 1, *me.report(0))
+        per = (int(last[s]) - int(before)) // count
+        for j in range(count - 1):
+            e = last.copy()
+            e[0], e[s] = k + j, int(before) + per * (j + 1)
+            self._states.append(e)
+        self._states.append(last)
+        self.sent = None
 
     def _step(self, k: int, bundle: wire.Bundle | None, report: bool) -> None:
         me = self.me

@@ -38,7 +38,6 @@ Player ids on the wire are 1-based, as in configs and the paper.
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Callable, Collection, Sequence
 from enum import Enum
 from typing import (
@@ -430,17 +429,25 @@ _INT_NAMES = ("id", "k", *_REST)
 
 def _jfloat(v: float) -> str:
     """A float as json.dumps writes it."""
+    if v - v == 0.0:  # finite (inf - inf and nan - nan are nan)
+        return float.__repr__(v)
     if v != v:
         return "NaN"
-    if v in (math.inf, -math.inf):
-        return "Infinity" if v > 0 else "-Infinity"
-    return float.__repr__(v)
+    return "Infinity" if v > 0 else "-Infinity"
 
 
-def _state_rest(x: float, theta: float, rest: Sequence[int]) -> str:
-    """`"x": ..., "theta": ..., "successes": ..., ...}`: a state record from its x on."""
-    return (f'"x": {_jfloat(x)}, "theta": {_jfloat(theta)}, '
-            + ", ".join(f'"{f}": {int(v)}' for f, v in zip(_REST, rest)) + "}")
+assert _REST == ("successes", "max_abs_q_x", "max_abs_q_y", "saturations", "q_x_min",
+                 "q_x_max", "q_y_min", "q_y_max", "saturations_delivered")
+
+
+def _state_rest(x: float, theta: float, r: Sequence[int]) -> str:
+    """`"x": ..., "theta": ..., "successes": ..., ...}`: a state record from its x on (the
+    fields of _REST, spelled out: a join over them cost the coordinator ~3 us a state)."""
+    return (f'"x": {_jfloat(x)}, "theta": {_jfloat(theta)}, "successes": {int(r[0])}, '
+            f'"max_abs_q_x": {int(r[1])}, "max_abs_q_y": {int(r[2])}, '
+            f'"saturations": {int(r[3])}, "q_x_min": {int(r[4])}, "q_x_max": {int(r[5])}, '
+            f'"q_y_min": {int(r[6])}, "q_y_max": {int(r[7])}, '
+            f'"saturations_delivered": {int(r[8])}}}')
 
 
 def state_json(i: int, k: int, x: SupportsFloat, theta: SupportsFloat,
