@@ -782,12 +782,36 @@ def lacking(trace: Trace, n: int) -> str | None:
     return "; ".join(parts) + " missing" if parts else None
 
 
+# the id and k a state record starts with (wire.state_record); anything else is parsed whole
+_STATE_HEAD = re.compile(rb'^\{"id": (\d+), "k": (\d+),', re.MULTILINE)
+
+
 def _final(trace: Trace, cfg: Config):
-    """x, theta and ||x - x*|| after the last round every player reported."""
+    """x, theta and ||x - x*|| after the last round every player reported. Only that
+    round's states are parsed; the others' ids and rounds are read off their records'
+    first bytes (a file of a killed writer: every state is read, once)."""
+    datas = [m.data for m in trace.messages(("state",))]
+    heads = _STATE_HEAD.findall(b"\n".join(datas)) if datas else []
+    if len(heads) != len(datas) or any(b"\n" in d for d in datas):
+        return _final_each(datas, cfg)
+    n = cfg.n
+    ids = np.array([int(i) for i, _ in heads], dtype=np.int64)
+    ks = np.array([int(k) for _, k in heads], dtype=np.int64)
+    ok = (ids >= 1) & (ids <= n)
+    pairs = np.unique(ks[ok] * (n + 1) + ids[ok])
+    rounds, per = np.unique(pairs // (n + 1), return_counts=True)
+    full = np.setdiff1d(rounds[per == n], ks[~ok])  # a stranger's id spoils its round
+    if not len(full):
+        return None, None, None
+    last = int(full.max())
+    return _final_each([datas[j] for j in np.flatnonzero(ks == last)], cfg)
+
+
+def _final_each(datas: list[bytes], cfg: Config):
     last: dict[int, dict[int, dict]] = {}
-    for m in trace.messages(("state",)):
+    for data in datas:
         try:
-            st = wire.decode_state_record(m.data)
+            st = wire.decode_state_record(data)
             last.setdefault(st["k"], {})[st["id"]] = st
         except (ValueError, KeyError, TypeError):
             continue  # `replay --verify` names a malformed message
