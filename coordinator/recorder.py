@@ -17,6 +17,7 @@ from mcap.writer import CompressionType, Writer
 from qnash.config import Config, game_origin
 from qnash.errors import QnashError
 from qnash.interrupts import held
+from qnash.outfile import take
 from qnash.recording import CONFIG, DOS, SCHEMAS
 
 
@@ -31,8 +32,7 @@ class Recorder:
         self._flush_s, self._last_flush = flush_s, time.monotonic()
         self.counts: dict[str, int] = {}
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            self._f = open(path, "wb")
+            self._f = take(path)  # one step, locked while open (qnash.outfile)
         except OSError as e:
             raise RecorderError(f"cannot write the recording {path}: {e.strerror or e}") from None
         # the data section's CRC too: then `qnash info` notices any flipped byte, metadata

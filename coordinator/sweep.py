@@ -12,6 +12,7 @@ a finding, not a failure.
 from __future__ import annotations
 
 import csv
+import io
 import itertools
 import json
 import math
@@ -23,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from qnash.config import Config, ConfigError, Diverged, Override, game_origin, parse, parse_set
+from qnash.outfile import take
 from qnash.players.game import GameError
 
 # the summary fields of a row, in order (wall_s and rounds_per_s are left out: timings)
@@ -253,7 +255,11 @@ class Rows:
                 raise SweepError(f"--out {out}: a .parquet file needs pyarrow "
                                  "(pip install pyarrow); or give a .csv name") from None
         self.csv_path = out.with_name(out.name + ".partial.csv") if self.parquet else out
-        self._f = open(self.csv_path, "w", newline="")
+        # taken: another writer of the same file is refused (qnash.outfile; the CLI took
+        # `out` before anything ran)
+        self._out = take(out)
+        self._f = io.TextIOWrapper(take(self.csv_path) if self.parquet else self._out,
+                                   newline="")
         self._w = csv.DictWriter(self._f, cols, extrasaction="ignore")
         self._w.writeheader()
 
@@ -263,22 +269,31 @@ class Rows:
         self._f.flush()
 
     def close(self) -> None:
-        self._f.close()
-        if self.parquet:
-            import pyarrow as pa
-            import pyarrow.parquet as pq
-
-            def column(k: str) -> Any:
-                vs = [cell(r.get(k)) if isinstance(r.get(k), (list, dict)) else r.get(k)
-                      for r in self.rows]
-                try:
-                    return pa.array(vs)
-                except (pa.ArrowInvalid, pa.ArrowTypeError):  # mixed, say 0.4 and "x": text
-                    return pa.array([None if v is None else str(v) for v in vs])
-
-            table = pa.table({k: column(k) for k in self.cols})
-            pq.write_table(table, self.out)
+        if not self.parquet:
+            self._f.close()
+            return
+        self._f.flush()
+        try:  # under the .partial.csv's lock until it is removed (qnash.outfile)
+            self._parquet()
             self.csv_path.unlink()
+        finally:
+            self._f.close()
+
+    def _parquet(self) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        def column(k: str) -> Any:
+            vs = [cell(r.get(k)) if isinstance(r.get(k), (list, dict)) else r.get(k)
+                  for r in self.rows]
+            try:
+                return pa.array(vs)
+            except (pa.ArrowInvalid, pa.ArrowTypeError):  # mixed, say 0.4 and "x": text
+                return pa.array([None if v is None else str(v) for v in vs])
+
+        table = pa.table({k: column(k) for k in self.cols})
+        with self._out:
+            pq.write_table(table, self._out)
 
 
 def sweep(ts: Sequence[Task], out: Path, cols: list[str], workers: int,

@@ -56,7 +56,7 @@ class Up:
     def __init__(self, config: Path, n: int, mode: str, rounds: int | None, out: Path, run: str,
                  extra: list[str] = (), zenoh_configs: dict[str, Path] | None = None,
                  endpoint: str | None = None, fds: dict[str, list[int]] | None = None,
-                 sets: Sequence[str] = ()):
+                 sets: Sequence[str] = (), out_fd: int | None = None):
         # 7447 when free, so that `qnash monitor` finds the run with no flags
         self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port(7447)}"
         self.run = run
@@ -79,7 +79,9 @@ class Up:
                                     + (["--rounds", str(rounds)] if rounds else [])
                                     # the same overrides: the effective config is the
                                     # coordinator's to serve (the others fetch it) and record
-                                    + [f"--set={s}" for s in sets] + list(extra))
+                                    + [f"--set={s}" for s in sets] + list(extra)
+                                    # `out`, taken by the CLI (qnash.outfile): inherited
+                                    + ([f"--out-fd={out_fd}"] if out_fd is not None else []))
         self.argv["jammer"] = q + ["jammer", *bus]
         for i in range(1, n + 1):
             self.argv[f"player{i}"] = q + ["player", "--id", str(i), *bus]
@@ -90,6 +92,8 @@ class Up:
         # file descriptors a process inherits: its summary file, qnash.secure.in_memory's
         self.fds = {name: list(v) for name, v in (fds or {}).items()}
         self.fds.setdefault("coordinator", []).append(self._summary.fileno())
+        if out_fd is not None:
+            self.fds["coordinator"].append(out_fd)
         self.procs: dict[str, subprocess.Popen] = {}
         self.cpu_s: dict[str, float] = {}  # user + system CPU seconds of each exited process
         self.rss_mb: dict[str, float] = {}  # and its peak resident memory
@@ -201,10 +205,11 @@ class Up:
 def up(config: Path, n: int, mode: str, rounds: int | None, out: Path, run: str = "default",
        extra: list[str] = (), zenoh_configs: dict[str, Path] | None = None,
        endpoint: str | None = None, fds: dict[str, list[int]] | None = None,
-       sets: Sequence[str] = ()) -> tuple[int, dict | None, str]:
+       sets: Sequence[str] = (), out_fd: int | None = None) -> tuple[int, dict | None, str]:
     """Returns (exit code, summary or None, a one-line reason when it failed). sets: the
-    config's --set overrides (SECTION.KEY=VALUE), passed to the coordinator."""
-    u = Up(config, n, mode, rounds, out, run, extra, zenoh_configs, endpoint, fds, sets)
+    config's --set overrides (SECTION.KEY=VALUE), passed to the coordinator; out_fd: `out`
+    already open and locked (qnash.outfile.keep), which the coordinator inherits."""
+    u = Up(config, n, mode, rounds, out, run, extra, zenoh_configs, endpoint, fds, sets, out_fd)
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     failed = None
     try:

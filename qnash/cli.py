@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from . import cli_trace, interrupts, output
+from . import cli_trace, interrupts, outfile, output
 from .cli_common import (
     ConnectOpt,
     JsonOpt,
@@ -20,9 +20,9 @@ from .cli_common import (
     WaitCoordinatorOpt,
     ZenohOpt,
     bus_errors,
-    check_out,
     fail,
     one_line,
+    take_out,
 )
 from .config import MAX_ROUNDS, Config, ConfigError, load
 from .errors import INTERRUPTED, QnashError
@@ -146,7 +146,7 @@ def simulate(config: ConfigArg, rounds: RoundsOpt = None, json: JsonOpt = False,
         from qnash.coordinator.recorder import RecorderError
         from qnash.coordinator.simrecord import record
 
-        check_out("simulate", out, config, force)
+        take_out("simulate", out, config, force)  # taken now: another writer is refused
         interrupts.install()  # Ctrl-C finishes the MCAP, between two records
         try:
             with Progress("simulate", k) as bar:
@@ -156,6 +156,8 @@ def simulate(config: ConfigArg, rounds: RoundsOpt = None, json: JsonOpt = False,
         except KeyboardInterrupt:
             fail(f"qnash simulate: interrupted; {out} holds the rounds so far, whole "
                  f"(qnash replay {out} --verify)", INTERRUPTED)
+        finally:
+            outfile.let_go(out)
     else:
         with Progress("simulate", k) as bar:
             res = run(cfg, k, progress=bar.update)
@@ -211,18 +213,21 @@ def sweep(config: ConfigArg,
     except ConfigError as e:
         fail(f"qnash sweep: {e}")
     ts = sw.tasks(base.text, str(config), pts, seeds, rounds, base)
-    check_out("sweep", out, config, force)
+    take_out("sweep", out, config, force)  # taken now: another writer is refused
     t0 = time.monotonic()
     n = workers or os.cpu_count() or 1
     try:
         with Progress("sweep", len(ts), min_total=1) as bar:
             rows = sw.sweep(ts, out, sw.columns(grids), n, dask, progress=bar.update)
     except KeyboardInterrupt:
+        outfile.let_go(out)  # not one row written: no file
         sys.stderr.write(f"qnash sweep: interrupted; the rows done so far are in {out}\n"
                          if out.exists() else "qnash sweep: interrupted before any run\n")
         raise typer.Exit(130) from None
     except ConfigError as e:
         fail(f"qnash sweep: {e}")
+    finally:
+        outfile.let_go(out)
     failed = [r for r in rows if r.get("error")]
     drawn = sw.plot(rows, grids, plot_dir) if plot_dir else []
     res = {"points": len(pts), "runs": len(ts), "rows": len(rows), "failed": len(failed),
@@ -366,6 +371,9 @@ def coordinator(
         "or not at all; `qnash up` reads it from here).", dir_okay=False,
         show_default=False)] = None,
     sets: SetOpt = None,
+    out_fd: Annotated[Optional[int], typer.Option(
+        "--out-fd", hidden=True, help="--out is already open, as this inherited descriptor, "
+        "and locked (qnash up took it).")] = None,
 ) -> None:
     """The clock and the recorder: serve CONFIG, wait for all players and the jammer, tick,
     record every message and state into MCAP, then tell everyone to stop. Exit code 1 when
@@ -380,7 +388,13 @@ def coordinator(
     k = rounds or cfg.rounds
     mode = Mode.realtime if realtime else Mode.lockstep
     out = out or Path("runs") / f"{run}.mcap"
-    check_out("coordinator", out, config, force)
+    if out_fd is None:
+        take_out("coordinator", out, config, force)  # taken now: another writer is refused
+    else:  # qnash up checked and took it, and handed it to us
+        try:
+            outfile.adopt(out, out_fd)
+        except outfile.OutFileError as e:
+            fail(f"qnash coordinator: --out {e}")
     native_stdout_to_stderr()  # before the progress bar: Zenoh's own log must not reach stdout
     warn_if_open(listen or _listen_of(zenoh_config), zenoh_config)
     interrupts.install()  # Ctrl-C and SIGTERM finish the MCAP, between two records
@@ -393,6 +407,8 @@ def coordinator(
     except KeyboardInterrupt:
         fail(f"qnash coordinator: interrupted; {out} holds what was recorded, whole "
              f"(qnash replay {out} --verify)", INTERRUPTED)
+    finally:
+        outfile.let_go(out)
     if json:
         output.emit_json(res)
     else:
@@ -429,17 +445,37 @@ def up(
     router's endpoint and every pid on stderr, restarts the router if it dies, prints the
     summary and stops them all; they also stop when `up` itself is killed. Exit code 1 when
     a process failed or the recording lacks anything (the summary's `lost` says what)."""
+    cfg = _load(config, sets)
+    out = out or Path("runs") / f"{config.stem}.mcap"
+    if secure_dir and not secure:
+        fail("qnash up: error: --secure-dir needs --secure (see qnash up --help)")
+    # taken now, in one step: a second `up` (or any writer) of the same --out is refused; the
+    # coordinator inherits it, lock and all
+    taken = take_out("up", out, config, force)
+    try:
+        rc, res, why = _up(config, cfg, out, taken.fileno(), realtime, rounds, secure,
+                           secure_dir, sets)
+    finally:
+        outfile.let_go(out)  # an empty file of ours (the run never started) is removed
+    if res is not None:
+        if json:
+            output.emit_json(res)
+        else:
+            _print_summary(f"emulation of {config} ({cfg.n} players, trace: {res['mcap']})", res)
+            print(f"  exit codes  {res['exit_codes']}")
+    if rc:
+        fail(f"qnash up: {why}", rc)
+
+
+def _up(config: Path, cfg: Config, out: Path, out_fd: int, realtime: bool,
+        rounds: Optional[int], secure: bool, secure_dir: Optional[Path],
+        sets: Optional[list[str]]) -> tuple[int, Optional[dict], str]:
     import shutil
     import tempfile
 
     from qnash.coordinator.up import free_port
     from qnash.coordinator.up import up as run_up
 
-    cfg = _load(config, sets)
-    out = out or Path("runs") / f"{config.stem}.mcap"
-    check_out("up", out, config, force)
-    if secure_dir and not secure:
-        fail("qnash up: error: --secure-dir needs --secure (see qnash up --help)")
     files, fds, endpoint = None, None, None
     if secure:
         from .secure import in_memory, write
@@ -460,16 +496,8 @@ def up(
                                                   "files are removed before the run starts)"),
               file=sys.stderr, flush=True)
     mode = Mode.realtime if realtime else Mode.lockstep
-    rc, res, why = run_up(config, cfg.n, mode.value, rounds, out,
-                          zenoh_configs=files, endpoint=endpoint, fds=fds, sets=sets or ())
-    if res is not None:
-        if json:
-            output.emit_json(res)
-        else:
-            _print_summary(f"emulation of {config} ({cfg.n} players, trace: {res['mcap']})", res)
-            print(f"  exit codes  {res['exit_codes']}")
-    if rc:
-        fail(f"qnash up: {why}", rc)
+    return run_up(config, cfg.n, mode.value, rounds, out, zenoh_configs=files,
+                  endpoint=endpoint, fds=fds, sets=sets or (), out_fd=out_fd)
 
 
 @app.command("secure")

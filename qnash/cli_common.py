@@ -13,12 +13,14 @@ from __future__ import annotations
 import enum
 import os
 import sys
+import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, NoReturn, Optional
+from typing import Annotated, BinaryIO, NoReturn, Optional
 
 import typer
 
+from . import outfile
 from .config import ConfigError, parse_set
 from .errors import BAD_INPUT, QnashError
 from .wire import Mode  # noqa: F401  (a mode travels in the config reply: its home is the wire)
@@ -72,28 +74,58 @@ def check_out(cmd: str, out: Path, source: Path, force: bool, flag: str = "--out
               source_is: str = "the config", what: str = "the recording",
               example: str = "run.mcap") -> None:
     """A file a command will write, checked before anything runs: not its source (the config,
-    or the recording read), not a directory or device, not an existing file unless --force,
-    and in a folder we can write."""
-    if out.exists() or out.is_symlink():
-        if out.resolve() == source.resolve():
-            fail(f"qnash {cmd}: {flag} {out} is {source_is} itself; give {what} another name")
-        if out.is_dir():
-            fail(f"qnash {cmd}: {flag} {out} is a directory; give a file name, e.g. "
-                 f"{out}/{example}")
-        if not out.is_file():
-            fail(f"qnash {cmd}: {flag} {out} is not a regular file")
+    or the recording read), not a directory or device, not an existing file unless --force
+    (nor one another qnash process is writing), and in a folder we can write. Only a check:
+    a command that writes `out` itself takes it with `take_out`; one that writes OUT.part
+    first takes that (qnash.outfile.whole_file)."""
+    if _refuse(cmd, out, source, flag, source_is, what, example):
+        if outfile.busy(out):
+            fail(f"qnash {cmd}: {flag} {outfile.busy_line(out)}")
         if not force:
             fail(f"qnash {cmd}: {flag} {out} exists; pass --force to overwrite it, or another "
                  f"{flag}")
         if not os.access(out, os.W_OK):
             fail(f"qnash {cmd}: {flag} {out}: not writable")
         return
-    try:  # the one true test (root passes os.access checks that /proc then refuses)
+    try:  # the one true test (root passes os.access checks that /proc then refuses), on a
+        # name of its own: another command checking the same `out` meanwhile is no conflict
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.open("xb").close()
-        out.unlink()
+        fd, probe = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".probe")
+        os.close(fd)
+        os.unlink(probe)
     except OSError as e:
         fail(f"qnash {cmd}: {flag} {out}: cannot write it ({e.strerror or e})")
+
+
+def take_out(cmd: str, out: Path, source: Path, force: bool, flag: str = "--out",
+             source_is: str = "the config", what: str = "the recording",
+             example: str = "run.mcap") -> BinaryIO:
+    """check_out's checks, and `out` taken in the same step as refusing an existing one
+    (qnash.outfile.keep): two commands started at once with the same `out` cannot both
+    write it; the second is refused in one line, exit code 2. Kept for the writer's
+    qnash.outfile.take(out) (the Recorder's); the command ends with outfile.let_go(out)."""
+    _refuse(cmd, out, source, flag, source_is, what, example)
+    try:
+        return outfile.keep(out, force)
+    except outfile.OutFileError as e:
+        fail(f"qnash {cmd}: {flag} {e}")
+    except OSError as e:
+        fail(f"qnash {cmd}: {flag} {out}: cannot write it ({e.strerror or e})")
+
+
+def _refuse(cmd: str, out: Path, source: Path, flag: str, source_is: str, what: str,
+            example: str) -> bool:
+    """Whether out exists; fail when it is the source itself, a directory or not a file."""
+    if not (out.exists() or out.is_symlink()):
+        return False
+    if out.resolve() == source.resolve():
+        fail(f"qnash {cmd}: {flag} {out} is {source_is} itself; give {what} another name")
+    if out.is_dir():
+        fail(f"qnash {cmd}: {flag} {out} is a directory; give a file name, e.g. "
+             f"{out}/{example}")
+    if not out.is_file():
+        fail(f"qnash {cmd}: {flag} {out} is not a regular file")
+    return True
 
 
 # -- options shared by qnash.cli and qnash.cli_trace

@@ -27,6 +27,7 @@ from .cli_common import (
     fail,
 )
 from .interrupts import interrupt
+from .outfile import OutFileError
 
 McapArg = Annotated[Path, typer.Argument(
     metavar="FILE", help="A recording written by `qnash up` or `qnash coordinator`.",
@@ -277,7 +278,9 @@ def export(
     rounds = _or_fail("export", lambda: trace.rounds, file)
     with Progress("export", rounds, min_total=5000) as bar:  # ~20 k messages a second
         try:
-            res = _or_fail("export", lambda: write(trace, out, bar.update), file)
+            res = _or_fail("export", lambda: write(trace, out, bar.update, force), file)
+        except OutFileError as e:  # another export of OUT runs, or finished meanwhile
+            fail(f"qnash export: --foxglove {e}")
         except OSError as e:  # export.whole_file left no OUT.part, and any OUT as it was
             fail(f"qnash export: --foxglove {out}: {e.strerror or e}")
     if json:
@@ -290,6 +293,7 @@ def recover(
     file: McapArg,
     o: Annotated[Path, typer.Option("-o", "--out", help="The valid MCAP to write.",
                                     show_default=False, metavar="OUT.mcap")],
+    force: Annotated[bool, typer.Option("--force", help="Overwrite an existing OUT.mcap.")] = False,
     json: JsonOpt = False,
 ) -> None:
     """Rewrite FILE, whose writer was killed (no footer), into a valid MCAP holding every
@@ -298,8 +302,13 @@ def recover(
     cost is one line, and the exit code is then 1."""
     from qnash.traces.recover import recover as rewrite
 
+    if o.resolve() != file.resolve():  # (that one is recover's own to say)
+        check_out("recover", o, file, force, "-o", "FILE", "the recovered copy",
+                  "recovered.mcap")
     try:
-        res = rewrite(file, o)
+        res = rewrite(file, o, force)
+    except OutFileError as e:  # another recover of OUT runs, or finished meanwhile
+        fail(f"qnash recover: -o {e}")
     except ValueError as e:  # TraceError included
         fail(f"qnash recover: {e}")
     except OSError as e:

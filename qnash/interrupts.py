@@ -10,18 +10,15 @@ arrives meanwhile is kept, and raised as KeyboardInterrupt when the writer lets 
 Only a counter and a flag: a handler that took a lock could deadlock on the one the main
 thread holds where the signal found it.
 
-A file made from another (an export, a recovered copy) is written as `whole_file`: it
-appears under its name only once finished, and an error or a Ctrl-C leaves no trace of it.
+A file made from another (an export, a recovered copy) is written as
+`qnash.outfile.whole_file`: it appears under its name only once finished, and an error or a
+Ctrl-C leaves no trace of it.
 """
 
 from __future__ import annotations
 
 import signal
 import threading
-from collections.abc import Iterator
-from contextlib import contextmanager
-from pathlib import Path
-from typing import IO
 
 
 class _Held:
@@ -62,18 +59,3 @@ def install() -> None:
         if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:  # nohup's, a shell's `&`
             signal.signal(signal.SIGINT, interrupt)
         signal.signal(signal.SIGTERM, interrupt)
-
-
-@contextmanager
-def whole_file(path: Path) -> Iterator[IO[bytes]]:
-    """`path` opened for writing as PATH.part, renamed to `path` when the block ends well;
-    removed when anything (an error, Ctrl-C) ends it: a file under `path` is always whole,
-    and one that was there before stays until the new one is."""
-    part = path.with_name(path.name + ".part")
-    try:
-        with open(part, "wb") as f:
-            yield f
-        part.replace(path)
-    except BaseException:
-        part.unlink(missing_ok=True)
-        raise

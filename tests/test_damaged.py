@@ -33,7 +33,8 @@ pytestmark = pytest.mark.slow
 
 COMMANDS = {"info": lambda out: ["info"], "verify": lambda out: ["replay", "--verify"],
             "report": lambda out: ["report", "--out", out / "report"],
-            "recover": lambda out: ["recover", "-o", out / "recovered.mcap"]}
+            # (--force: each command runs again on the same out, for every file a test makes)
+            "recover": lambda out: ["recover", "-o", out / "recovered.mcap", "--force"]}
 TIMEOUT = 60  # s: every answer comes well within it; more is a hang
 
 
@@ -198,7 +199,7 @@ def test_one_byte_flipped_in_the_summary_or_the_footer(short, tmp_path):
         p = flipped(short, at, tmp_path / f"summary{at}.mcap")
         each(p, tmp_path, {"info": {2}, "verify": {2}, "report": {2}, "recover": {0}},
              {c: "damaged at byte" for c in ("info", "verify", "report")})
-        assert cli_json("recover", p, "-o", tmp_path / "r.mcap")["lost"] is None
+        assert cli_json("recover", p, "-o", tmp_path / "r.mcap", "--force")["lost"] is None
 
 
 def test_one_byte_flipped_in_a_metadata_record(short, tmp_path):

@@ -286,7 +286,7 @@ def test_the_separate_reading_exports_its_wider_messages(tmp_path):
 def test_an_export_stopped_midway_leaves_no_half_file(lockstep, tmp_path):
     """A malformed message past the first chunk ends the export with one line; no OUT and no
     OUT.part are left, and an OUT that was there (--force) stays as it was. (Ctrl-C takes
-    the same path: qnash.interrupts.whole_file.)"""
+    the same path: qnash.outfile.whole_file.)"""
     from qnash.traces.recover import rewrite
 
     _, src, out, _ = lockstep

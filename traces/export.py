@@ -29,7 +29,7 @@ from mcap.writer import CompressionType, Writer
 from qnash import wire
 from qnash.config import Config
 from qnash.coordinator.summary import error
-from qnash.interrupts import whole_file
+from qnash.outfile import whole_file
 from qnash.recording import DRAFT
 
 from .trace import Msg, Trace, TraceError
@@ -179,8 +179,10 @@ def not_an_export(trace: Trace) -> None:
                          f"{m.get('source', 'a recording')}, not a recording: use that")
 
 
-def export(trace: Trace, out: Path, progress: Callable[[int], None] | None = None) -> dict:
-    """Write the Foxglove view of `trace` into `out`: {"messages", "channels", "time", ...}."""
+def export(trace: Trace, out: Path, progress: Callable[[int], None] | None = None,
+           force: bool = True) -> dict:
+    """Write the Foxglove view of `trace` into `out`: {"messages", "channels", "time", ...};
+    without force, not over an `out` that another writer finished meanwhile."""
     not_an_export(trace)
     trace.check()
     cfg, rounds, run = trace.config, trace.rounds, trace.run
@@ -195,7 +197,7 @@ def export(trace: Trace, out: Path, progress: Callable[[int], None] | None = Non
 
     last_ns = 0  # the time of the latest message before this one (for drops and the stop)
     done = told = skipped = 0
-    with whole_file(out) as f:  # an error or Ctrl-C midway leaves no half export
+    with whole_file(out, force) as f:  # an error or Ctrl-C midway leaves no half export
         o = _Out(f, at(WINDOW) if lockstep else WINDOW * 10**9)
         for name, meta in sorted(trace.metadata.items()):
             o.w.add_metadata(name, meta)

@@ -30,7 +30,7 @@ from mcap.records import (
 from mcap.writer import CompressionType, Writer
 
 from qnash import wire
-from qnash.interrupts import whole_file
+from qnash.outfile import whole_file
 
 from .trace import MAGIC, Damage, TraceError, held, magic, read_records, read_summary, topic_kind
 
@@ -41,7 +41,7 @@ MetadataFn = Callable[[str, dict], dict | None]
 
 
 def rewrite(src: Path, dst: Path, message: MessageFn | None = None,
-            metadata: MetadataFn | None = None) -> dict:
+            metadata: MetadataFn | None = None, force: bool = True) -> dict:
     """Copy every whole record of src into a new MCAP at dst, skipping what does not read;
     returns what was copied, what was skipped and, in one line, what that lost (None: nothing)."""
     finished = magic(src) == MAGIC  # one-line TraceError if src is not an MCAP at all
@@ -64,7 +64,7 @@ def rewrite(src: Path, dst: Path, message: MessageFn | None = None,
     after: dict[int, int] = {}  # messages the index records after a skip name, by skip
     read = orphans = 0  # messages read on a known channel, and on none
     # dst appears only when whole (and an error or Ctrl-C midway leaves nothing)
-    with open(src, "rb") as f, whole_file(Path(dst)) as g:
+    with open(src, "rb") as f, whole_file(Path(dst), force) as g:
         w = Writer(g, compression=CompressionType.ZSTD)
         started, seen, pending = False, 0, None
 
@@ -191,8 +191,9 @@ def describe(src, res: dict) -> dict:
     return {"lost": f"{src}: {what} ({'; '.join(parts)}), {cost}", "note": None}
 
 
-def recover(src: Path, dst: Path) -> dict:
-    """Everything that was flushed, as a valid file; `complete` says whether src was whole."""
+def recover(src: Path, dst: Path, force: bool = True) -> dict:
+    """Everything that was flushed, as a valid file; `complete` says whether src had its
+    footer. Without force, not over a `dst` that another writer finished meanwhile."""
     if Path(src).resolve() == Path(dst).resolve():
         raise ValueError(f"-o {dst}: would overwrite the recording being read")
-    return rewrite(src, dst)
+    return rewrite(src, dst, force=force)
