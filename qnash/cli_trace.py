@@ -319,9 +319,12 @@ def recover(
         output.emit_json(res)
     else:
         last = res["last_round"]
+        # complete: it had its footer; whole: and nothing in it had to be skipped or rebuilt
+        whole = (res["complete"] and not res["skipped"] and not res["summary_damaged"]
+                 and res["lost"] is None and res["note"] is None)
         print(f"recovered {res['messages']} messages on {res['channels']} channels"
               + (f", rounds 0..{last}" if last is not None else "")
-              + (" (the source was already complete)" if res["complete"] else "") + f" -> {o}")
+              + (" (the source was already complete)" if whole else "") + f" -> {o}")
     if res["lost"]:  # damaged parts skipped: what is in OUT is all there is
         fail(f"qnash recover: {res['lost']}", 1)
     if res["note"]:

@@ -302,6 +302,23 @@ def test_recover_of_a_wrong_length_that_costs_nothing(long, tmp_path):
     assert p.returncode == 1 and "damaged at byte" in p.stderr
 
 
+def test_recover_never_calls_a_file_it_repaired_already_complete(long, tmp_path):
+    """A finished file (footer and all) that recover had to repair: a damaged chunk skipped,
+    a wrong length read past, a damaged summary rebuilt. It was not "already complete"."""
+    start, length, _ = first_chunk(long)
+    longer = bytearray(long.read_bytes())
+    longer[start + 1:start + 9] = (length - 9 + 5).to_bytes(8, "little")
+    (tmp_path / "longer.mcap").write_bytes(longer)
+    size = long.stat().st_size
+    for bad in (flipped(long, start + length // 2, tmp_path / "chunk.mcap"),
+                tmp_path / "longer.mcap",
+                flipped(long, size - 300, tmp_path / "summary.mcap")):
+        out = tmp_path / f"{bad.stem}.recovered.mcap"
+        rc, stdout, lines = answer(["recover", bad, "-o", out], tmp_path)
+        assert rc in (0, 1) and lines, (bad.name, rc, lines)  # what it did is said
+        assert stdout.startswith("recovered ") and "already complete" not in stdout, stdout
+
+
 # -- any mutation of a real recording, through the three commands in-process
 
 def inproc(*args) -> tuple[object, str, str]:
