@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import re
 import shlex
+import stat
 import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 import tomli_w
@@ -59,6 +61,9 @@ THETA0 = (1e-9, 1e9)  # theta(0): theta Q stays below 1e9 * 2^31 a round
 GAMMA1_MIN = 1e-6  # gamma1 in [1e-6, 1)
 MAX_R = 2**31 - 1  # q_R's levels are exact floats and int64s, +-R fits every wire integer
 MAX_SEED = 2**63 - 1  # numpy's default_rng takes any integer >= 0; TOML's are int64
+MAX_CONFIG = 1 << 20  # bytes (UTF-8) of a config's TOML, --set included: what is served and
+# recorded, and all that a recording's reader takes (traces/trace.py) -- so one that runs
+# is one whose recording reads back
 
 
 @dataclass(frozen=True)
@@ -105,10 +110,22 @@ def load(path: str | Path, sets: Sequence[str | Override] = ()) -> Config:
     is relative to the file's folder."""
     p = Path(path)
     try:
-        text = p.read_text()
+        with open(p) as f:
+            text = f.read(MAX_CONFIG + 1)  # no more than that is read: a config is not larger
+            st = os.fstat(f.fileno())
     except OSError as e:
         raise ConfigError(f"{path}: cannot read ({e.strerror})") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not a text file ({e.reason} at byte {e.start})") from None
+    if len(text) > MAX_CONFIG:  # characters: at least as many bytes
+        _too_large(str(path), st.st_size if stat.S_ISREG(st.st_mode) else None)
     return parse(text, str(path), sets, base=p.resolve().parent)
+
+
+def _too_large(where: str, size: int | None, sets: str = "") -> NoReturn:
+    big = "more than 1 MiB" if size is None else f"{size:,} bytes"  # (None: a pipe's, say)
+    raise ConfigError(f"{where}: {big} of TOML{sets}: a config is at most 1 MiB "
+                      f"({MAX_CONFIG:,} bytes)")
 
 
 def parse(text: str, where: str = "config", sets: Sequence[str | Override] = (),
@@ -124,6 +141,8 @@ def parse(text: str, where: str = "config", sets: Sequence[str | Override] = (),
     default the current directory. elsewhere: base was named by another host or a
     container (a served config, a recording): where it holds no such file, the same file
     is looked for under the current folder (players.gamemodule.find; the digest decides)."""
+    if len(text) > MAX_CONFIG or len(text.encode()) > MAX_CONFIG:
+        _too_large(where, len(text.encode()))
     raw = _toml(text, where)
     folder = Path.cwd() if base is None else Path(base)
     if not sets:
@@ -132,6 +151,8 @@ def parse(text: str, where: str = "config", sets: Sequence[str | Override] = (),
     effective = (f"# {_printable(where)} with "
                  f"{' '.join(f'--set {_quoted(o.given)}' for o in overrides)}\n"
                  + tomli_w.dumps(apply(raw, overrides, where)))
+    if len(effective.encode()) > MAX_CONFIG:  # what would be served and recorded
+        _too_large(where, len(effective.encode()), " with its --set overrides")
     given = {o.path[:2]: o.given for o in overrides}
     return _config(_toml(effective, where), where, effective, given, folder, elsewhere)
 

@@ -387,3 +387,90 @@ def test_a_diverging_emulation_stops_in_one_line_as_simulate_does(tmp_path):
     assert said, r.stderr
     assert re.search(rf"qnash up: player({'|'.join(said)}) exited with code 2; every process "
                      r"stopped", r.stderr), r.stderr
+
+
+# -- a config's size: one limit (qnash.config.MAX_CONFIG) where a config is read and where a
+# recording is: a config that runs is one whose recording every trace tool reads back
+
+MIB = 1 << 20
+
+
+def padded(tmp_path, size: int, name: str) -> "Path":  # noqa: F821
+    """paper-nodos.toml grown to exactly `size` bytes by a comment (rounds: 300)."""
+    text = (CONFIGS / "paper-nodos.toml").read_text().replace("rounds = 20000 ", "rounds = 300   ")
+    head = "# " + "x" * (size - len(text.encode()) - 3) + "\n"
+    p = tmp_path / name
+    p.write_text(head + text)
+    assert p.stat().st_size == size
+    return p
+
+
+@pytest.mark.slow
+def test_a_config_over_1_mib_is_one_line_in_every_command(tmp_path):
+    """Before, such a config ran and recorded, then every trace tool refused the file
+    ("more than any config (at most 1 MiB): altered?")."""
+    from tests.conftest import one_line_exit_2
+
+    big = padded(tmp_path, MIB + 1, "big.toml")
+    out = tmp_path / "big.mcap"
+    for cmd in (["simulate", big], ["simulate", big, "--out", out], ["design", big],
+                ["schedule", big], ["up", big, "--out", out]):
+        line = one_line_exit_2(run_cli(*cmd, timeout=120), str(big), "1,048,577 bytes",
+                               "at most 1 MiB")
+        assert line.startswith("qnash: config error: "), line
+        assert not out.exists()
+    one_line_exit_2(run_cli("simulate", big, "--set", "run.rounds=10"), "1,048,577 bytes")
+
+
+def test_the_effective_config_of_overrides_is_held_to_the_same_limit():
+    """With --set (or a sweep's point) what is served and recorded is the effective config:
+    it is held to the limit too (in process: one argument of a command line is at most
+    128 KiB here)."""
+    from qnash.config import MAX_CONFIG, Override
+
+    text = (CONFIGS / "paper-nodos.toml").read_text()
+    many = [[0.5 + q, 0.25] for q in range(60000)]
+    given = f"dos.intervals={many}"
+    with pytest.raises(ConfigError, match=r"^x\.toml: [\d,]+ bytes of TOML with its --set "
+                       r"overrides: a config is at most 1 MiB \(1,048,576 bytes\)$"):
+        parse(text, "x.toml", ["dos.kind=intervals", Override(("dos", "intervals"), many, given)])
+    few = many[:1000]
+    cfg = parse(text, "x.toml", ["dos.kind=intervals",
+                                 Override(("dos", "intervals"), few, f"dos.intervals={few}")])
+    assert len(cfg.text.encode()) < MAX_CONFIG and len(cfg.schedule.intervals()) == 1000
+
+
+@pytest.mark.slow
+def test_a_config_just_under_1_mib_records_and_reads_back(tmp_path):
+    from tests.emulation import verify
+
+    cfg = padded(tmp_path, MIB, "just.toml")
+    out = tmp_path / "just.mcap"
+    p = run_cli("simulate", cfg, "--out", out, timeout=300)
+    assert p.returncode == 0, p.stderr
+    info = run_cli("info", out)
+    assert info.returncode == 0 and info.stdout.splitlines()[0].endswith("(complete)"), info
+    v = verify(out)
+    assert v.returncode == 0 and v.stdout.startswith("verified 300 rounds"), v.stdout + v.stderr
+
+
+@pytest.mark.slow
+def test_a_million_dos_intervals_record_and_read_back(tmp_path):
+    """A small config can make the most intervals a schedule may have (10^6, here random
+    ones with full-precision floats): some 40 MB of qnash.dos metadata, which `info` and
+    `replay --verify` read back."""
+    from tests.emulation import verify
+
+    text = (CONFIGS / "paper-nodos.toml").read_text().replace(
+        'kind = "none"', 'kind = "random"\ntransitions = 1000000\nduration_s = 9000000000.0\n'
+        'horizon_s = 10000000000.0\nseed = 7').replace("rounds = 20000 ", "rounds = 300   ")
+    cfg = tmp_path / "many.toml"
+    cfg.write_text(text)
+    out = tmp_path / "many.mcap"
+    p = run_cli("simulate", cfg, "--out", out, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert out.stat().st_size > 30e6  # the intervals are there
+    info = run_cli("info", out, timeout=600)
+    assert info.returncode == 0 and info.stdout.splitlines()[0].endswith("(complete)"), info
+    v = verify(out)
+    assert v.returncode == 0 and v.stdout.startswith("verified 300 rounds"), v.stdout + v.stderr

@@ -51,14 +51,13 @@ from mcap.stream_reader import breakup_chunk, get_chunk_data_stream
 from mcap.summary import Summary
 
 from qnash import wire
-from qnash.config import Config, ConfigError, game_origin, parse
+from qnash.config import MAX_CONFIG, Config, ConfigError, game_origin, parse
 from qnash.errors import BAD_INPUT, QnashError
 from qnash.recording import CONFIG, DOS, REPAIR, SUMMARY  # noqa: F401  (readers import them here)
 from qnash.wire import topic_kind  # noqa: F401  (the one parser of keys; recover's too)
 
 MAGIC = b"\x89MCAP0\r\n"
 KINDS = ("tick", "tx", "rx", "round", "state")
-MAX_CONFIG = 1 << 20  # bytes of TOML: a config is a few kB; a larger one is not parsed
 
 
 class TraceError(QnashError, ValueError, exit_code=BAD_INPUT):
