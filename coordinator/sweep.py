@@ -23,9 +23,19 @@ from decimal import Decimal, InvalidOperation
 from pathlib import Path
 from typing import Any
 
-from qnash.config import Config, ConfigError, Diverged, Override, game_origin, parse, parse_set
+from qnash.config import (
+    Config,
+    ConfigError,
+    Diverged,
+    EndedOnLoad,
+    Override,
+    game_origin,
+    parse,
+    parse_set,
+)
+from qnash.errors import QnashError
 from qnash.outfile import take
-from qnash.players.game import GameError
+from qnash.players.game import GameEnded, GameError
 
 # the summary fields of a row, in order (wall_s and rounds_per_s are left out: timings)
 SUMMARY = ("rounds", "successful_rounds", "error_final", "x_final", "x_star", "theta_final",
@@ -36,6 +46,10 @@ SCHEDULE = ("jammed_rounds", "transitions", "resilience", "within_bound")
 
 class SweepError(ConfigError):
     """A bad --grid, --zip or --seeds: one line, exit 2."""
+
+
+class WorkerDied(QnashError, RuntimeError):
+    """A local worker process ended while it ran a point: the sweep stops (exit code 1)."""
 
 
 @dataclass(frozen=True)
@@ -157,6 +171,8 @@ def run(task: Task) -> dict[str, Any]:
         sets.append(Override(("dos", "seed"), task.seed, f"dos.seed={task.seed}"))
     try:
         cfg = parse(task.text, task.where, sets, base=task.folder)
+    except EndedOnLoad:
+        raise  # the game tried to end the process: the sweep stops (the CLI's one line)
     except ConfigError as e:
         return {**row, "error": str(e)}
     rounds = task.rounds or cfg.rounds
@@ -169,6 +185,8 @@ def run(task: Task) -> dict[str, Any]:
             res = simulate(cfg, rounds)
     except Diverged as e:
         return {**row, "rounds": rounds, "error_final": math.inf, "diverged": str(e)}
+    except GameEnded:
+        raise  # the game tried to end the process: the sweep stops (the CLI's one line)
     except GameError as e:  # a python game's gradient failed: the point's config is bad
         return {**row, "error": str(e)}
     row.update({k: res[k] for k in SUMMARY})
@@ -201,8 +219,22 @@ def local(ts: Sequence[Task], workers: int) -> Iterator[dict[str, Any]]:
         yield from map(run, ts)
         return
     pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_quiet)
+    procs = list(pool._pool)  # its workers, to watch (the pool's own list)
     try:
-        yield from pool.imap_unordered(run, ts)
+        rows = pool.imap_unordered(run, ts)
+        while True:
+            try:
+                yield rows.next(timeout=0.5)
+            except StopIteration:
+                break
+            except multiprocessing.TimeoutError:
+                # a worker that died (killed; a game's code that ended it some way trapping
+                # cannot see) leaves its point undone: the pool would wait for it forever
+                dead = next((p for p in procs if p.exitcode is not None), None)
+                if dead is not None:
+                    raise WorkerDied(f"a worker process ended (exit code {dead.exitcode}) "
+                                     "while it ran a point; stopped the sweep (a python "
+                                     "game that ends its process?)") from None
         pool.close()
     except BaseException:
         pool.terminate()

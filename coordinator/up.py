@@ -20,7 +20,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from qnash.errors import QnashError
+from qnash.errors import BAD_INPUT, QnashError
 
 _libc = ctypes.CDLL(None, use_errno=True)
 PR_SET_PDEATHSIG = 1
@@ -28,6 +28,9 @@ PR_SET_PDEATHSIG = 1
 
 class UpError(QnashError, RuntimeError):
     pass
+
+
+EARLY_S = 10.0  # s the coordinator has to exit after a process left before the run's end
 
 
 def free_port(prefer: int = 0) -> int:
@@ -163,7 +166,11 @@ class Up:
         return p.returncode
 
     def wait(self) -> str | None:
-        """Until the coordinator exits; the name of a process that failed first, if any."""
+        """Until the coordinator exits; the name of a process that failed first, if any: one
+        that exited with an error, or with 0 before the run ended (before the coordinator
+        wrote its summary, which it does before it tells anyone to stop) and the
+        coordinator still running EARLY_S later (it stops everyone when it fails, and exits)."""
+        early: dict[str, float] = {}  # exited 0 before the summary: when it was seen
         while self.poll("coordinator") is None:
             if (code := self.poll("router")) is not None:
                 # the router holds no state: a new one on the same endpoint, and every
@@ -172,7 +179,15 @@ class Up:
                 print(f"qnash up: the router exited (code {code}); restarted it, pid "
                       f"{self.procs['router'].pid}", file=sys.stderr, flush=True)
             for name in self.procs:
-                if name not in ("coordinator", "router") and self.poll(name) not in (None, 0):
+                if name in ("coordinator", "router"):
+                    continue
+                code = self.poll(name)
+                if code not in (None, 0):
+                    return name
+                if code == 0 and name not in early and self.summary() is None:
+                    early[name] = time.monotonic()
+                if (name in early and time.monotonic() - early[name] > EARLY_S
+                        and self.summary() is None):
                     return name
             time.sleep(0.05)
         # the coordinator said stop: the others exit by themselves
@@ -226,8 +241,12 @@ def up(config: Path, n: int, mode: str, rounds: int | None, out: Path, run: str 
         u.cleanup()
         signal.signal(signal.SIGTERM, previous)
     codes = u.exit_codes()
-    if failed:
-        return 1, None, f"{failed} exited with code {codes[failed]}; every process stopped"
+    if failed:  # 2 (bad input: its own line said why, e.g. its python game's) is up's code too
+        code = codes[failed]
+        return (2 if code == BAD_INPUT else 1), None, (
+            f"{failed} exited with code {code}"
+            + (" before the run ended (its python game's code ended it?)" if code == 0 else "")
+            + "; every process stopped")
     if res is None:
         return codes["coordinator"] or 1, None, (f"the coordinator exited with code "
                                                  f"{codes['coordinator']} and no summary")

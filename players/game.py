@@ -13,6 +13,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from qnash.errors import BAD_INPUT, QnashError, said
 
+from . import gamemodule
+
 
 @dataclass(frozen=True)
 class Game:
@@ -62,6 +64,12 @@ class GameError(QnashError, ValueError, exit_code=BAD_INPUT):
     """A python game's gradient failed (raised, or returned what is not a finite float):
     one line naming the player and the round, exit code 2 (the run is a pure function of
     the config: it would fail again)."""
+
+
+class GameEnded(GameError):
+    """A python game's gradient tried to end its process (sys.exit, os._exit, a
+    KeyboardInterrupt of its own: players.gamemodule.ending): a failed run, said as a
+    GameError is; a sweep stops at it rather than taking it as one point's failure."""
 
 
 # x*: Newton on P(x) = 0 (central-difference Jacobian, halving the step until ||P|| drops),
@@ -134,6 +142,7 @@ class PythonGame:
         the player (1-based, as everywhere but in the user's function) and the round k."""
         out = np.empty(len(ids)) if out is None else out
         p = 0
+        gamemodule.running(True)  # the user's code: it must not end the process
         try:
             if self._fb is not None:
                 out[:] = self._batch(ids, Z)
@@ -142,7 +151,7 @@ class PythonGame:
                 for p, i in enumerate(ids.tolist()):
                     out[p] = f(i, Z[p], **self.params)
         except GameError as e:
-            raise GameError(f"{self._where(k)}{e}") from None
+            raise type(e)(f"{self._where(k)}{e}") from None
         except Exception as e:  # the user's code: any exception is the game's failure
             if self._fb is not None:  # which row: each alone, in order (the first that fails)
                 p = next((q for q in range(len(ids))
@@ -152,6 +161,18 @@ class PythonGame:
             raise GameError(f"{self._where(k)}the gradient of player {int(ids[p]) + 1} "
                             f"({self.source}) raised {type(e).__name__}: {said(e)}"
                             f"{hint}") from None
+        except BaseException as e:  # SystemExit, os._exit trapped, its own KeyboardInterrupt
+            what = gamemodule.ending(e)
+            if what is None:
+                raise  # the user's Ctrl-C
+            if self._fb is not None:
+                p = next((q for q in range(len(ids))
+                          if not self._works(ids[q:q + 1], Z[q:q + 1])), 0)
+            raise GameEnded(f"{self._where(k)}the gradient of player {int(ids[p]) + 1} "
+                            f"({self.source}) tried to end the process ({what}); a "
+                            "gradient must return a float") from None
+        finally:
+            gamemodule.running(False)
         bad = ~np.isfinite(out)
         if bad.any():
             p = int(np.flatnonzero(bad)[0])
@@ -220,11 +241,19 @@ class PythonGame:
             Z = np.tile(z, (self._n, 1))
             b = self.gradients(self._all, Z)
             for i in range(self._n):
+                gamemodule.running(True)
                 try:
                     g = float(self._f(i, Z[i].copy(), **self.params))
                 except Exception as e:
                     raise GameError(f"the gradient of player {i + 1} ({self.source}) raised "
                                     f"{type(e).__name__}: {said(e)}") from None
+                except BaseException as e:
+                    if (what := gamemodule.ending(e)) is None:
+                        raise  # the user's Ctrl-C
+                    raise GameEnded(f"the gradient of player {i + 1} ({self.source}) tried "
+                                    f"to end the process ({what})") from None
+                finally:
+                    gamemodule.running(False)
                 if not abs(g - b[i]) <= 1e-9 * (1 + abs(g)):
                     raise GameError(f"gradient_batch disagrees with gradient for player {i + 1} "
                                     f"at x = {_vec(z)}: {b[i]!r} against {g!r} ({self.source})")
@@ -259,10 +288,15 @@ class PythonGame:
         return g
 
     def _works(self, ids: NDArray[np.int64], Z: NDArray[np.float64]) -> bool:
-        """Whether the batch function returns on these rows (rather than raising)."""
+        """Whether the batch function returns on these rows (rather than raising or ending
+        the process)."""
         try:
             self._batch(ids, Z)
         except Exception:
+            return False
+        except BaseException as e:
+            if gamemodule.ending(e) is None:
+                raise  # the user's Ctrl-C
             return False
         return True
 

@@ -7,10 +7,14 @@ from __future__ import annotations
 import hashlib
 import importlib
 import importlib.util
+import os
+import posix
 import sys
+import threading
 from pathlib import Path
 from types import ModuleType
 
+from qnash import interrupts
 from qnash.errors import said
 
 _LOADED: dict[tuple[str, str], ModuleType] = {}  # (file, digest) -> module: each executed once
@@ -18,6 +22,59 @@ _LOADED: dict[tuple[str, str], ModuleType] = {}  # (file, digest) -> module: eac
 
 class ModuleLoadError(ValueError):
     """The module cannot be found or imported: str() is one line (the config says which key)."""
+
+
+# -- a game's code must not end its process
+#
+# A gradient (or a module, on import) that calls sys.exit, os._exit or raises
+# KeyboardInterrupt ended whatever ran it: `simulate` exited 0 printing nothing, a sweep's
+# worker vanished (the pool waited for it forever), a player exited 0 and its run waited for
+# it. Its code runs between `running(True)` and `running(False)` on its thread; SystemExit
+# and a KeyboardInterrupt that no signal raised (interrupts.signals) are caught there, and
+# os._exit (posix._exit, the same function) is replaced, once a game is loaded, by one that
+# raises `Ended` on that thread (and exits as always on any other): `ending` says what the
+# game did, and the run fails in one line naming the player and the round.
+
+_EXIT = os._exit  # the real one
+_running: list[int | None] = [None]  # the thread running the game's code now, if any
+
+
+class Ended(BaseException):
+    """os._exit(code), called by the game's code: trapped (a BaseException, as SystemExit
+    is, so that the game's own `except Exception` does not take it)."""
+
+    def __init__(self, code: object) -> None:
+        super().__init__(code)
+        self.code = code
+
+
+def _exit(code: int) -> None:
+    if threading.get_ident() == _running[0]:
+        raise Ended(code)
+    _EXIT(code)
+
+
+def running(on: bool) -> None:
+    """The game's code runs (True) on this thread, or does no more (False)."""
+    _running[0] = threading.get_ident() if on else None
+
+
+def ending(e: BaseException) -> str | None:
+    """What the game's code did to end its process, if e is that (e raised from its code):
+    "sys.exit(0)", "os._exit(3)", "KeyboardInterrupt"; None for anything else, a Ctrl-C of
+    the user's (a signal came) included."""
+    if isinstance(e, Ended):
+        return f"os._exit({e.code!r})"
+    if isinstance(e, SystemExit):
+        return f"sys.exit({'' if e.code is None else repr(e.code)})"
+    if isinstance(e, KeyboardInterrupt) and not interrupts.signals:
+        return "KeyboardInterrupt"
+    return None
+
+
+def _trap() -> None:
+    os._exit = _exit  # type: ignore[assignment]  # (a module's `from os import _exit` too,
+    posix._exit = _exit  # type: ignore[assignment]  # as it is imported after this)
 
 
 def digest(source: bytes) -> str:
@@ -62,19 +119,34 @@ def load(module: str | None, path: str | None, base: Path,
                 raise ModuleLoadError(f"{file} is not a Python module")
             mod = importlib.util.module_from_spec(spec)
             sys.modules[name] = mod  # dataclasses and pickling look modules up by name
+            _trap()
+            running(True)
             try:
                 spec.loader.exec_module(mod)
-            except Exception as e:
+            except BaseException as e:
                 del sys.modules[name]
-                raise ModuleLoadError(f"importing {file} raised {type(e).__name__}: "
-                                      f"{said(e)}") from None
+                if not isinstance(e, Exception) and (what := ending(e)) is None:
+                    raise  # the user's Ctrl-C
+                raise ModuleLoadError(f"importing {file} " + (
+                    f"raised {type(e).__name__}: {said(e)}" if isinstance(e, Exception) else
+                    f"tried to end the process ({what}): a game's module must not")) from None
+            finally:
+                running(False)
             _LOADED[(str(file), d)] = mod
         return mod, str(file), d
     assert module is not None
+    _trap()
+    running(True)
     try:
         mod = importlib.import_module(module)
-    except Exception as e:
-        raise ModuleLoadError(f"cannot import {module!r} ({type(e).__name__}: {said(e)})") from None
+    except BaseException as e:
+        if not isinstance(e, Exception) and (what := ending(e)) is None:
+            raise  # the user's Ctrl-C
+        raise ModuleLoadError(f"cannot import {module!r} (" + (
+            f"{type(e).__name__}: {said(e)}" if isinstance(e, Exception) else
+            f"it tried to end the process: {what}") + ")") from None
+    finally:
+        running(False)
     src = getattr(mod, "__file__", None)
     if src is None:
         raise ModuleLoadError(f"{module!r} has no source file to take a digest of")

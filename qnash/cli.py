@@ -199,6 +199,7 @@ def sweep(config: ConfigArg,
     import time
 
     from qnash.coordinator import sweep as sw
+    from qnash.players.game import GameEnded
 
     from .progress import Progress
 
@@ -224,8 +225,10 @@ def sweep(config: ConfigArg,
         sys.stderr.write(f"qnash sweep: interrupted; the rows done so far are in {out}\n"
                          if out.exists() else "qnash sweep: interrupted before any run\n")
         raise typer.Exit(130) from None
-    except ConfigError as e:
+    except (ConfigError, GameEnded) as e:  # GameEnded: a game that ended its process
         fail(f"qnash sweep: {e}")
+    except sw.WorkerDied as e:
+        fail(f"qnash sweep: {e}", 1)
     finally:
         outfile.let_go(out)
     failed = [r for r in rows if r.get("error")]
@@ -586,6 +589,7 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def _main(argv: list[str] | None) -> None:
+    interrupts.count_ctrl_c()  # a KeyboardInterrupt no Ctrl-C raised is a python game's
     cmd = typer.main.get_command(app)
     try:
         rc = cmd.main(args=argv, prog_name="qnash", standalone_mode=False)

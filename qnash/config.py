@@ -22,7 +22,7 @@ from qnash.errors import BAD_INPUT, QnashError
 from qnash.jammer.budget import Budget, attacker, rounds_before
 from qnash.jammer.dos import Schedule
 from qnash.players import Algorithm, Game, Graph, gamemodule
-from qnash.players.game import GameError, PythonGame
+from qnash.players.game import GameEnded, GameError, PythonGame
 
 
 class ConfigError(QnashError, ValueError, exit_code=BAD_INPUT):
@@ -404,6 +404,11 @@ def _game(t: _Table, base: Path, elsewhere: bool = False) -> Game | PythonGame:
     return game
 
 
+class EndedOnLoad(ConfigError):
+    """A python game's gradient tried to end its process (players.game.GameEnded) while the
+    config was read (x*, mu, l): a config error, at which a sweep stops (not one point's)."""
+
+
 class GameModuleError(ConfigError):
     """A python game's module is missing here, cannot be imported, or is not the one the
     run's coordinator has (transport.fetch: a process refuses to start)."""
@@ -450,6 +455,8 @@ def _python_game(t: _Table, base: Path, elsewhere: bool = False) -> PythonGame:
     try:
         return PythonGame(n, x0, funcs[0], funcs[1], params, source,
                           {"base": str(base), "digest": dg}, box, **consts)
+    except GameEnded as e:
+        raise EndedOnLoad(t.err("gradient", str(e)).args[0]) from None
     except GameError as e:
         raise t.err("gradient", str(e)) from None
 

@@ -42,9 +42,15 @@ class _Held:
 
 held = _Held()
 
+# SIGINT and SIGTERM taken by a handler of ours in this process. A KeyboardInterrupt while
+# there was none is not the user's: a python game's code raised it (players.gamemodule).
+signals = 0
+
 
 def interrupt(signum, frame) -> None:
     """The handler: KeyboardInterrupt now, or when the write it arrived in is whole."""
+    global signals
+    signals += 1
     if held.depth:
         held.pending = True
         return
@@ -59,3 +65,18 @@ def install() -> None:
         if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:  # nohup's, a shell's `&`
             signal.signal(signal.SIGINT, interrupt)
         signal.signal(signal.SIGTERM, interrupt)
+
+
+def ctrl_c(signum, frame) -> None:
+    """SIGINT as Python's own handler takes it (KeyboardInterrupt), counted."""
+    global signals
+    signals += 1
+    raise KeyboardInterrupt
+
+
+def count_ctrl_c() -> None:
+    """`ctrl_c` for SIGINT where Python's own handler has it (from the main thread; any
+    other handler, an ignored SIGINT included, stays)."""
+    if (threading.current_thread() is threading.main_thread()
+            and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
+        signal.signal(signal.SIGINT, ctrl_c)

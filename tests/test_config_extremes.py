@@ -377,7 +377,7 @@ def test_a_diverging_emulation_stops_in_one_line_as_simulate_does(tmp_path):
     p = tmp_path / "d.toml"
     p.write_text(toml(doc))
     r = run_cli("up", p, "--out", tmp_path / "d.mcap", timeout=300)
-    assert r.returncode == 1, r.stderr
+    assert r.returncode == 2, r.stderr  # as simulate's: the player's bad input is up's
     assert "Traceback" not in r.stderr
     import re
 

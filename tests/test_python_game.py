@@ -28,7 +28,7 @@ from tests.conftest import CONFIGS, ROOT, one_line_exit_2, run_cli
 from tests.emulation import assert_same_result, assert_whole, start, stop, up
 from tests.test_reference import run as reference_run
 from tests.test_simrecord import assert_same_payloads
-from tests.test_terminal import assert_clean, at_terminal, qnash
+from tests.test_terminal import assert_clean, at_terminal, ctrl_c_at_terminal, qnash
 
 
 # -- independent costs f_i of the two shipped games, written from their docstrings ------------
@@ -394,9 +394,168 @@ def test_up_stops_on_a_failing_gradient_naming_the_player_and_round(failing, tmp
     state goes on the wire), `qnash up` stops the run, and the recording is not complete."""
     out = tmp_path / "x.mcap"
     r = run_cli("up", failing, "--out", out, timeout=300)
-    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr  # its player's code
     assert ("qnash: round 51: the gradient of player 3 (path g.py: gradient) returned nan"
             in r.stderr), r.stderr
     assert "player3 exited with code 2" in r.stderr
     info = run_cli("info", out)
     assert "complete)" not in info.stdout.splitlines()[0], info.stdout
+
+
+# -- a game whose code ends its process: a failed run, in one line, in every command ---------
+
+ENDING = """
+import os
+import sys
+import time
+
+
+def gradient(i, z, how="none", marker=""):
+    # player 3 ends its process while its action crosses (0.40, 0.41): at round 51
+    if i == 2 and 0.40 < z[i] < 0.41:
+        if how == "sys.exit":
+            sys.exit(0)
+        if how == "os._exit":
+            os._exit(0)
+        if how == "KeyboardInterrupt":
+            raise KeyboardInterrupt
+        if how == "libc._exit":  # beyond any trap: only who started the process can tell
+            import ctypes
+            ctypes.CDLL(None)._exit(0)
+        if how == "SIGKILL":
+            import signal
+            os.kill(os.getpid(), signal.SIGKILL)
+        if how == "sleep" and not os.path.exists(marker):  # slow, once: for a real Ctrl-C
+            open(marker, "w").close()
+            time.sleep(60)
+    return z[i] - 1.0
+"""
+
+ENDINGS = {"sys.exit": "sys.exit(0)", "os._exit": "os._exit(0)",
+           "KeyboardInterrupt": "KeyboardInterrupt"}
+
+
+@pytest.fixture
+def ending(tmp_path) -> Path:
+    (tmp_path / "g.py").write_text(ENDING)
+    (tmp_path / "bad.toml").write_text(FAILING_TOML.replace('params = { mode = "nan" }',
+                                                            'params = { how = "none" }'))
+    return tmp_path / "bad.toml"
+
+
+def ended(how: str) -> tuple[str, str]:
+    return ("round 51: the gradient of player 3 (path g.py: gradient) tried to end the "
+            f"process ({ENDINGS[how]})", "a gradient must return a float")
+
+
+@pytest.mark.parametrize("how", list(ENDINGS))
+def test_simulate_of_a_game_that_ends_its_process_is_a_failed_run(ending, tmp_path, how):
+    """Before: exit code 0 and nothing printed (sys.exit, os._exit), or "interrupted" (130)."""
+    r = run_cli("simulate", ending, "--set", f"game.params.how={how!r}", "--json", timeout=120)
+    one_line_exit_2(r, *ended(how))
+    assert r.stdout == ""
+    out = tmp_path / "x.mcap"
+    r = run_cli("simulate", ending, "--set", f"game.params.how={how!r}", "--out", out,
+                timeout=120)
+    one_line_exit_2(r, *ended(how))
+    info = run_cli("info", out)
+    assert "cut short" in info.stdout.splitlines()[0], info.stdout
+    # it holds round 51's messages: re-running it, the verifier meets the same end
+    one_line_exit_2(run_cli("replay", out, "--verify"), *ended(how))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("workers", [1, 2])
+@pytest.mark.parametrize("how", list(ENDINGS))
+def test_a_sweep_stops_at_a_game_that_ends_its_process(ending, tmp_path, how, workers):
+    """Before: --workers 1 exited 0 with a header-only CSV; --workers 2 hung (the pool waited
+    for the worker that was gone)."""
+    out = tmp_path / "rows.csv"
+    r = run_cli("sweep", ending, "--grid", f"game.params.how=\"none\",{how!r}",
+                "--workers", workers, "--out", out, timeout=120)
+    line = one_line_exit_2(r, *ended(how))
+    assert line.startswith("qnash sweep: round 51: "), line
+
+
+@pytest.mark.slow
+def test_a_sweep_whose_worker_dies_stops_in_one_line(ending, tmp_path):
+    """A worker killed (here by its own game, beyond any trap): the sweep says so and exits
+    1 at once, instead of waiting for the point forever."""
+    out = tmp_path / "rows.csv"
+    t0 = time.monotonic()
+    r = run_cli("sweep", ending, "--grid", 'game.params.how="none","SIGKILL"', "--workers", 2,
+                "--out", out, timeout=120)
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(
+        "qnash sweep: a worker process ended (exit code -9) while it ran a point"), r.stderr
+    assert time.monotonic() - t0 < 60
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["sys.exit", "os._exit"])
+def test_up_of_a_game_that_ends_its_process_fails_at_once(ending, tmp_path, how):
+    """Before: player 3 exited 0, `up` took no notice and its coordinator waited 60 s for
+    the player. Now the player says what its game did (one line, exit 2), `up` stops the
+    run at once with exit code 2, and the recording holds the rounds before, which verify."""
+    out = tmp_path / "x.mcap"
+    t0 = time.monotonic()
+    r = run_cli("up", ending, "--set", f"game.params.how={how!r}", "--out", out, timeout=300)
+    took = time.monotonic() - t0
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    said = [ln for ln in r.stderr.splitlines() if "tried to end the process" in ln]
+    assert said == ["qnash: " + "; ".join(ended(how))], r.stderr
+    assert r.stderr.strip().splitlines()[-1] == \
+        "qnash up: player3 exited with code 2; every process stopped", r.stderr
+    assert took < 45, f"{took:.0f} s: it waited for the player"
+    info = run_cli("info", out)
+    assert "complete)" not in info.stdout.splitlines()[0], info.stdout
+    v = run_cli("replay", out, "--verify")
+    assert v.returncode == 0 and "the run was cut short" in v.stdout, v.stdout + v.stderr
+
+
+@pytest.mark.slow
+def test_up_notices_a_player_that_exits_0_before_the_run_ends(ending, tmp_path):
+    """A game that ends its process beyond any trap (libc's _exit): the player exits 0 in
+    mid-run; `up` takes that for a failure within seconds instead of waiting for it."""
+    out = tmp_path / "x.mcap"
+    t0 = time.monotonic()
+    r = run_cli("up", ending, "--set", 'game.params.how="libc._exit"', "--out", out,
+                timeout=300)
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.strip().splitlines()[-1] == (
+        "qnash up: player3 exited with code 0 before the run ended (its python game's code "
+        "ended it?); every process stopped"), r.stderr
+    assert time.monotonic() - t0 < 45
+    v = run_cli("replay", out, "--verify")
+    assert v.returncode == 0 and "the run was cut short" in v.stdout, v.stdout + v.stderr
+
+
+@pytest.mark.slow
+def test_a_module_that_ends_its_process_on_import_is_one_line(tmp_path):
+    """`sys.exit(0)` at the top of the module: refused as the config is read, in every
+    command (before, simulate exited 0 printing nothing)."""
+    (tmp_path / "g.py").write_text("import sys\nsys.exit(0)\n" + ENDING)
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(FAILING_TOML.replace('params = { mode = "nan" }', ""))
+    for cmd in (["simulate"], ["design"], ["sweep", "--grid", "algorithm.h=0.3,0.2",
+                                          "--workers", 2, "--out", tmp_path / "rows.csv"],
+                ["up", "--out", tmp_path / "x.mcap"]):
+        r = run_cli(cmd[0], cfg, *cmd[1:], timeout=120)
+        one_line_exit_2(r, "[game].path: importing ", "g.py tried to end the process "
+                        "(sys.exit(0))")
+    assert not (tmp_path / "x.mcap").exists()
+
+
+@pytest.mark.slow
+def test_ctrl_c_in_a_slow_gradient_is_still_an_interrupt(ending, tmp_path):
+    """A KeyboardInterrupt that a Ctrl-C raised inside the game's code is the user's, not
+    the game's: simulate --out stops as interrupted (130) and its file verifies."""
+    marker, out = tmp_path / "sleeping", tmp_path / "x.mcap"
+    rc, text, after, _ = ctrl_c_at_terminal(
+        qnash("simulate", ending, "--set", 'game.params.how="sleep"', "--set",
+              f"game.params.marker={str(marker)!r}", "--out", out), marker.exists)
+    assert rc == 130 and "tried to end" not in text, text
+    assert after is not None and after < 10, text
+    v = run_cli("replay", out, "--verify")
+    assert v.returncode == 0 and v.stdout.startswith("verified 51 rounds of 200"), v.stdout
