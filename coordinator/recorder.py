@@ -16,6 +16,7 @@ from pathlib import Path
 from qnash.config import Config, game_origin
 from qnash.errors import QnashError
 from qnash.interrupts import held
+from qnash.outfile import take
 from qnash.recording import CONFIG, DOS, SCHEMAS
 
 from .mcapwriter import McapWriter
@@ -32,8 +33,7 @@ class Recorder:
         self._flush_s, self._last_flush = flush_s, time.monotonic()
         self.counts: dict[str, int] = {}
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            self._f = open(path, "wb")
+            self._f = take(path)  # one step, locked while open (qnash.outfile)
         except OSError as e:
             raise RecorderError(f"cannot write the recording {path}: {e.strerror or e}") from None
         self._channels: dict[str, int] = {}

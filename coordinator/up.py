@@ -20,7 +20,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from qnash.errors import QnashError
+from qnash.errors import BAD_INPUT, QnashError
 
 _libc = ctypes.CDLL(None, use_errno=True)
 PR_SET_PDEATHSIG = 1
@@ -28,6 +28,9 @@ PR_SET_PDEATHSIG = 1
 
 class UpError(QnashError, RuntimeError):
     pass
+
+
+EARLY_S = 10.0  # s the coordinator has to exit after a process left before the run's end
 
 
 def free_port(prefer: int = 0) -> int:
@@ -56,7 +59,7 @@ class Up:
     def __init__(self, config: Path, n: int, mode: str, rounds: int | None, out: Path, run: str,
                  extra: list[str] = (), zenoh_configs: dict[str, Path] | None = None,
                  endpoint: str | None = None, fds: dict[str, list[int]] | None = None,
-                 sets: Sequence[str] = ()):
+                 sets: Sequence[str] = (), out_fd: int | None = None):
         # 7447 when free, so that `qnash monitor` finds the run with no flags
         self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port(7447)}"
         self.run = run
@@ -79,7 +82,9 @@ class Up:
                                     + (["--rounds", str(rounds)] if rounds else [])
                                     # the same overrides: the effective config is the
                                     # coordinator's to serve (the others fetch it) and record
-                                    + [f"--set={s}" for s in sets] + list(extra))
+                                    + [f"--set={s}" for s in sets] + list(extra)
+                                    # `out`, taken by the CLI (qnash.outfile): inherited
+                                    + ([f"--out-fd={out_fd}"] if out_fd is not None else []))
         self.argv["jammer"] = q + ["jammer", *bus]
         for i in range(1, n + 1):
             self.argv[f"player{i}"] = q + ["player", "--id", str(i), *bus]
@@ -90,6 +95,8 @@ class Up:
         # file descriptors a process inherits: its summary file, qnash.secure.in_memory's
         self.fds = {name: list(v) for name, v in (fds or {}).items()}
         self.fds.setdefault("coordinator", []).append(self._summary.fileno())
+        if out_fd is not None:
+            self.fds["coordinator"].append(out_fd)
         self.procs: dict[str, subprocess.Popen] = {}
         self.cpu_s: dict[str, float] = {}  # user + system CPU seconds of each exited process
         self.rss_mb: dict[str, float] = {}  # and its peak resident memory
@@ -159,7 +166,11 @@ class Up:
         return p.returncode
 
     def wait(self) -> str | None:
-        """Until the coordinator exits; the name of a process that failed first, if any."""
+        """Until the coordinator exits; the name of a process that failed first, if any: one
+        that exited with an error, or with 0 before the run ended (before the coordinator
+        wrote its summary, which it does before it tells anyone to stop) and the
+        coordinator still running EARLY_S later (it stops everyone when it fails, and exits)."""
+        early: dict[str, float] = {}  # exited 0 before the summary: when it was seen
         while self.poll("coordinator") is None:
             if (code := self.poll("router")) is not None:
                 # the router holds no state: a new one on the same endpoint, and every
@@ -168,7 +179,15 @@ class Up:
                 print(f"qnash up: the router exited (code {code}); restarted it, pid "
                       f"{self.procs['router'].pid}", file=sys.stderr, flush=True)
             for name in self.procs:
-                if name not in ("coordinator", "router") and self.poll(name) not in (None, 0):
+                if name in ("coordinator", "router"):
+                    continue
+                code = self.poll(name)
+                if code not in (None, 0):
+                    return name
+                if code == 0 and name not in early and self.summary() is None:
+                    early[name] = time.monotonic()
+                if (name in early and time.monotonic() - early[name] > EARLY_S
+                        and self.summary() is None):
                     return name
             time.sleep(0.05)
         # the coordinator said stop: the others exit by themselves
@@ -201,10 +220,11 @@ class Up:
 def up(config: Path, n: int, mode: str, rounds: int | None, out: Path, run: str = "default",
        extra: list[str] = (), zenoh_configs: dict[str, Path] | None = None,
        endpoint: str | None = None, fds: dict[str, list[int]] | None = None,
-       sets: Sequence[str] = ()) -> tuple[int, dict | None, str]:
+       sets: Sequence[str] = (), out_fd: int | None = None) -> tuple[int, dict | None, str]:
     """Returns (exit code, summary or None, a one-line reason when it failed). sets: the
-    config's --set overrides (SECTION.KEY=VALUE), passed to the coordinator."""
-    u = Up(config, n, mode, rounds, out, run, extra, zenoh_configs, endpoint, fds, sets)
+    config's --set overrides (SECTION.KEY=VALUE), passed to the coordinator; out_fd: `out`
+    already open and locked (qnash.outfile.keep), which the coordinator inherits."""
+    u = Up(config, n, mode, rounds, out, run, extra, zenoh_configs, endpoint, fds, sets, out_fd)
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     failed = None
     try:
@@ -221,8 +241,12 @@ def up(config: Path, n: int, mode: str, rounds: int | None, out: Path, run: str 
         u.cleanup()
         signal.signal(signal.SIGTERM, previous)
     codes = u.exit_codes()
-    if failed:
-        return 1, None, f"{failed} exited with code {codes[failed]}; every process stopped"
+    if failed:  # 2 (bad input: its own line said why, e.g. its python game's) is up's code too
+        code = codes[failed]
+        return (2 if code == BAD_INPUT else 1), None, (
+            f"{failed} exited with code {code}"
+            + (" before the run ended (its python game's code ended it?)" if code == 0 else "")
+            + "; every process stopped")
     if res is None:
         return codes["coordinator"] or 1, None, (f"the coordinator exited with code "
                                                  f"{codes['coordinator']} and no summary")

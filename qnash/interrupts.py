@@ -10,18 +10,15 @@ arrives meanwhile is kept, and raised as KeyboardInterrupt when the writer lets 
 Only a counter and a flag: a handler that took a lock could deadlock on the one the main
 thread holds where the signal found it.
 
-A file made from another (an export, a recovered copy) is written as `whole_file`: it
-appears under its name only once finished, and an error or a Ctrl-C leaves no trace of it.
+A file made from another (an export, a recovered copy) is written as
+`qnash.outfile.whole_file`: it appears under its name only once finished, and an error or a
+Ctrl-C leaves no trace of it.
 """
 
 from __future__ import annotations
 
 import signal
 import threading
-from collections.abc import Iterator
-from contextlib import contextmanager
-from pathlib import Path
-from typing import IO
 
 
 class _Held:
@@ -45,9 +42,15 @@ class _Held:
 
 held = _Held()
 
+# SIGINT and SIGTERM taken by a handler of ours in this process. A KeyboardInterrupt while
+# there was none is not the user's: a python game's code raised it (players.gamemodule).
+signals = 0
+
 
 def interrupt(signum, frame) -> None:
     """The handler: KeyboardInterrupt now, or when the write it arrived in is whole."""
+    global signals
+    signals += 1
     if held.depth:
         held.pending = True
         return
@@ -64,16 +67,16 @@ def install() -> None:
         signal.signal(signal.SIGTERM, interrupt)
 
 
-@contextmanager
-def whole_file(path: Path) -> Iterator[IO[bytes]]:
-    """`path` opened for writing as PATH.part, renamed to `path` when the block ends well;
-    removed when anything (an error, Ctrl-C) ends it: a file under `path` is always whole,
-    and one that was there before stays until the new one is."""
-    part = path.with_name(path.name + ".part")
-    try:
-        with open(part, "wb") as f:
-            yield f
-        part.replace(path)
-    except BaseException:
-        part.unlink(missing_ok=True)
-        raise
+def ctrl_c(signum, frame) -> None:
+    """SIGINT as Python's own handler takes it (KeyboardInterrupt), counted."""
+    global signals
+    signals += 1
+    raise KeyboardInterrupt
+
+
+def count_ctrl_c() -> None:
+    """`ctrl_c` for SIGINT where Python's own handler has it (from the main thread; any
+    other handler, an ignored SIGINT included, stays)."""
+    if (threading.current_thread() is threading.main_thread()
+            and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
+        signal.signal(signal.SIGINT, ctrl_c)

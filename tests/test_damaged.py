@@ -33,7 +33,8 @@ pytestmark = pytest.mark.slow
 
 COMMANDS = {"info": lambda out: ["info"], "verify": lambda out: ["replay", "--verify"],
             "report": lambda out: ["report", "--out", out / "report"],
-            "recover": lambda out: ["recover", "-o", out / "recovered.mcap"]}
+            # (--force: each command runs again on the same out, for every file a test makes)
+            "recover": lambda out: ["recover", "-o", out / "recovered.mcap", "--force"]}
 TIMEOUT = 60  # s: every answer comes well within it; more is a hang
 
 
@@ -198,7 +199,7 @@ def test_one_byte_flipped_in_the_summary_or_the_footer(short, tmp_path):
         p = flipped(short, at, tmp_path / f"summary{at}.mcap")
         each(p, tmp_path, {"info": {2}, "verify": {2}, "report": {2}, "recover": {0}},
              {c: "damaged at byte" for c in ("info", "verify", "report")})
-        assert cli_json("recover", p, "-o", tmp_path / "r.mcap")["lost"] is None
+        assert cli_json("recover", p, "-o", tmp_path / "r.mcap", "--force")["lost"] is None
 
 
 def test_one_byte_flipped_in_a_metadata_record(short, tmp_path):
@@ -299,6 +300,23 @@ def test_recover_of_a_wrong_length_that_costs_nothing(long, tmp_path):
     assert official(out) == official(long)
     p = run_cli("replay", bad, "--verify")  # the file itself is damaged all the same
     assert p.returncode == 1 and "damaged at byte" in p.stderr
+
+
+def test_recover_never_calls_a_file_it_repaired_already_complete(long, tmp_path):
+    """A finished file (footer and all) that recover had to repair: a damaged chunk skipped,
+    a wrong length read past, a damaged summary rebuilt. It was not "already complete"."""
+    start, length, _ = first_chunk(long)
+    longer = bytearray(long.read_bytes())
+    longer[start + 1:start + 9] = (length - 9 + 5).to_bytes(8, "little")
+    (tmp_path / "longer.mcap").write_bytes(longer)
+    size = long.stat().st_size
+    for bad in (flipped(long, start + length // 2, tmp_path / "chunk.mcap"),
+                tmp_path / "longer.mcap",
+                flipped(long, size - 300, tmp_path / "summary.mcap")):
+        out = tmp_path / f"{bad.stem}.recovered.mcap"
+        rc, stdout, lines = answer(["recover", bad, "-o", out], tmp_path)
+        assert rc in (0, 1) and lines, (bad.name, rc, lines)  # what it did is said
+        assert stdout.startswith("recovered ") and "already complete" not in stdout, stdout
 
 
 # -- any mutation of a real recording, through the three commands in-process
