@@ -648,13 +648,14 @@ class Trace:
             buf, release = _view(f)
             try:
                 for at, length in self.chunks:
-                    try:
-                        c, _, end, _ = record(buf, at, self.data_end, records=False)
-                        if not isinstance(c, Chunk) or end - at != length:
+                    try:  # the chunk record read, then decompressed and checked once
+                        opcode, n = _HEAD.unpack_from(buf, at)
+                        if opcode != Opcode.CHUNK or 9 + n != length or at + length > len(buf):
                             raise _Bad(f"not the chunk of {length} bytes the summary has there")
+                        c = Chunk.read(_Exact(io.BytesIO(buf[at + 9:at + length])))
                         stream, size = get_chunk_data_stream(c, validate_crc=True)
                         data = stream.read(size)
-                    except (_Bad, ValueError) as e:
+                    except Exception as e:  # noqa: BLE001 (whatever damaged bytes make a parser raise)
                         raise TraceError(f"{self.path}: damaged at byte {at} ({e})") from None
                     pos = 0
                     while pos < size:
