@@ -190,11 +190,17 @@ def replay(
 
 def _verify(trace, file: Path, json: bool) -> None:
     from qnash.config import ConfigError
+    from qnash.progress import Progress
     from qnash.traces.trace import TraceError
     from qnash.traces.verify import NotVerified, verify
 
     try:
-        res = verify(trace)
+        rounds = trace.rounds
+    except TraceError:
+        rounds = 0  # verify says what is wrong with it
+    try:
+        with Progress("verify", rounds) as bar:  # the rounds re-run so far
+            res = verify(trace, bar.update)
     except (NotVerified, TraceError, ConfigError) as e:
         if json:
             output.emit_json({"verified": False, "reason": str(e), "round": getattr(e, "k", None),

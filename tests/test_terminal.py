@@ -353,6 +353,24 @@ def test_replay_verify_at_a_terminal(recording):
 
 
 @pytest.mark.slow
+def test_replay_verify_shows_its_progress_at_a_terminal(tmp_path):
+    """40,000 rounds (paper-nodos.toml, simulated): a bar of the rounds re-run, erased at
+    the end, then the one line; the same for the round-by-round path (a recording without
+    its summary, as a killed coordinator leaves it)."""
+    out = tmp_path / "long.mcap"
+    p = run_cli("simulate", CONFIG, "--rounds", 40000, "--out", out, timeout=300)
+    assert p.returncode == 0, p.stderr
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(out.read_bytes()[: out.stat().st_size * 9 // 10])
+    for path, rc_want in ((out, 0), (cut, 0)):
+        rc, text = at_terminal(qnash("replay", path, "--verify"), 300)
+        assert_clean(rc, text, rc_want)
+        assert re.search(r"verify .*\b\d+/40000\b", text), text  # the bar was drawn
+        assert not any("/40000" in ln for ln in text.lines), text.lines  # and erased
+        assert len(text.lines) == 1 and text.lines[0].startswith("verified "), text.lines
+
+
+@pytest.mark.slow
 def test_report_at_a_terminal(recording, tmp_path):
     rc, text = at_terminal(qnash("report", recording, "--out", tmp_path / "rep"), 300)
     assert_clean(rc, text)

@@ -10,6 +10,7 @@ its config, its DoS schedule, the decisions and the summary must agree.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from qnash import wire
@@ -49,12 +50,13 @@ class _Round:
     state: dict[int, bytes] = field(default_factory=dict)
 
 
-def verify(trace: Trace) -> dict:
+def verify(trace: Trace, progress: Callable[[int], None] | None = None) -> dict:
     """{"rounds": verified, "of": the run's rounds, "complete": bool, "messages": {...}}.
 
     Raises NotVerified naming the first difference, or what is missing or altered. A config
     edited after the run shows as "config altered" when the summary is there to tell; in a
-    killed run (no summary) it shows as its first differing message.
+    killed run (no summary) it shows as its first differing message. progress(k): rounds
+    re-run so far, every 2,000.
     """
     from .export import not_an_export
 
@@ -64,7 +66,7 @@ def verify(trace: Trace) -> dict:
         raise NotVerified(str(e)) from None
     cfg = _config(trace)
     try:
-        return _replay(trace, cfg)
+        return _replay(trace, cfg, progress)
     except TraceError as e:
         raise NotVerified(f"the recording is damaged: {e}") from None
     except NotVerified as e:
@@ -99,12 +101,13 @@ def _reproduces(trace: Trace, cfg: Config) -> bool:
     return all(trace.summary.get(key) == res[key] for key in SUMMARY_FIELDS)
 
 
-def _replay(trace: Trace, cfg: Config) -> dict:
-    fast = _whole(trace, cfg)
-    return fast if fast is not None else _by_round(trace, cfg)
+def _replay(trace: Trace, cfg: Config, progress: Callable[[int], None] | None = None) -> dict:
+    fast = _whole(trace, cfg, progress)
+    return fast if fast is not None else _by_round(trace, cfg, progress)
 
 
-def _whole(trace: Trace, cfg: Config) -> dict | None:
+def _whole(trace: Trace, cfg: Config, progress: Callable[[int], None] | None = None
+           ) -> dict | None:
     """A finished lockstep recording, verified channel by channel: the lockstep recording
     is a function of the config alone (coordinator/simrecord.py plays it), so each
     channel's recorded payloads must be that list of byte strings, and each message may
@@ -133,7 +136,7 @@ def _whole(trace: Trace, cfg: Config) -> dict | None:
         want[topic] += datas
         first[topic].append((k, len(datas)))
 
-    team, _, rows = play(cfg, trace.rounds, trace.run, emit)
+    team, _, rows = play(cfg, trace.rounds, trace.run, emit, progress)
     if got.keys() != want.keys() or any(got[t][0] != want[t] for t in want):
         return None
     # each message's round (an emit's messages are rounds a, a+1, ...), in file order
@@ -150,7 +153,8 @@ def _whole(trace: Trace, cfg: Config) -> dict | None:
     return {"rounds": trace.rounds, "of": trace.rounds, "complete": True, "messages": counts}
 
 
-def _by_round(trace: Trace, cfg: Config) -> dict:
+def _by_round(trace: Trace, cfg: Config, progress: Callable[[int], None] | None = None
+              ) -> dict:
     """The re-run round by round against the recording grouped by round: any recording
     (real time, killed, repaired), and the first difference named."""
     rounds, n = trace.rounds, cfg.n
@@ -201,6 +205,8 @@ def _by_round(trace: Trace, cfg: Config) -> dict:
             counts[kind] += len(getattr(r, kind))
         counts["round"] += 1
         verified = k + 1
+        if progress is not None and verified % 2000 == 0:
+            progress(verified)
     if finished:
         if verified < rounds:
             raise NotVerified(f"the recording ends after round {verified - 1}; the run had "
