@@ -250,6 +250,7 @@ def on_dask(ts: Sequence[Task], address: str) -> Iterator[dict[str, Any]]:
         from distributed import Client
     except ImportError:
         raise SweepError("--dask needs dask.distributed: pip install 'qnash[dask]'") from None
+    _probe(address)
     try:
         client = Client(address, timeout="10s")
     except (OSError, TimeoutError) as e:
@@ -257,6 +258,51 @@ def on_dask(ts: Sequence[Task], address: str) -> Iterator[dict[str, Any]]:
     except ValueError as e:  # tcp://HOST without a port, a port that is no number
         raise SweepError(f"--dask {address}: not a scheduler address ({e})") from None
     return _dask_rows(client, ts)
+
+
+# a scheduler's handshake, the first thing it sends: a frame of a few hundred bytes
+PROBE_S, MAX_HANDSHAKE = 5.0, 1 << 20
+
+
+def _probe(address: str) -> None:
+    """Whether a tcp:// address that accepts a connection is a Dask scheduler: one sends
+    its handshake at once (an 8-byte length, then the frame). Dask's client writes its own,
+    then waits for the answer without a deadline: an HTTP server there never answers (a
+    hang), one that does says "HTTP/1.1 400", read as a length of 3 EiB. Anything else
+    (no connection: the client retries for its 10 s) is left to the client."""
+    import socket
+    import struct
+
+    from distributed.comm import parse_address
+    from distributed.comm.addressing import parse_host_port
+
+    try:
+        scheme, loc = parse_address(address)
+        host, port = parse_host_port(loc)
+    except ValueError:
+        return
+    if scheme != "tcp":
+        return
+    try:
+        conn = socket.create_connection((host, port), timeout=PROBE_S)
+    except OSError:
+        return
+    head, closed = b"", False
+    with conn:
+        try:
+            while len(head) < 8 and not closed:
+                got = conn.recv(8 - len(head))
+                head, closed = head + got, not got
+        except OSError:  # socket.timeout included
+            pass
+    if len(head) < 8:
+        said = (f"it said {head!r} and no more" if head else
+                "it closed the connection at once" if closed else
+                f"it said nothing in {PROBE_S:g} s")
+        raise SweepError(f"--dask {address}: not a Dask scheduler ({said})")
+    (length,) = struct.unpack("<Q", head)
+    if not 0 < length <= MAX_HANDSHAKE:
+        raise SweepError(f"--dask {address}: not a Dask scheduler (it said {head!r}...)")
 
 
 def _dask_rows(client: Any, ts: Sequence[Task]) -> Iterator[dict[str, Any]]:

@@ -370,6 +370,77 @@ def test_dask_not_an_address(tmp_path, address):
     assert len(lines) == 1 and f"--dask {address}" in lines[0], p.stderr
 
 
+class _Http400(__import__("http.server").server.BaseHTTPRequestHandler):
+    protocol_version = "HTTP/1.1"  # its error page starts "HTTP/1.1 400": 3.07 EiB as a length
+
+    def log_message(self, *a):
+        pass
+
+
+def _listen(kind: str):
+    """A server on a free loopback port that is no Dask scheduler, in a thread: python's
+    http.server ("http": it waits for a request line; "http400": answers HTTP/1.1 400 to
+    what is no request), or one that greets every connection with an HTTP 400 ("greets")."""
+    import http.server
+    import socket
+    import threading
+
+    if kind == "greets":
+        srv = socket.create_server(("127.0.0.1", 0))
+        srv.settimeout(0.2)
+        stop = threading.Event()
+
+        def serve():
+            while not stop.is_set():
+                try:
+                    c, _ = srv.accept()
+                except OSError:
+                    continue
+                c.sendall(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n")
+                time.sleep(0.5)
+                c.close()
+        t = threading.Thread(target=serve, daemon=True)
+        t.start()
+
+        def close():
+            stop.set()
+            t.join()
+            srv.close()
+        return srv.getsockname()[1], close
+    handler = _Http400 if kind == "http400" else http.server.BaseHTTPRequestHandler
+    httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    httpd.daemon_threads = True
+    t = threading.Thread(target=httpd.serve_forever, daemon=True)
+    t.start()
+
+    def stop_http():
+        httpd.shutdown()
+        httpd.server_close()
+    return httpd.server_address[1], stop_http
+
+
+@pytest.mark.slow  # importing distributed, and the probe's 5 s for a server that waits
+@pytest.mark.parametrize("kind", ["http", "http400", "greets"])
+def test_dask_not_a_scheduler(tmp_path, kind):
+    """An HTTP server at --dask: Dask's client would wait for its answer forever, or read
+    "HTTP/1.1 400" as a frame of 3 EiB; one line instead, in bounded time."""
+    port, stop = _listen(kind)
+    address = f"tcp://127.0.0.1:{port}"
+    out = tmp_path / "rows.csv"
+    try:
+        t0 = time.monotonic()
+        p = sweep_cli(NODOS, "--grid", "algorithm.h=0.2,0.44", "--rounds", 100, "--dask",
+                      address, "--out", out, timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        stop()
+    assert p.returncode == 2, p.stderr
+    lines = err_lines(p.stderr)
+    assert len(lines) == 1 and f"--dask {address}: not a Dask scheduler" in lines[0], p.stderr
+    assert not out.exists()
+    assert took < 15, took
+
+
 # -- Ctrl-C ---------------------------------------------------------------------------------
 
 # 40 points of 20,000 rounds on 2 workers: seconds of work, Ctrl-C lands well inside it
