@@ -17,7 +17,7 @@ import itertools
 import json
 import math
 import signal
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
@@ -111,18 +111,63 @@ def parse_grid(given: str) -> Grid:
     return Grid(key.strip(), values, given)
 
 
-def points(grids: Sequence[Grid], zipped: bool = False) -> list[dict[str, Any]]:
-    """The cartesian product of the grids, or with zipped their element-wise pairing."""
+# a sweep's bound: points, and runs (points × seeds); a run is ~0.1 s of simulate at the
+# least, so 100000 is hours on a machine's cores. Checked before anything runs or is built.
+MAX_RUNS = 100_000
+
+
+class Points(Sequence[dict[str, Any]]):
+    """The points of a sweep, made one at a time as they are asked for (never the whole
+    product in memory): the cartesian product of the grids, or with zipped their pairing."""
+
+    def __init__(self, grids: Sequence[Grid], zipped: bool):
+        self.keys = tuple(g.key for g in grids)
+        self.values = tuple(g.values for g in grids)
+        self.zipped = zipped
+        self._len = (len(self.values[0]) if zipped and self.values
+                     else math.prod(len(v) for v in self.values))
+
+    def __len__(self) -> int:
+        return self._len
+
+    def __getitem__(self, i: Any) -> Any:
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(self._len))]
+        if not -self._len <= i < self._len:
+            raise IndexError(i)
+        i %= self._len
+        if self.zipped:
+            return {k: v[i] for k, v in zip(self.keys, self.values)}
+        picked = []
+        for v in reversed(self.values):  # the last grid varies fastest, as in product()
+            i, j = divmod(i, len(v))
+            picked.append(v[j])
+        return dict(zip(self.keys, reversed(picked)))
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        combos = (zip(*self.values) if self.zipped else itertools.product(*self.values))
+        return (dict(zip(self.keys, c)) for c in combos)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, (list, Points)) and list(self) == list(other)
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+def points(grids: Sequence[Grid], zipped: bool = False) -> Points:
+    """The cartesian product of the grids, or with zipped their element-wise pairing; at
+    most MAX_RUNS points."""
     if len({g.key for g in grids}) < len(grids):
         raise SweepError("--grid: a key is given twice")
-    if zipped:
-        if len({len(g.values) for g in grids}) > 1:
-            raise SweepError("--zip: the grids must have as many values each, got "
-                             + ", ".join(f"{g.key}: {len(g.values)}" for g in grids))
-        combos: Iterable[tuple[Any, ...]] = zip(*(g.values for g in grids))
-    else:
-        combos = itertools.product(*(g.values for g in grids))
-    return [dict(zip((g.key for g in grids), c)) for c in combos]
+    if zipped and len({len(g.values) for g in grids}) > 1:
+        raise SweepError("--zip: the grids must have as many values each, got "
+                         + ", ".join(f"{g.key}: {len(g.values)}" for g in grids))
+    pts = Points(grids, zipped)
+    if len(pts) > MAX_RUNS:
+        raise SweepError(f"--grid: {len(pts)} points ("
+                         + " × ".join(str(len(g.values)) for g in grids)
+                         + f"); a sweep has at most {MAX_RUNS}")
+    return pts
 
 
 @dataclass(frozen=True)
@@ -141,11 +186,15 @@ def tasks(text: str, where: str, pts: Sequence[dict[str, Any]], seeds: int | Non
           rounds: int | None, base: Config) -> list[Task]:
     """With seeds, each point runs with dos.seed = 0..seeds-1 where its schedule is random
     (the point's own dos.kind, after its overrides)."""
-    out = []
+    out: list[Task] = []
     folder = (game_origin(base) or {}).get("base")
     for p in pts:
         kind = p.get("dos.kind", base.dos.get("kind", "none"))
         for seed in (range(seeds) if seeds and kind in ("random", "bernoulli") else [None]):
+            if len(out) == MAX_RUNS:
+                raise SweepError(f"--seeds {seeds}: more than {MAX_RUNS} runs "
+                                 f"({len(pts)} points × up to {seeds} seeds); a sweep has "
+                                 f"at most {MAX_RUNS}")
             out.append(Task(len(out), text, where, tuple(p.items()), seed, rounds, folder))
     return out
 

@@ -211,9 +211,9 @@ def sweep(config: ConfigArg,
             raise sw.SweepError(f"--plot draws one or two swept keys; {len(grids)} are swept")
         if dask is not None and not dask.strip():
             raise sw.SweepError("--dask: give the scheduler's address, e.g. tcp://HOST:8786")
+        ts = sw.tasks(base.text, str(config), pts, seeds, rounds, base)
     except ConfigError as e:
         fail(f"qnash sweep: {e}")
-    ts = sw.tasks(base.text, str(config), pts, seeds, rounds, base)
     take_out("sweep", out, config, force)  # taken now: another writer is refused
     t0 = time.monotonic()
     n = workers or os.cpu_count() or 1

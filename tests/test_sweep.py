@@ -24,7 +24,7 @@ from qnash.config import ConfigError, load, parse
 from qnash.coordinator import sweep as sw
 from qnash.coordinator.simulate import simulate
 from qnash.jammer.dos import stats
-from tests.conftest import CONFIGS, ROOT, run_cli
+from tests.conftest import CONFIGS, ROOT, one_line_exit_2, run_cli
 from tests.test_terminal import ctrl_c_at_terminal
 
 NODOS = CONFIGS / "paper-nodos.toml"
@@ -236,6 +236,42 @@ def test_points_zipped_unequal_lengths_refused():
     assert "algorithm.h: 3" in str(e.value) and "algorithm.R: 2" in str(e.value)
     assert "\n" not in str(e.value)
     assert len(sw.points([a, b])) == 6  # the product takes them
+
+
+def test_points_are_made_as_asked():
+    """The product is never listed: two axes of 100000 values each are 10^10 points."""
+    big = [sw.parse_grid("algorithm.h=0.01:1000:0.01"), sw.parse_grid("dos.seed=0:99999:1")]
+    pts = sw.Points(big, False)
+    assert len(pts) == 10**10
+    assert pts[0] == {"algorithm.h": 0.01, "dos.seed": 0}
+    assert pts[100_001] == {"algorithm.h": 0.02, "dos.seed": 1}
+    assert pts[-1] == {"algorithm.h": 1000.0, "dos.seed": 99999}
+    a, b = sw.parse_grid("algorithm.h=0.1,0.2,0.3"), sw.parse_grid("algorithm.R=1,2")
+    small = sw.points([a, b])
+    assert [small[i] for i in range(len(small))] == list(small)
+
+
+def test_too_many_points_refused_in_one_line():
+    big = [sw.parse_grid("algorithm.h=0.01:1000:0.01"), sw.parse_grid("dos.seed=0:99999:1")]
+    with pytest.raises(sw.SweepError) as e:
+        sw.points(big)
+    assert str(e.value) == ("--grid: 10000000000 points (100000 × 100000); a sweep has "
+                            f"at most {sw.MAX_RUNS}")
+    ok = sw.points([sw.parse_grid("algorithm.h=0.01:1000:0.01")])  # 100000: the bound
+    assert len(ok) == sw.MAX_RUNS
+
+
+@pytest.mark.slow  # a CLI process
+def test_too_many_points_or_runs_at_the_cli(tmp_path):
+    out = tmp_path / "rows.csv"
+    p = sweep_cli(NODOS, "--grid", "algorithm.h=0.01:1000:0.01", "--grid",
+                  "algorithm.R=1:100000:1", "--out", out, timeout=60)
+    one_line_exit_2(p, "10000000000 points", f"at most {sw.MAX_RUNS}")
+    assert not out.exists()
+    p = sweep_cli(PAPER, "--grid", "dos.duration_s=1:1000:1", "--seeds", 101, "--out", out,
+                  timeout=60)
+    one_line_exit_2(p, "--seeds 101", f"more than {sw.MAX_RUNS} runs")
+    assert not out.exists()
 
 
 def test_points_a_key_twice_refused():
