@@ -455,43 +455,61 @@ def plot(rows: Sequence[dict[str, Any]], grids: Sequence[Grid], where: Path) -> 
     where.mkdir(parents=True, exist_ok=True)
     ok = [r for r in rows if not r.get("error")]
     keys = [g.key for g in grids]
+    # a key whose values are not all numbers (dos.kind=random,periodic, a list) is drawn
+    # as categories: its values in the grid's order, one tick each
+    nums = [all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in g.values)
+            for g in grids]
+
+    def at(k: int, v: Any) -> float:
+        return float(v) if nums[k] else float(grids[k].values.index(v))
+
     by: dict[tuple, list[dict]] = {}
     for r in ok:
-        by.setdefault(tuple(r[k] for k in keys), []).append(r)
+        by.setdefault(tuple(at(k, r[key]) for k, key in enumerate(keys)), []).append(r)
 
     def med(rs: list[dict], f: str) -> float:
         return float(np.median([float(r[f]) for r in rs]))
-    table = [{**dict(zip(keys, p)), "error_final_median": med(rs, "error_final"),
-              "resilience": med(rs, "resilience"), "runs": len(rs)} for p, rs in by.items()]
+    table = [{**{key: rs[0][key] for key in keys}, "error_final_median": med(rs, "error_final"),
+              "resilience": med(rs, "resilience"), "runs": len(rs)} for rs in by.values()]
     data = where / "sweep-plot.csv"
     with open(data, "w", newline="") as f:
         w = csv.DictWriter(f, [*keys, "error_final_median", "resilience", "runs"])
         w.writeheader()
-        w.writerows(table)
+        w.writerows({k: cell(v) for k, v in t.items()} for t in table)
+
+    def ticks(k: int, axis: Any) -> list[float]:
+        """The positions along key k; its values' names as the ticks where categorical."""
+        if nums[k]:
+            return sorted({p[k] for p in by})
+        vs = grids[k].values
+        axis.set_ticks(range(len(vs)), [str(cell(v)) for v in vs])
+        return [float(i) for i in range(len(vs))]
     fig, ax = plt.subplots(figsize=(6.4, 4.4), dpi=120)
     if len(keys) == 1:
-        xs = [float(r[keys[0]]) for r in ok]
+        ticks(0, ax.xaxis)
+        xs = [at(0, r[keys[0]]) for r in ok]
         ax.scatter(xs, [max(float(r["error_final"]), 1e-300) for r in ok], s=10, alpha=0.5,
                    label="each run")
-        line = sorted((float(t[keys[0]]), t["error_final_median"]) for t in table)
+        line = sorted((p[0], med(rs, "error_final")) for p, rs in by.items())
         ax.plot(*zip(*line), "-o", ms=3, label="median") if line else None
         ax.set_yscale("log")
         ax.set_xlabel(keys[0])
         ax.set_ylabel("‖x − x*‖ at the end")
         ax.legend()
     else:
-        a, b = (sorted({float(t[k]) for t in table}) for k in keys)
+        a, b = ticks(0, ax.xaxis), ticks(1, ax.yaxis)
         Z = np.full((len(b), len(a)), np.nan)
         Rz = np.full((len(b), len(a)), np.nan)
-        for t in table:
-            j, i = a.index(float(t[keys[0]])), b.index(float(t[keys[1]]))
-            e = t["error_final_median"]
+        for p, rs in by.items():
+            j, i = a.index(p[0]), b.index(p[1])
+            e = med(rs, "error_final")
             Z[i, j] = math.log10(e) if 0 < e < math.inf else (np.nan if e == 0 else 300)
-            Rz[i, j] = t["resilience"]
+            Rz[i, j] = med(rs, "resilience")
         # float64's floor for x - x* is ~1e-13: below it the colours would say nothing
         im = ax.pcolormesh(a, b, np.clip(Z, -13, 3), shading="nearest", cmap="viridis")
         fig.colorbar(im, ax=ax, label="log10 ‖x − x*‖ at the end (median)")
-        if all(k.startswith("dos.") for k in keys) and len(a) > 1 and len(b) > 1:
+        if (all(k.startswith("dos.") for k in keys) and all(nums) and len(a) > 1
+                and len(b) > 1):
             cs = ax.contour(a, b, Rz, levels=[1.0], colors="red", linewidths=1.5)
             ax.clabel(cs, fmt={1.0: "1/T + Δ/τ_D = 1"}, fontsize=7)
             ax.plot([], [], color="red", label="Theorem 1's bound (converges to its left)")

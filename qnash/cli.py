@@ -214,6 +214,8 @@ def sweep(config: ConfigArg,
         ts = sw.tasks(base.text, str(config), pts, seeds, rounds, base)
     except ConfigError as e:
         fail(f"qnash sweep: {e}")
+    if plot_dir is not None:
+        _plot_dir(plot_dir)
     take_out("sweep", out, config, force)  # taken now: another writer is refused
     t0 = time.monotonic()
     n = workers or os.cpu_count() or 1
@@ -232,7 +234,11 @@ def sweep(config: ConfigArg,
     finally:
         outfile.let_go(out)
     failed = [r for r in rows if r.get("error")]
-    drawn = sw.plot(rows, grids, plot_dir) if plot_dir else []
+    try:
+        drawn = sw.plot(rows, grids, plot_dir) if plot_dir else []
+    except OSError as e:  # checked before the runs; gone or full since
+        fail(f"qnash sweep: --plot {plot_dir}: cannot write the plot ({e.strerror or e}); "
+             f"the rows are in {out}", 1)
     res = {"points": len(pts), "runs": len(ts), "rows": len(rows), "failed": len(failed),
            "diverged": sum(1 for r in rows if r.get("diverged")), "out": str(out),
            "plot": [str(p) for p in drawn], "wall_s": time.monotonic() - t0,
@@ -245,6 +251,22 @@ def sweep(config: ConfigArg,
         sys.stderr.write(f"qnash sweep: {len(failed)} of {len(ts)} run(s) failed (their "
                          f"`error` column says why; first: {failed[0]['error']})\n")
         raise typer.Exit(1)
+
+def _plot_dir(where: Path) -> None:
+    """--plot DIR checked before the first run: a directory (made now) we can write in."""
+    import tempfile
+
+    if where.exists() and not where.is_dir():
+        fail(f"qnash sweep: --plot {where} is not a directory; give a directory for "
+             "error_final.png and sweep-plot.csv")
+    try:
+        where.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=where, prefix=".qnash-plot.", suffix=".probe")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        fail(f"qnash sweep: --plot {where}: cannot write there ({e.strerror or e})")
+
 
 ModeOpt = Annotated[bool, typer.Option("--realtime/--lockstep", help="Tick every Delta "
                                        "wall-clock seconds, or run rounds back to back (default).")]

@@ -640,6 +640,39 @@ def test_plot_two_dos_keys(tmp_path):
     assert len(drawn) == 4 and all(d["runs"] == "2" for d in drawn)
 
 
+@pytest.mark.slow  # a CLI process
+@pytest.mark.parametrize("where", ["/proc/plots", "FILE"])
+def test_plot_dir_checked_before_any_run(tmp_path, where):
+    """A --plot DIR that cannot be one: one line, exit 2, before the first run (not a
+    traceback once every run finished)."""
+    if where == "FILE":
+        where = tmp_path / "a-file"
+        where.write_text("x")
+    out = tmp_path / "rows.csv"
+    p = sweep_cli(NODOS, "--grid", "algorithm.h=0.2,0.44", "--rounds", 100, "--out", out,
+                  "--plot", where, timeout=120)
+    one_line_exit_2(p, f"--plot {where}")
+    assert not out.exists()  # refused before anything ran
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("grid", [["--grid", "algorithm.quantizer=uniform,half"],
+                                  ["--grid", "algorithm.quantizer=half,uniform", "--grid",
+                                   "dos.duration_s=1300,1465"]])
+def test_plot_string_keys_as_categories(tmp_path, grid):
+    out, where = tmp_path / "rows.csv", tmp_path / "plot"
+    p = sweep_cli(PAPER, *grid, "--rounds", 300, "--out", out, "--plot", where, "--json")
+    assert p.returncode == 0, p.stderr
+    assert_png(where / "error_final.png")
+    header, drawn = read_csv(where / "sweep-plot.csv")
+    key = grid[1].split("=")[0]
+    assert header[0] == key
+    assert {d[key] for d in drawn} == set(grid[1].split("=")[1].split(","))
+    _, rows = read_csv(out)
+    assert len(drawn) == len(rows) == (2 if len(grid) == 2 else 4)
+    assert all(r["error"] == "" for r in rows)
+
+
 def assert_png(path: Path) -> None:
     data = path.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 1000, path
