@@ -389,6 +389,7 @@ class Rows:
                                    newline="")
         self._w = csv.DictWriter(self._f, cols, extrasaction="ignore")
         self._w.writeheader()
+        self._f.flush()  # a sweep killed before its first row leaves the header, not 0 bytes
 
     def add(self, row: dict[str, Any]) -> None:
         self.rows.append(row)

@@ -216,9 +216,10 @@ def sweep(config: ConfigArg,
         fail(f"qnash sweep: {e}")
     if plot_dir is not None:
         _plot_dir(plot_dir)
-    take_out("sweep", out, config, force)  # taken now: another writer is refused
+    take_out("sweep", out, config, force, what="the rows", example="rows.csv")
     t0 = time.monotonic()
-    n = workers or os.cpu_count() or 1
+    # no more workers than runs: the others would only start, import and wait
+    n = max(1, min(workers or os.cpu_count() or 1, len(ts)))
     try:
         with Progress("sweep", len(ts), min_total=1) as bar:
             rows = sw.sweep(ts, out, sw.columns(grids), n, dask, progress=bar.update)

@@ -673,6 +673,45 @@ def test_plot_string_keys_as_categories(tmp_path, grid):
     assert all(r["error"] == "" for r in rows)
 
 
+@pytest.mark.slow  # a CLI process
+def test_no_more_workers_than_runs(tmp_path):
+    p = sweep_cli(NODOS, "--grid", "algorithm.h=0.2,0.44", "--rounds", 100, "--workers", 8,
+                  "--out", tmp_path / "rows.csv", "--json")
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["where"] == "2 local worker(s)"
+
+
+@pytest.mark.slow
+def test_out_a_directory_names_a_csv(tmp_path):
+    p = sweep_cli(NODOS, "--grid", "algorithm.h=0.2", "--out", tmp_path)
+    line = one_line_exit_2(p, f"--out {tmp_path} is a directory", f"{tmp_path}/rows.csv")
+    assert ".mcap" not in line
+
+
+@pytest.mark.slow
+def test_sigterm_before_the_first_row_leaves_the_header(tmp_path):
+    """Killed before any run finished: the file holds the header (it was 0 bytes: the header
+    sat in a buffer until the first row)."""
+    out = tmp_path / "rows.csv"
+    p = subprocess.Popen([sys.executable, "-m", "qnash", "sweep", str(NODOS), "--grid",
+                          "algorithm.h=0.2,0.44", "--rounds", "5000000", "--workers", "1",
+                          "--out", str(out)], cwd=ROOT, stdin=subprocess.DEVNULL,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        got = wait_until(lambda: out.exists() and out.stat().st_size > 0 or p.poll() is not None,
+                         60, "a header in the rows file")
+        assert got and p.poll() is None
+        time.sleep(0.5)
+        p.send_signal(signal.SIGTERM)
+        p.wait(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    header, rows = read_csv(out)
+    assert header == sw.columns([sw.parse_grid("algorithm.h=0.2")]) and rows == []
+
+
 def assert_png(path: Path) -> None:
     data = path.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 1000, path
