@@ -512,7 +512,10 @@ def _up(config: Path, cfg: Config, out: Path, out_fd: int, realtime: bool,
             files = write(where, "default", cfg.n, connect=[endpoint], listen=[endpoint])
             if not secure_dir:  # in memory only: nothing of it survives the run, however it ends
                 files, fds = in_memory(files)
-        except OSError as e:
+        except OSError as e:  # a --secure-dir we cannot write in is bad input; a temporary one not
+            if secure_dir:
+                fail(f"qnash up: --secure-dir {where}: cannot write the credentials there "
+                     f"({e.strerror or e})")
             fail(f"qnash up: --secure: cannot write {where}: {e.strerror or e}", 1)
         finally:
             if not secure_dir:

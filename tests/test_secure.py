@@ -534,3 +534,20 @@ def test_qnash_up_secure_keeps_no_secret_on_disk_even_when_killed(tmp_path):
                 for q in pids if alive(q)}
         raise AssertionError(f"still running after up was killed: {left}") from None
     assert [q for q in tmp.rglob("*") if "secure" in q.name or "password" in q.name] == []
+
+
+@pytest.mark.parametrize("where", ["/proc/x", "FILE"])
+def test_secure_dir_that_cannot_be_written_is_bad_input(tmp_path, where):
+    """--secure-dir names a directory of the user's: one we cannot write in is bad input
+    (one line, exit code 2) before anything starts, not a failed run (1)."""
+    if where == "FILE":
+        where = tmp_path / "a-file"
+        where.write_text("x")
+    out = tmp_path / "run.mcap"
+    r = run_cli("up", NODOS, "--rounds", 10, "--secure", "--secure-dir", where, "--out", out,
+                timeout=60)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert "Traceback" not in r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "--secure-dir" in lines[0] and str(where) in lines[0], r.stderr
+    assert not out.exists()
