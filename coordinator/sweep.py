@@ -17,7 +17,7 @@ import itertools
 import json
 import math
 import signal
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
@@ -111,18 +111,63 @@ def parse_grid(given: str) -> Grid:
     return Grid(key.strip(), values, given)
 
 
-def points(grids: Sequence[Grid], zipped: bool = False) -> list[dict[str, Any]]:
-    """The cartesian product of the grids, or with zipped their element-wise pairing."""
+# a sweep's bound: points, and runs (points × seeds); a run is ~0.1 s of simulate at the
+# least, so 100000 is hours on a machine's cores. Checked before anything runs or is built.
+MAX_RUNS = 100_000
+
+
+class Points(Sequence[dict[str, Any]]):
+    """The points of a sweep, made one at a time as they are asked for (never the whole
+    product in memory): the cartesian product of the grids, or with zipped their pairing."""
+
+    def __init__(self, grids: Sequence[Grid], zipped: bool):
+        self.keys = tuple(g.key for g in grids)
+        self.values = tuple(g.values for g in grids)
+        self.zipped = zipped
+        self._len = (len(self.values[0]) if zipped and self.values
+                     else math.prod(len(v) for v in self.values))
+
+    def __len__(self) -> int:
+        return self._len
+
+    def __getitem__(self, i: Any) -> Any:
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(self._len))]
+        if not -self._len <= i < self._len:
+            raise IndexError(i)
+        i %= self._len
+        if self.zipped:
+            return {k: v[i] for k, v in zip(self.keys, self.values)}
+        picked = []
+        for v in reversed(self.values):  # the last grid varies fastest, as in product()
+            i, j = divmod(i, len(v))
+            picked.append(v[j])
+        return dict(zip(self.keys, reversed(picked)))
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        combos = (zip(*self.values) if self.zipped else itertools.product(*self.values))
+        return (dict(zip(self.keys, c)) for c in combos)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, (list, Points)) and list(self) == list(other)
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+def points(grids: Sequence[Grid], zipped: bool = False) -> Points:
+    """The cartesian product of the grids, or with zipped their element-wise pairing; at
+    most MAX_RUNS points."""
     if len({g.key for g in grids}) < len(grids):
         raise SweepError("--grid: a key is given twice")
-    if zipped:
-        if len({len(g.values) for g in grids}) > 1:
-            raise SweepError("--zip: the grids must have as many values each, got "
-                             + ", ".join(f"{g.key}: {len(g.values)}" for g in grids))
-        combos: Iterable[tuple[Any, ...]] = zip(*(g.values for g in grids))
-    else:
-        combos = itertools.product(*(g.values for g in grids))
-    return [dict(zip((g.key for g in grids), c)) for c in combos]
+    if zipped and len({len(g.values) for g in grids}) > 1:
+        raise SweepError("--zip: the grids must have as many values each, got "
+                         + ", ".join(f"{g.key}: {len(g.values)}" for g in grids))
+    pts = Points(grids, zipped)
+    if len(pts) > MAX_RUNS:
+        raise SweepError(f"--grid: {len(pts)} points ("
+                         + " × ".join(str(len(g.values)) for g in grids)
+                         + f"); a sweep has at most {MAX_RUNS}")
+    return pts
 
 
 @dataclass(frozen=True)
@@ -141,11 +186,15 @@ def tasks(text: str, where: str, pts: Sequence[dict[str, Any]], seeds: int | Non
           rounds: int | None, base: Config) -> list[Task]:
     """With seeds, each point runs with dos.seed = 0..seeds-1 where its schedule is random
     (the point's own dos.kind, after its overrides)."""
-    out = []
+    out: list[Task] = []
     folder = (game_origin(base) or {}).get("base")
     for p in pts:
         kind = p.get("dos.kind", base.dos.get("kind", "none"))
         for seed in (range(seeds) if seeds and kind in ("random", "bernoulli") else [None]):
+            if len(out) == MAX_RUNS:
+                raise SweepError(f"--seeds {seeds}: more than {MAX_RUNS} runs "
+                                 f"({len(pts)} points × up to {seeds} seeds); a sweep has "
+                                 f"at most {MAX_RUNS}")
             out.append(Task(len(out), text, where, tuple(p.items()), seed, rounds, folder))
     return out
 
@@ -250,6 +299,7 @@ def on_dask(ts: Sequence[Task], address: str) -> Iterator[dict[str, Any]]:
         from distributed import Client
     except ImportError:
         raise SweepError("--dask needs dask.distributed: pip install 'qnash[dask]'") from None
+    _probe(address)
     try:
         client = Client(address, timeout="10s")
     except (OSError, TimeoutError) as e:
@@ -257,6 +307,51 @@ def on_dask(ts: Sequence[Task], address: str) -> Iterator[dict[str, Any]]:
     except ValueError as e:  # tcp://HOST without a port, a port that is no number
         raise SweepError(f"--dask {address}: not a scheduler address ({e})") from None
     return _dask_rows(client, ts)
+
+
+# a scheduler's handshake, the first thing it sends: a frame of a few hundred bytes
+PROBE_S, MAX_HANDSHAKE = 5.0, 1 << 20
+
+
+def _probe(address: str) -> None:
+    """Whether a tcp:// address that accepts a connection is a Dask scheduler: one sends
+    its handshake at once (an 8-byte length, then the frame). Dask's client writes its own,
+    then waits for the answer without a deadline: an HTTP server there never answers (a
+    hang), one that does says "HTTP/1.1 400", read as a length of 3 EiB. Anything else
+    (no connection: the client retries for its 10 s) is left to the client."""
+    import socket
+    import struct
+
+    from distributed.comm import parse_address
+    from distributed.comm.addressing import parse_host_port
+
+    try:
+        scheme, loc = parse_address(address)
+        host, port = parse_host_port(loc)
+    except ValueError:
+        return
+    if scheme != "tcp":
+        return
+    try:
+        conn = socket.create_connection((host, port), timeout=PROBE_S)
+    except OSError:
+        return
+    head, closed = b"", False
+    with conn:
+        try:
+            while len(head) < 8 and not closed:
+                got = conn.recv(8 - len(head))
+                head, closed = head + got, not got
+        except OSError:  # socket.timeout included
+            pass
+    if len(head) < 8:
+        said = (f"it said {head!r} and no more" if head else
+                "it closed the connection at once" if closed else
+                f"it said nothing in {PROBE_S:g} s")
+        raise SweepError(f"--dask {address}: not a Dask scheduler ({said})")
+    (length,) = struct.unpack("<Q", head)
+    if not 0 < length <= MAX_HANDSHAKE:
+        raise SweepError(f"--dask {address}: not a Dask scheduler (it said {head!r}...)")
 
 
 def _dask_rows(client: Any, ts: Sequence[Task]) -> Iterator[dict[str, Any]]:
@@ -294,6 +389,7 @@ class Rows:
                                    newline="")
         self._w = csv.DictWriter(self._f, cols, extrasaction="ignore")
         self._w.writeheader()
+        self._f.flush()  # a sweep killed before its first row leaves the header, not 0 bytes
 
     def add(self, row: dict[str, Any]) -> None:
         self.rows.append(row)
@@ -360,43 +456,61 @@ def plot(rows: Sequence[dict[str, Any]], grids: Sequence[Grid], where: Path) -> 
     where.mkdir(parents=True, exist_ok=True)
     ok = [r for r in rows if not r.get("error")]
     keys = [g.key for g in grids]
+    # a key whose values are not all numbers (dos.kind=random,periodic, a list) is drawn
+    # as categories: its values in the grid's order, one tick each
+    nums = [all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in g.values)
+            for g in grids]
+
+    def at(k: int, v: Any) -> float:
+        return float(v) if nums[k] else float(grids[k].values.index(v))
+
     by: dict[tuple, list[dict]] = {}
     for r in ok:
-        by.setdefault(tuple(r[k] for k in keys), []).append(r)
+        by.setdefault(tuple(at(k, r[key]) for k, key in enumerate(keys)), []).append(r)
 
     def med(rs: list[dict], f: str) -> float:
         return float(np.median([float(r[f]) for r in rs]))
-    table = [{**dict(zip(keys, p)), "error_final_median": med(rs, "error_final"),
-              "resilience": med(rs, "resilience"), "runs": len(rs)} for p, rs in by.items()]
+    table = [{**{key: rs[0][key] for key in keys}, "error_final_median": med(rs, "error_final"),
+              "resilience": med(rs, "resilience"), "runs": len(rs)} for rs in by.values()]
     data = where / "sweep-plot.csv"
     with open(data, "w", newline="") as f:
         w = csv.DictWriter(f, [*keys, "error_final_median", "resilience", "runs"])
         w.writeheader()
-        w.writerows(table)
+        w.writerows({k: cell(v) for k, v in t.items()} for t in table)
+
+    def ticks(k: int, axis: Any) -> list[float]:
+        """The positions along key k; its values' names as the ticks where categorical."""
+        if nums[k]:
+            return sorted({p[k] for p in by})
+        vs = grids[k].values
+        axis.set_ticks(range(len(vs)), [str(cell(v)) for v in vs])
+        return [float(i) for i in range(len(vs))]
     fig, ax = plt.subplots(figsize=(6.4, 4.4), dpi=120)
     if len(keys) == 1:
-        xs = [float(r[keys[0]]) for r in ok]
+        ticks(0, ax.xaxis)
+        xs = [at(0, r[keys[0]]) for r in ok]
         ax.scatter(xs, [max(float(r["error_final"]), 1e-300) for r in ok], s=10, alpha=0.5,
                    label="each run")
-        line = sorted((float(t[keys[0]]), t["error_final_median"]) for t in table)
+        line = sorted((p[0], med(rs, "error_final")) for p, rs in by.items())
         ax.plot(*zip(*line), "-o", ms=3, label="median") if line else None
         ax.set_yscale("log")
         ax.set_xlabel(keys[0])
         ax.set_ylabel("‖x − x*‖ at the end")
         ax.legend()
     else:
-        a, b = (sorted({float(t[k]) for t in table}) for k in keys)
+        a, b = ticks(0, ax.xaxis), ticks(1, ax.yaxis)
         Z = np.full((len(b), len(a)), np.nan)
         Rz = np.full((len(b), len(a)), np.nan)
-        for t in table:
-            j, i = a.index(float(t[keys[0]])), b.index(float(t[keys[1]]))
-            e = t["error_final_median"]
+        for p, rs in by.items():
+            j, i = a.index(p[0]), b.index(p[1])
+            e = med(rs, "error_final")
             Z[i, j] = math.log10(e) if 0 < e < math.inf else (np.nan if e == 0 else 300)
-            Rz[i, j] = t["resilience"]
+            Rz[i, j] = med(rs, "resilience")
         # float64's floor for x - x* is ~1e-13: below it the colours would say nothing
         im = ax.pcolormesh(a, b, np.clip(Z, -13, 3), shading="nearest", cmap="viridis")
         fig.colorbar(im, ax=ax, label="log10 ‖x − x*‖ at the end (median)")
-        if all(k.startswith("dos.") for k in keys) and len(a) > 1 and len(b) > 1:
+        if (all(k.startswith("dos.") for k in keys) and all(nums) and len(a) > 1
+                and len(b) > 1):
             cs = ax.contour(a, b, Rz, levels=[1.0], colors="red", linewidths=1.5)
             ax.clabel(cs, fmt={1.0: "1/T + Δ/τ_D = 1"}, fontsize=7)
             ax.plot([], [], color="red", label="Theorem 1's bound (converges to its left)")

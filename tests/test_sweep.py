@@ -24,7 +24,7 @@ from qnash.config import ConfigError, load, parse
 from qnash.coordinator import sweep as sw
 from qnash.coordinator.simulate import simulate
 from qnash.jammer.dos import stats
-from tests.conftest import CONFIGS, ROOT, run_cli
+from tests.conftest import CONFIGS, ROOT, one_line_exit_2, run_cli
 from tests.test_terminal import ctrl_c_at_terminal
 
 NODOS = CONFIGS / "paper-nodos.toml"
@@ -238,6 +238,42 @@ def test_points_zipped_unequal_lengths_refused():
     assert len(sw.points([a, b])) == 6  # the product takes them
 
 
+def test_points_are_made_as_asked():
+    """The product is never listed: two axes of 100000 values each are 10^10 points."""
+    big = [sw.parse_grid("algorithm.h=0.01:1000:0.01"), sw.parse_grid("dos.seed=0:99999:1")]
+    pts = sw.Points(big, False)
+    assert len(pts) == 10**10
+    assert pts[0] == {"algorithm.h": 0.01, "dos.seed": 0}
+    assert pts[100_001] == {"algorithm.h": 0.02, "dos.seed": 1}
+    assert pts[-1] == {"algorithm.h": 1000.0, "dos.seed": 99999}
+    a, b = sw.parse_grid("algorithm.h=0.1,0.2,0.3"), sw.parse_grid("algorithm.R=1,2")
+    small = sw.points([a, b])
+    assert [small[i] for i in range(len(small))] == list(small)
+
+
+def test_too_many_points_refused_in_one_line():
+    big = [sw.parse_grid("algorithm.h=0.01:1000:0.01"), sw.parse_grid("dos.seed=0:99999:1")]
+    with pytest.raises(sw.SweepError) as e:
+        sw.points(big)
+    assert str(e.value) == ("--grid: 10000000000 points (100000 × 100000); a sweep has "
+                            f"at most {sw.MAX_RUNS}")
+    ok = sw.points([sw.parse_grid("algorithm.h=0.01:1000:0.01")])  # 100000: the bound
+    assert len(ok) == sw.MAX_RUNS
+
+
+@pytest.mark.slow  # a CLI process
+def test_too_many_points_or_runs_at_the_cli(tmp_path):
+    out = tmp_path / "rows.csv"
+    p = sweep_cli(NODOS, "--grid", "algorithm.h=0.01:1000:0.01", "--grid",
+                  "algorithm.R=1:100000:1", "--out", out, timeout=60)
+    one_line_exit_2(p, "10000000000 points", f"at most {sw.MAX_RUNS}")
+    assert not out.exists()
+    p = sweep_cli(PAPER, "--grid", "dos.duration_s=1:1000:1", "--seeds", 101, "--out", out,
+                  timeout=60)
+    one_line_exit_2(p, "--seeds 101", f"more than {sw.MAX_RUNS} runs")
+    assert not out.exists()
+
+
 def test_points_a_key_twice_refused():
     with pytest.raises(sw.SweepError):
         sw.points([sw.parse_grid("algorithm.h=0.1"), sw.parse_grid("algorithm.h=0.2")])
@@ -368,6 +404,77 @@ def test_dask_not_an_address(tmp_path, address):
     assert p.returncode == 2, p.stderr
     lines = err_lines(p.stderr)
     assert len(lines) == 1 and f"--dask {address}" in lines[0], p.stderr
+
+
+class _Http400(__import__("http.server").server.BaseHTTPRequestHandler):
+    protocol_version = "HTTP/1.1"  # its error page starts "HTTP/1.1 400": 3.07 EiB as a length
+
+    def log_message(self, *a):
+        pass
+
+
+def _listen(kind: str):
+    """A server on a free loopback port that is no Dask scheduler, in a thread: python's
+    http.server ("http": it waits for a request line; "http400": answers HTTP/1.1 400 to
+    what is no request), or one that greets every connection with an HTTP 400 ("greets")."""
+    import http.server
+    import socket
+    import threading
+
+    if kind == "greets":
+        srv = socket.create_server(("127.0.0.1", 0))
+        srv.settimeout(0.2)
+        stop = threading.Event()
+
+        def serve():
+            while not stop.is_set():
+                try:
+                    c, _ = srv.accept()
+                except OSError:
+                    continue
+                c.sendall(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n")
+                time.sleep(0.5)
+                c.close()
+        t = threading.Thread(target=serve, daemon=True)
+        t.start()
+
+        def close():
+            stop.set()
+            t.join()
+            srv.close()
+        return srv.getsockname()[1], close
+    handler = _Http400 if kind == "http400" else http.server.BaseHTTPRequestHandler
+    httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    httpd.daemon_threads = True
+    t = threading.Thread(target=httpd.serve_forever, daemon=True)
+    t.start()
+
+    def stop_http():
+        httpd.shutdown()
+        httpd.server_close()
+    return httpd.server_address[1], stop_http
+
+
+@pytest.mark.slow  # importing distributed, and the probe's 5 s for a server that waits
+@pytest.mark.parametrize("kind", ["http", "http400", "greets"])
+def test_dask_not_a_scheduler(tmp_path, kind):
+    """An HTTP server at --dask: Dask's client would wait for its answer forever, or read
+    "HTTP/1.1 400" as a frame of 3 EiB; one line instead, in bounded time."""
+    port, stop = _listen(kind)
+    address = f"tcp://127.0.0.1:{port}"
+    out = tmp_path / "rows.csv"
+    try:
+        t0 = time.monotonic()
+        p = sweep_cli(NODOS, "--grid", "algorithm.h=0.2,0.44", "--rounds", 100, "--dask",
+                      address, "--out", out, timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        stop()
+    assert p.returncode == 2, p.stderr
+    lines = err_lines(p.stderr)
+    assert len(lines) == 1 and f"--dask {address}: not a Dask scheduler" in lines[0], p.stderr
+    assert not out.exists()
+    assert took < 15, took
 
 
 # -- Ctrl-C ---------------------------------------------------------------------------------
@@ -531,6 +638,78 @@ def test_plot_two_dos_keys(tmp_path):
     header, drawn = read_csv(where / "sweep-plot.csv")
     assert header[:2] == ["dos.duration_s", "dos.transitions"]
     assert len(drawn) == 4 and all(d["runs"] == "2" for d in drawn)
+
+
+@pytest.mark.slow  # a CLI process
+@pytest.mark.parametrize("where", ["/proc/plots", "FILE"])
+def test_plot_dir_checked_before_any_run(tmp_path, where):
+    """A --plot DIR that cannot be one: one line, exit 2, before the first run (not a
+    traceback once every run finished)."""
+    if where == "FILE":
+        where = tmp_path / "a-file"
+        where.write_text("x")
+    out = tmp_path / "rows.csv"
+    p = sweep_cli(NODOS, "--grid", "algorithm.h=0.2,0.44", "--rounds", 100, "--out", out,
+                  "--plot", where, timeout=120)
+    one_line_exit_2(p, f"--plot {where}")
+    assert not out.exists()  # refused before anything ran
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("grid", [["--grid", "algorithm.quantizer=uniform,half"],
+                                  ["--grid", "algorithm.quantizer=half,uniform", "--grid",
+                                   "dos.duration_s=1300,1465"]])
+def test_plot_string_keys_as_categories(tmp_path, grid):
+    out, where = tmp_path / "rows.csv", tmp_path / "plot"
+    p = sweep_cli(PAPER, *grid, "--rounds", 300, "--out", out, "--plot", where, "--json")
+    assert p.returncode == 0, p.stderr
+    assert_png(where / "error_final.png")
+    header, drawn = read_csv(where / "sweep-plot.csv")
+    key = grid[1].split("=")[0]
+    assert header[0] == key
+    assert {d[key] for d in drawn} == set(grid[1].split("=")[1].split(","))
+    _, rows = read_csv(out)
+    assert len(drawn) == len(rows) == (2 if len(grid) == 2 else 4)
+    assert all(r["error"] == "" for r in rows)
+
+
+@pytest.mark.slow  # a CLI process
+def test_no_more_workers_than_runs(tmp_path):
+    p = sweep_cli(NODOS, "--grid", "algorithm.h=0.2,0.44", "--rounds", 100, "--workers", 8,
+                  "--out", tmp_path / "rows.csv", "--json")
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["where"] == "2 local worker(s)"
+
+
+@pytest.mark.slow
+def test_out_a_directory_names_a_csv(tmp_path):
+    p = sweep_cli(NODOS, "--grid", "algorithm.h=0.2", "--out", tmp_path)
+    line = one_line_exit_2(p, f"--out {tmp_path} is a directory", f"{tmp_path}/rows.csv")
+    assert ".mcap" not in line
+
+
+@pytest.mark.slow
+def test_sigterm_before_the_first_row_leaves_the_header(tmp_path):
+    """Killed before any run finished: the file holds the header (it was 0 bytes: the header
+    sat in a buffer until the first row)."""
+    out = tmp_path / "rows.csv"
+    p = subprocess.Popen([sys.executable, "-m", "qnash", "sweep", str(NODOS), "--grid",
+                          "algorithm.h=0.2,0.44", "--rounds", "5000000", "--workers", "1",
+                          "--out", str(out)], cwd=ROOT, stdin=subprocess.DEVNULL,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        got = wait_until(lambda: out.exists() and out.stat().st_size > 0 or p.poll() is not None,
+                         60, "a header in the rows file")
+        assert got and p.poll() is None
+        time.sleep(0.5)
+        p.send_signal(signal.SIGTERM)
+        p.wait(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    header, rows = read_csv(out)
+    assert header == sw.columns([sw.parse_grid("algorithm.h=0.2")]) and rows == []
 
 
 def assert_png(path: Path) -> None:
