@@ -25,10 +25,10 @@ from qnash.players.game import GameError, PythonGame
 from qnash.players.process import run_player
 from qnash.transport import GameMismatch
 from tests.conftest import CONFIGS, ROOT, one_line_exit_2, run_cli
-from tests.emulation import assert_same_result, assert_whole, start, stop, up
+from tests.emulation import assert_same_result, assert_whole, start, stop, up, wait_for
 from tests.test_reference import run as reference_run
 from tests.test_simrecord import assert_same_payloads
-from tests.test_terminal import assert_clean, at_terminal, ctrl_c_at_terminal, qnash
+from tests.test_terminal import _listening, assert_clean, at_terminal, ctrl_c_at_terminal, qnash
 
 
 # -- independent costs f_i of the two shipped games, written from their docstrings ------------
@@ -281,7 +281,10 @@ def test_a_player_with_another_module_refuses_at_a_terminal(tmp_path):
                   "--out", tmp_path / "run.mcap", "--wait", 30, stdout=subprocess.DEVNULL,
                   stderr=subprocess.DEVNULL)
     try:
-        time.sleep(1.0)
+        # the coordinator listens once it has loaded the config and its module (a fixed
+        # sleep lost that race beside CPU hogs)
+        port = int(ep.rsplit(":", 1)[1])
+        wait_for(lambda: _listening(port), 60, "the coordinator listening")
         (games / "cournot.py").write_text((games / "cournot.py").read_text() + "\n# edited\n")
         rc, screen = at_terminal(qnash("player", "--id", 1, "--connect", ep), timeout=60)
         assert_clean(rc, screen, want=2)
