@@ -63,10 +63,11 @@ def _encoded(r: Header | Metadata | DataEnd | Schema | Channel | Chunk | Footer 
 
 
 class _Open:
-    """The chunk being filled: its records as a list of byte strings, and its indexes."""
+    """The chunk being filled: its records, appended to one buffer (not a list of small
+    byte strings: one object, and the coordinator's memory stays flat), and its indexes."""
 
     def __init__(self) -> None:
-        self.parts: list[bytes] = []
+        self.records = bytearray()
         self.size = 0
         self.start = self.end = 0  # message log times
         self.messages = 0
@@ -118,7 +119,7 @@ class McapWriter:
     def _in_chunk(self, r: Schema | Channel) -> None:
         data = _encoded(r)
         c = self._chunk
-        c.parts.append(data)
+        c.records += data
         c.size += len(data)
 
     def register_schema(self, name: str, encoding: str, data: bytes) -> int:
@@ -149,7 +150,8 @@ class McapWriter:
             c.index[channel_id] = [[log_time, c.size]]
         else:
             ix.append([log_time, c.size])
-        c.parts += (head, data)
+        c.records += head
+        c.records += data
         c.size += 31 + len(data)
         if c.messages:
             if log_time < c.start:
@@ -192,7 +194,7 @@ class McapWriter:
             ix = c.index[channel_id] = []
         ix.append(np.column_stack((np.full(n, log_time, dtype=np.uint64),
                                    (starts + c.size).astype(np.uint64))).ravel())
-        c.parts += records
+        c.records += b"".join(records)
         c.size += total
         if c.messages:
             c.start, c.end = min(c.start, log_time), max(c.end, log_time)
@@ -209,7 +211,7 @@ class McapWriter:
         the stream."""
         c = self._chunk
         if c.messages:
-            data = b"".join(c.parts)
+            data = c.records  # (zstd and crc32 take the buffer: no copy)
             compressed = zstandard.compress(data)
             chunk = Chunk(compression="zstd", data=compressed, message_start_time=c.start,
                           message_end_time=c.end, uncompressed_crc=zlib.crc32(data),
