@@ -9,6 +9,7 @@ import importlib
 import importlib.util
 import os
 import posix
+import stat
 import sys
 import threading
 from pathlib import Path
@@ -77,6 +78,34 @@ def _trap() -> None:
     posix._exit = _exit  # type: ignore[assignment]  # as it is imported after this)
 
 
+MAX_SOURCE = 16 << 20  # bytes of a game's source: far above any module, far below a machine's
+# memory ([game].path = "/dev/zero" was read until the OOM killer ended the machine's work)
+
+
+def read_source(file: Path) -> bytes:
+    """The bytes of a game's source file: a regular file (a device or a FIFO is refused
+    before it is opened: opening a FIFO waits for a writer), at most MAX_SOURCE bytes."""
+    st = os.stat(file)
+    if not stat.S_ISREG(st.st_mode):
+        raise ModuleLoadError(f"{file} is not a regular file ({_kind(st.st_mode)}): a game's "
+                              "source must be one")
+    with open(file, "rb") as f:
+        source = f.read(MAX_SOURCE + 1)  # no more than that: the file may grow as it is read
+    if len(source) > MAX_SOURCE:
+        raise ModuleLoadError(f"{file} holds more than {MAX_SOURCE >> 20} MiB: not a game's "
+                              "source")
+    return source
+
+
+def _kind(mode: int) -> str:
+    for test, name in ((stat.S_ISDIR, "a folder"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISFIFO, "a FIFO"),
+                       (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return name
+    return "not a file"
+
+
 def digest(source: bytes) -> str:
     return "sha256:" + hashlib.sha256(source).hexdigest()
 
@@ -107,7 +136,7 @@ def load(module: str | None, path: str | None, base: Path,
     if path is not None:
         file = find(path, base) if elsewhere else (base / path).resolve()
         try:
-            source = file.read_bytes()
+            source = read_source(file)
         except OSError as e:
             raise ModuleLoadError(f"cannot read {file} ({e.strerror}; relative to {base})") from None
         d = digest(source)
@@ -122,7 +151,8 @@ def load(module: str | None, path: str | None, base: Path,
             _trap()
             running(True)
             try:
-                spec.loader.exec_module(mod)
+                # the bytes digested, not the file read again: what runs is what the digest names
+                exec(compile(source, str(file), "exec"), mod.__dict__)
             except BaseException as e:
                 del sys.modules[name]
                 if not isinstance(e, Exception) and (what := ending(e)) is None:
@@ -151,6 +181,6 @@ def load(module: str | None, path: str | None, base: Path,
     if src is None:
         raise ModuleLoadError(f"{module!r} has no source file to take a digest of")
     try:
-        return mod, src, digest(Path(src).read_bytes())
+        return mod, src, digest(read_source(Path(src)))
     except OSError as e:
         raise ModuleLoadError(f"cannot read {src} ({e.strerror})") from None

@@ -116,10 +116,28 @@ def load(path: str | Path, sets: Sequence[str | Override] = ()) -> Config:
     except OSError as e:
         raise ConfigError(f"{path}: cannot read ({e.strerror})") from None
     except UnicodeDecodeError as e:
-        raise ConfigError(f"{path}: not a text file ({e.reason} at byte {e.start})") from None
+        raise ConfigError(f"{path}: not a text file ({e.reason} at byte {e.start})"
+                          + _looks_like(p)) from None
     if len(text) > MAX_CONFIG:  # characters: at least as many bytes
         _too_large(str(path), st.st_size if stat.S_ISREG(st.st_mode) else None)
     return parse(text, str(path), sets, base=p.resolve().parent)
+
+
+# the first bytes of files given as CONFIG by mistake, and what to say of each
+_MAGIC = ((b"\x89MCAP", "an MCAP recording: read it with `qnash info`, `qnash replay` or "
+           "`qnash report`, not as a config"),
+          (b"\x89PNG", "a PNG image"), (b"%PDF", "a PDF document"), (b"\x1f\x8b", "gzip data"),
+          (b"PK\x03\x04", "a zip archive"), (b"\x7fELF", "an executable"))
+
+
+def _looks_like(p: Path) -> str:
+    try:
+        with open(p, "rb") as f:
+            head = f.read(8)
+    except OSError:
+        return ""
+    return next((f"; it looks like {what}" for magic, what in _MAGIC if head.startswith(magic)),
+                "")
 
 
 def _too_large(where: str, size: int | None, sets: str = "") -> NoReturn:

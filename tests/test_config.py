@@ -61,3 +61,22 @@ def test_bad_flag_is_one_line_exit_2(cmd):
     r = run_cli(cmd, CONFIGS / "paper.toml", "--bogus")
     assert r.returncode == 2 and "--bogus" in r.stderr and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+FILES = {"non-UTF-8": (b"[game]\nkind = \"quadratic\xff\"\n", "invalid start byte at byte 24"),
+         "MCAP": ((CONFIGS.parent / "tests/fixtures/v1-paper-nodos.mcap").read_bytes()[:4096],
+                  "it looks like an MCAP recording: read it with `qnash info`"),
+         "PNG": (b"\x89PNG\r\n\x1a\n" + bytes(range(256)), "it looks like a PNG image")}
+
+
+@pytest.mark.parametrize("kind", FILES)
+def test_a_config_that_is_no_text_names_what_it_is(tmp_path, kind):
+    """A non-UTF-8 byte, or a recording or an image given as CONFIG: one line naming it, exit
+    2, in every command that reads a config (before: a 42-line UnicodeDecodeError)."""
+    data, why = FILES[kind]
+    (cfg := tmp_path / "c.toml").write_bytes(data)
+    for cmd in (["simulate"], ["design"], ["schedule"], ["up", "--out", tmp_path / "x.mcap"],
+                ["coordinator", "--connect", "tcp/127.0.0.1:9"],
+                ["sweep", "--grid", "algorithm.h=0.3,0.2", "--out", tmp_path / "r.csv"]):
+        r = run_cli(cmd[0], cfg, *cmd[1:], timeout=60)
+        one_line_exit_2(r, f"{cfg}: not a text file", why)

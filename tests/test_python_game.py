@@ -6,6 +6,7 @@ refused in one line naming where."""
 from __future__ import annotations
 
 import math
+import os
 import subprocess
 import time
 from pathlib import Path
@@ -152,6 +153,7 @@ def test_a_player_whose_module_differs_refuses(tmp_path):
 
 FAILING = """
 import math
+import os
 
 def gradient(i, z, mode="nan"):
     # player 3 fails while its action crosses (0.40, 0.41): at round 51, not near x* = 1
@@ -562,3 +564,30 @@ def test_ctrl_c_in_a_slow_gradient_is_still_an_interrupt(ending, tmp_path):
     assert after is not None and after < 10, text
     v = run_cli("replay", out, "--verify")
     assert v.returncode == 0 and v.stdout.startswith("verified 51 rounds of 200"), v.stdout
+
+
+@pytest.mark.parametrize("source", ["device", "fifo", "huge", "folder"])
+def test_a_game_source_that_is_no_regular_file_is_refused_unread(failing, tmp_path, source):
+    """[game].path naming /dev/zero was read until the OOM killer struck (~24 GB), a FIFO
+    waits for a writer forever: what is not a regular file is refused before it is opened,
+    a file over 16 MiB after 16 MiB are read; one line, exit 2, in every command."""
+    cfg = tmp_path / "bad.toml"
+    if source == "device":
+        path, why = "/dev/zero", "is not a regular file (a character device)"
+    elif source == "fifo":
+        os.mkfifo(path := str(tmp_path / "g.fifo"))
+        why = "is not a regular file (a FIFO)"
+    elif source == "folder":
+        (tmp_path / "games").mkdir()
+        path, why = str(tmp_path / "games"), "is not a regular file (a folder)"
+    else:
+        with open(path := str(tmp_path / "huge.py"), "wb") as f:
+            f.truncate(17 << 20)  # sparse: no disk is spent on it
+        why = "holds more than 16 MiB: not a game's source"
+    cfg.write_text(FAILING_TOML.replace('path = "g.py"', f"path = {path!r}"))
+    for cmd in (["simulate"], ["design"], ["sweep", "--grid", "algorithm.h=0.3,0.2",
+                                          "--out", tmp_path / "rows.csv"],
+                ["up", "--out", tmp_path / "x.mcap"]):
+        r = run_cli(cmd[0], cfg, *cmd[1:], timeout=60)
+        one_line_exit_2(r, "[game].path", why)
+    assert not (tmp_path / "x.mcap").exists()
