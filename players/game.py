@@ -149,9 +149,14 @@ class PythonGame:
             else:
                 f = self._f
                 for p, i in enumerate(ids.tolist()):
-                    out[p] = f(i, Z[p], **self.params)
+                    out[p] = _real(f(i, Z[p], **self.params))
         except GameError as e:
             raise type(e)(f"{self._where(k)}{e}") from None
+        except _NotReal as e:
+            who = (f"gradient_batch ({self.source})" if self._fb is not None else
+                   f"the gradient of player {int(ids[p]) + 1} ({self.source})")
+            raise GameError(f"{self._where(k)}{who} returned {e}, not a float"
+                            + ("" if self._fb is not None else f", at z = {_vec(Z[p])}")) from None
         except Exception as e:  # the user's code: any exception is the game's failure
             if self._fb is not None:  # which row: each alone, in order (the first that fails)
                 p = next((q for q in range(len(ids))
@@ -243,7 +248,10 @@ class PythonGame:
             for i in range(self._n):
                 gamemodule.running(True)
                 try:
-                    g = float(self._f(i, Z[i].copy(), **self.params))
+                    g = _real(self._f(i, Z[i].copy(), **self.params))
+                except _NotReal as e:
+                    raise GameError(f"the gradient of player {i + 1} ({self.source}) returned "
+                                    f"{e}, not a float") from None
                 except Exception as e:
                     raise GameError(f"the gradient of player {i + 1} ({self.source}) raised "
                                     f"{type(e).__name__}: {said(e)}") from None
@@ -281,7 +289,10 @@ class PythonGame:
 
     def _batch(self, ids: NDArray[np.int64], Z: NDArray[np.float64]) -> NDArray[np.float64]:
         assert self._fb is not None
-        g = np.asarray(self._fb(ids, Z, **self.params), dtype=float)
+        r = np.asarray(self._fb(ids, Z, **self.params))
+        if r.dtype.kind not in "fiu":  # numpy would make floats of "1.5", True and None
+            raise _NotReal(f"an array of {r.dtype}")
+        g = r.astype(float)
         if g.shape != (len(ids),):
             raise GameError(f"gradient_batch ({self.source}) returned shape {g.shape}, "
                             f"expected ({len(ids)},): one float per row of Z")
@@ -303,6 +314,21 @@ class PythonGame:
     @staticmethod
     def _where(k: int | None) -> str:
         return "" if k is None else f"round {k}: "
+
+
+class _NotReal(TypeError):
+    """A gradient returned what is not a real number: str() says what it returned."""
+
+
+def _real(v: object) -> float:
+    """v, a gradient's value, as a float: an int or a float (numpy's too, or a 0-d array of
+    one), never a bool, a string or None, which float() or numpy would take ("1.5" as 1.5,
+    True as 1.0, None as nan)."""
+    if isinstance(v, (float, int, np.floating, np.integer)) and not isinstance(v, (bool, np.bool_)):
+        return float(v)
+    if isinstance(v, np.ndarray) and v.shape == () and v.dtype.kind in "fiu":
+        return float(v)
+    raise _NotReal(f"{type(v).__name__} {v!r:.40}")
 
 
 def _vec(x: ArrayLike) -> str:

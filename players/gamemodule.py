@@ -14,6 +14,7 @@ import sys
 import threading
 from pathlib import Path
 from types import ModuleType
+from typing import TextIO
 
 from qnash import interrupts
 from qnash.errors import said
@@ -38,6 +39,7 @@ class ModuleLoadError(ValueError):
 
 _EXIT = os._exit  # the real one
 _running: list[int | None] = [None]  # the thread running the game's code now, if any
+_stdout: list[TextIO | None] = [None]  # sys.stdout while the game's code runs with stderr's
 
 
 class Ended(BaseException):
@@ -56,8 +58,14 @@ def _exit(code: int) -> None:
 
 
 def running(on: bool) -> None:
-    """The game's code runs (True) on this thread, or does no more (False)."""
+    """The game's code runs (True) on this thread, or does no more (False). While it runs,
+    what it prints goes to stderr: stdout is the command's (a `print` in a gradient made
+    `simulate --json` print invalid JSON)."""
     _running[0] = threading.get_ident() if on else None
+    if on and _stdout[0] is None:
+        _stdout[0], sys.stdout = sys.stdout, sys.stderr
+    elif not on and _stdout[0] is not None:
+        sys.stdout, _stdout[0] = _stdout[0], None
 
 
 def ending(e: BaseException) -> str | None:

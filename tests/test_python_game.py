@@ -5,6 +5,7 @@ refused in one line naming where."""
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import subprocess
@@ -160,7 +161,7 @@ def gradient(i, z, mode="nan"):
     if i == 2 and 0.40 < z[i] < 0.41:
         if mode == "raise":
             raise ValueError("boom")
-        return math.nan
+        return {"str": "1.5", "bool": True, "none": None}.get(mode, math.nan)
     return z[i] - 1.0
 
 def not_monotone(i, z, mode=None):
@@ -196,13 +197,17 @@ def failing(tmp_path) -> Path:
 
 
 @pytest.mark.parametrize("mode, what", [("nan", "returned nan at z = ["),
-                                        ("raise", "raised ValueError: boom")])
+                                        ("raise", "raised ValueError: boom"),
+                                        # numpy took these as 1.5, 1.0 and nan
+                                        ("str", "returned str '1.5', not a float, at z = ["),
+                                        ("bool", "returned bool True, not a float, at z = ["),
+                                        ("none", "returned NoneType None, not a float")])
 def test_a_failing_gradient_names_the_player_and_round(failing, tmp_path, mode, what):
     cfg = load(failing, [f"game.params.mode={mode}"])
     with pytest.raises(GameError, match="^round 51: the gradient of player 3 ") as e:
         simulate(cfg)
     assert what in str(e.value) and e.value.exit_code == 2
-    if mode == "raise":
+    if mode != "nan":
         return
     # the CLI: one line, exit 2; simulate --out leaves a file that is not taken as complete
     out = tmp_path / "x.mcap"
@@ -591,3 +596,29 @@ def test_a_game_source_that_is_no_regular_file_is_refused_unread(failing, tmp_pa
         r = run_cli(cmd[0], cfg, *cmd[1:], timeout=60)
         one_line_exit_2(r, "[game].path", why)
     assert not (tmp_path / "x.mcap").exists()
+
+
+def test_a_batch_gradient_of_strings_is_refused(tmp_path):
+    """gradient_batch returning strings or bools: refused as the config is read (numpy's
+    astype(float) took ["1.5", ...] as numbers)."""
+    (tmp_path / "g.py").write_text(FAILING + "\nimport numpy as np\n"
+                                   "def batch(ids, Z, mode='nan'):\n"
+                                   "    return np.array([str(z[i] - 1) for i, z in zip(ids, Z)])\n")
+    (cfg := tmp_path / "bad.toml").write_text(FAILING_TOML.replace(
+        'gradient = "gradient"', 'gradient = "gradient"\ngradient_batch = "batch"'))
+    r = run_cli("simulate", cfg)
+    one_line_exit_2(r, "gradient_batch (path g.py: gradient) returned an array of <U", "not a float")
+
+
+def test_what_a_game_prints_goes_to_stderr(tmp_path):
+    """A print in the game's module or gradient: on stderr, so that `simulate --json` and
+    `design --json` still print one JSON object on stdout."""
+    (tmp_path / "g.py").write_text(
+        "print('loading the game')\n"
+        "def gradient(i, z):\n    print('gradient', i)\n    return z[i] - 1.0\n")
+    (cfg := tmp_path / "c.toml").write_text(FAILING_TOML.replace('params = { mode = "nan" }', ""))
+    for cmd in ("simulate", "design"):
+        r = run_cli(cmd, cfg, "--json")
+        assert r.returncode == 0, r.stderr
+        assert isinstance(json.loads(r.stdout), dict), r.stdout
+        assert "loading the game" in r.stderr and "gradient 0" in r.stderr
