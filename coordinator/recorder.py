@@ -64,7 +64,7 @@ class Recorder:
             # a python game: where its path is relative to, and its source's digest
             **{f"game_{k}": v for k, v in (game_origin(cfg) or {}).items()},
         })
-        self._w.add_metadata(DOS, {"intervals": json.dumps(cfg.schedule.intervals()),
+        self._w.add_metadata(DOS, {"intervals": json.dumps(cfg.schedule_for(rounds).intervals()),
                                            "kind": str(cfg.dos.get("kind", "none"))})
 
     def _failed(self, e: OSError) -> RecorderError:

@@ -226,7 +226,7 @@ def run(task: Task) -> dict[str, Any]:
         return {**row, "error": str(e)}
     rounds = task.rounds or cfg.rounds
     row["seed"] = cfg.dos.get("seed")
-    s = stats(cfg.schedule, rounds * cfg.Delta, cfg.Delta)
+    s = stats(cfg.schedule_for(rounds), rounds * cfg.Delta, cfg.Delta)
     row.update(jammed_rounds=int(cfg.jammed(rounds).sum()), transitions=s.transitions,
                resilience=s.resilience, within_bound=s.within_bound)
     try:

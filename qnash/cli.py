@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 from pathlib import Path
@@ -47,6 +48,21 @@ def _load(path: Path, sets: Optional[list[str]] = None) -> Config:
     return load(path, sets or ())
 
 
+def _schedule_ends(cfg: Config, rounds: int) -> Optional[str]:
+    """Where [dos].horizon_s ends the schedule before the run ends (None: it does not)."""
+    h = cfg.horizon_end(rounds)
+    if h is None:
+        return None
+    first = math.ceil(h / cfg.Delta - 1e-9)
+    return (f"[dos].horizon_s = {h:g} s ends the DoS schedule at round {first} of {rounds}: "
+            "no later round is jammed")
+
+
+def _say_schedule_ends(cfg: Config, rounds: int) -> None:
+    if (note := _schedule_ends(cfg, rounds)) is not None:
+        print(f"qnash: note: {note}", file=sys.stderr)
+
+
 @app.command()
 def design(config: ConfigArg, json: JsonOpt = False, sets: SetOpt = None) -> None:
     """Lemma 2, Lemma 3 and Theorem 1 for CONFIG: h bound, ||H||, rho(Hbar), C, R bounds;
@@ -88,23 +104,25 @@ def schedule(config: ConfigArg, json: JsonOpt = False, rounds: RoundsOpt = None,
     cfg = _load(config, sets)
     k = rounds or cfg.rounds
     jammed = cfg.jammed(k)
-    s = stats(cfg.schedule, k * cfg.Delta, cfg.Delta)
+    s = stats(cfg.schedule_for(k), k * cfg.Delta, cfg.Delta)
     ok = k - int(jammed.sum())
     out = {"rounds": k, "jammed_rounds": k - ok, "transitions": s.transitions,
            "dos_duration_s": s.dos_duration_s, "tau_D": s.tau_D, "inv_T": s.inv_T, "eta": s.eta,
            "kappa": s.kappa, "resilience": s.resilience, "within_bound": s.within_bound,
            "horizon_s": s.horizon_s, "seed": cfg.dos.get("seed"), "successful_rounds": ok,
-           "budget": None, "lemma1_bound": None}
+           "budget": None, "lemma1_bound": None, "schedule_ends": _schedule_ends(cfg, k)}
     rows: list[tuple[str, object]] = []
+    if out["schedule_ends"]:
+        rows.append(("note", out["schedule_ends"]))
     b = cfg.budget
     if b is not None:
-        need = needed(cfg.schedule, k * cfg.Delta, b.tau_D, b.T, cfg.Delta)
+        need = needed(cfg.schedule_for(k), k * cfg.Delta, b.tau_D, b.T, cfg.Delta)
         sat = need.satisfies(b)
         out["budget"] = {"eta": b.eta, "kappa": b.kappa, "tau_D": b.tau_D, "T": b.T,
                          "satisfied": sat, "eta_needed": float(need.eta),
                          "kappa_needed": float(need.kappa), "resilience": b.resilience(cfg.Delta)}
         out["lemma1_bound"] = bound = b.lemma1_bound(k, cfg.Delta)
-        rows = [
+        rows += [
             ("budget eta, kappa, tau_D, T", f"{b.eta:g}, {b.kappa:g} s, {b.tau_D:g} s, {b.T:g}"),
             ("over every window", "satisfied" if sat else "violated"),
             ("  needs eta, kappa", f"{float(need.eta):.6g}, {float(need.kappa):.6g} s"),
@@ -142,6 +160,7 @@ def simulate(config: ConfigArg, rounds: RoundsOpt = None, json: JsonOpt = False,
 
     cfg = _load(config, sets)
     k = rounds or cfg.rounds
+    _say_schedule_ends(cfg, k)
     if out is not None:
         from qnash.coordinator.recorder import RecorderError
         from qnash.coordinator.simrecord import record
@@ -478,6 +497,7 @@ def up(
     # taken now, in one step: a second `up` (or any writer) of the same --out is refused; the
     # coordinator inherits it, lock and all
     taken = take_out("up", out, config, force)
+    _say_schedule_ends(cfg, rounds or cfg.rounds)
     try:
         rc, res, why = _up(config, cfg, out, taken.fileno(), realtime, rounds, secure,
                            secure_dir, sets)

@@ -10,7 +10,7 @@ import shlex
 import stat
 import tomllib
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -77,6 +77,8 @@ class Config:
     dos: dict[str, Any]  # the [dos] table as given (kind, seed, ...)
     text: str  # the TOML source, served to players and recorded; with --set, the effective one
     budget: Budget | None = None  # [dos.budget], else kind = "budget"'s own: what schedule checks
+    # schedules for runs longer than [run].rounds (schedule_for), made once each
+    _longer: dict[int, Schedule] = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def n(self) -> int:
@@ -87,11 +89,34 @@ class Config:
         """Integers in a player's message: N, or N + 1 with Q_ii ([algorithm].self_estimate)."""
         return self.algo.width(self.n)
 
+    def schedule_for(self, rounds: int) -> Schedule:
+        """The schedule of a run of rounds rounds (`--rounds`, which may exceed [run].rounds):
+        a [dos] whose horizon_s follows [run].rounds (bernoulli, random, periodic and budget
+        without horizon_s) is made again over the run's own horizon, rounds * Delta; before,
+        `--rounds 40000` past 20000 of bernoulli p = 0.5 jammed 25 %, and the budget
+        attacker idled for the second half. An explicit horizon_s stays (horizon_end says
+        where it ends)."""
+        if rounds <= self.rounds or "horizon_s" in self.dos or self.dos.get("kind") in (
+                None, "none", "intervals"):
+            return self.schedule
+        if rounds > MAX_ROUNDS:  # --rounds, which bypasses [run].rounds
+            raise ConfigError(f"{rounds} rounds: at most {MAX_ROUNDS}, as for [run].rounds")
+        if rounds not in self._longer:
+            self._longer[rounds] = _schedule(_Table(self.dos, "dos", f"--rounds {rounds}"),
+                                             rounds, self.Delta)
+        return self._longer[rounds]
+
+    def horizon_end(self, rounds: int) -> float | None:
+        """Where an explicit [dos].horizon_s ends the schedule before a run of rounds rounds
+        does (s), else None: what the run says of its later, unjammed rounds."""
+        h = self.dos.get("horizon_s")
+        return float(h) if isinstance(h, (int, float)) and h < rounds * self.Delta else None
+
     def jammed(self, rounds: int | None = None) -> NDArray[np.bool_]:
         rounds = self.rounds if rounds is None else rounds
         if rounds > MAX_ROUNDS:  # --rounds, which bypasses [run].rounds
             raise ConfigError(f"{rounds} rounds: at most {MAX_ROUNDS}, as for [run].rounds")
-        return self.schedule.jammed(rounds, self.Delta)
+        return self.schedule_for(rounds).jammed(rounds, self.Delta)
 
 
 SECTIONS = {

@@ -3,6 +3,7 @@ attacker within a budget of Assumptions 3-4 (kind = "budget"), in every layout."
 
 from __future__ import annotations
 
+import json
 import math
 from fractions import Fraction
 
@@ -251,3 +252,60 @@ def test_sweep_seeds_a_bernoulli_schedule():
     cfg = parse(with_dos('kind = "bernoulli"\np = 0.5\nseed = 1', 300), "b.toml")
     pts = sw.points([sw.parse_grid("dos.p=0.2,0.5")])
     assert [t.seed for t in sw.tasks(cfg.text, "b.toml", pts, 2, None, cfg)] == [0, 1, 0, 1]
+
+
+# -- a schedule covers every round the run has, whichever flag set it -------------------------
+
+@pytest.mark.parametrize("dos, share", [('kind = "bernoulli"\np = 0.5\nseed = 7', 0.5),
+                                        ('kind = "periodic"\nperiod_s = 1.0\non_s = 0.5', 0.5)])
+def test_rounds_beyond_run_rounds_are_jammed_as_the_first(dos, share):
+    """--rounds 4000 past [run].rounds = 2000: the schedule's horizon follows the run, not
+    [run].rounds (bernoulli p = 0.5 jammed 25 % of such a run); the same as setting
+    run.rounds, and its first 2000 rounds those of the shorter run."""
+    cfg = parse(with_dos(dos, 2000))
+    j = cfg.jammed(4000)
+    assert abs(j.mean() - share) < 0.03 and abs(j[2000:].mean() - share) < 0.05
+    assert (j == parse(with_dos(dos, 4000)).jammed()).all()
+    assert (j[:2000] == cfg.jammed()).all()
+
+
+def test_the_budget_attacker_attacks_the_whole_of_a_longer_run(tmp_path):
+    """paper-budget.toml --rounds 300000 jammed 48.9 % (the attacker idled after [run].rounds'
+    150000); now 97.7 %, as with run.rounds = 300000; `schedule` says no note."""
+    cfg = tmp_path / "budget.toml"
+    cfg.write_text((CONFIGS / "paper-budget.toml").read_text().replace(
+        "rounds = 150000", "rounds = 15000"))
+    r = run_cli("schedule", cfg, "--rounds", 30000, "--json")
+    longer = json.loads(r.stdout)
+    same = json.loads(run_cli("schedule", cfg, "--set", "run.rounds=30000", "--json").stdout)
+    assert longer["jammed_rounds"] == same["jammed_rounds"] and longer["schedule_ends"] is None
+    assert longer["jammed_rounds"] / 30000 > 0.95 and longer["budget"]["satisfied"]
+
+
+def test_an_explicit_horizon_says_where_the_schedule_ends(tmp_path):
+    """horizon_s shorter than the run: kept (the user's), and said: schedule's table and a
+    note on stderr from simulate (its --json stdout unchanged)."""
+    cfg = tmp_path / "b.toml"
+    cfg.write_text(with_dos('kind = "bernoulli"\np = 0.5\nseed = 7\nhorizon_s = 10.0', 2000))
+    note = "[dos].horizon_s = 10 s ends the DoS schedule at round 1000 of 2000"
+    assert note in run_cli("schedule", cfg).stdout
+    r = run_cli("simulate", cfg, "--json")
+    assert note in r.stderr and json.loads(r.stdout)["successful_rounds"] > 1000
+    assert note not in run_cli("simulate", cfg, "--rounds", 1000).stderr
+
+
+@pytest.mark.slow
+def test_up_and_simulate_out_beyond_run_rounds_agree_and_verify(tmp_path):
+    """The emulation past [run].rounds: the jammer's schedule is the simulator's (bit for bit)
+    and both recordings verify (their DoS metadata is the longer run's)."""
+    cfg = tmp_path / "b.toml"
+    cfg.write_text(with_dos('kind = "bernoulli"\np = 0.5\nseed = 7', 200))
+    sim = run_cli("simulate", cfg, "--rounds", 400, "--json", "--out", tmp_path / "s.mcap")
+    assert sim.returncode == 0, sim.stderr
+    s = json.loads(sim.stdout)
+    assert 150 < 400 - s["successful_rounds"] < 250  # half of 400, not of 200
+    res = up(cfg, 400, tmp_path / "u.mcap")
+    assert_same_result(res, s)
+    for f in ("s.mcap", "u.mcap"):
+        v = verify(tmp_path / f)
+        assert v.returncode == 0 and "verified 400 rounds" in v.stdout, v.stdout + v.stderr

@@ -233,7 +233,7 @@ def _config(trace: Trace) -> Config:
                               f"says {value}", field=key)
     if meta.get("mode") not in ("lockstep", "realtime"):
         raise NotVerified(f"config altered: mode {meta.get('mode')!r}", field="mode")
-    recorded, derived = trace.intervals, cfg.schedule.intervals()
+    recorded, derived = trace.intervals, cfg.schedule_for(trace.rounds).intervals()
     if recorded != derived:
         q = next((q for q, (a, b) in enumerate(zip(recorded, derived)) if a != b),
                  min(len(recorded), len(derived)))
