@@ -5,7 +5,9 @@ refused in one line naming where."""
 
 from __future__ import annotations
 
+import json
 import math
+import os
 import subprocess
 import time
 from pathlib import Path
@@ -152,13 +154,14 @@ def test_a_player_whose_module_differs_refuses(tmp_path):
 
 FAILING = """
 import math
+import os
 
 def gradient(i, z, mode="nan"):
     # player 3 fails while its action crosses (0.40, 0.41): at round 51, not near x* = 1
     if i == 2 and 0.40 < z[i] < 0.41:
         if mode == "raise":
             raise ValueError("boom")
-        return math.nan
+        return {"str": "1.5", "bool": True, "none": None}.get(mode, math.nan)
     return z[i] - 1.0
 
 def not_monotone(i, z, mode=None):
@@ -194,13 +197,17 @@ def failing(tmp_path) -> Path:
 
 
 @pytest.mark.parametrize("mode, what", [("nan", "returned nan at z = ["),
-                                        ("raise", "raised ValueError: boom")])
+                                        ("raise", "raised ValueError: boom"),
+                                        # numpy took these as 1.5, 1.0 and nan
+                                        ("str", "returned str '1.5', not a float, at z = ["),
+                                        ("bool", "returned bool True, not a float, at z = ["),
+                                        ("none", "returned NoneType None, not a float")])
 def test_a_failing_gradient_names_the_player_and_round(failing, tmp_path, mode, what):
     cfg = load(failing, [f"game.params.mode={mode}"])
     with pytest.raises(GameError, match="^round 51: the gradient of player 3 ") as e:
         simulate(cfg)
     assert what in str(e.value) and e.value.exit_code == 2
-    if mode == "raise":
+    if mode != "nan":
         return
     # the CLI: one line, exit 2; simulate --out leaves a file that is not taken as complete
     out = tmp_path / "x.mcap"
@@ -562,3 +569,56 @@ def test_ctrl_c_in_a_slow_gradient_is_still_an_interrupt(ending, tmp_path):
     assert after is not None and after < 10, text
     v = run_cli("replay", out, "--verify")
     assert v.returncode == 0 and v.stdout.startswith("verified 51 rounds of 200"), v.stdout
+
+
+@pytest.mark.parametrize("source", ["device", "fifo", "huge", "folder"])
+def test_a_game_source_that_is_no_regular_file_is_refused_unread(failing, tmp_path, source):
+    """[game].path naming /dev/zero was read until the OOM killer struck (~24 GB), a FIFO
+    waits for a writer forever: what is not a regular file is refused before it is opened,
+    a file over 16 MiB after 16 MiB are read; one line, exit 2, in every command."""
+    cfg = tmp_path / "bad.toml"
+    if source == "device":
+        path, why = "/dev/zero", "is not a regular file (a character device)"
+    elif source == "fifo":
+        os.mkfifo(path := str(tmp_path / "g.fifo"))
+        why = "is not a regular file (a FIFO)"
+    elif source == "folder":
+        (tmp_path / "games").mkdir()
+        path, why = str(tmp_path / "games"), "is not a regular file (a folder)"
+    else:
+        with open(path := str(tmp_path / "huge.py"), "wb") as f:
+            f.truncate(17 << 20)  # sparse: no disk is spent on it
+        why = "holds more than 16 MiB: not a game's source"
+    cfg.write_text(FAILING_TOML.replace('path = "g.py"', f"path = {path!r}"))
+    for cmd in (["simulate"], ["design"], ["sweep", "--grid", "algorithm.h=0.3,0.2",
+                                          "--out", tmp_path / "rows.csv"],
+                ["up", "--out", tmp_path / "x.mcap"]):
+        r = run_cli(cmd[0], cfg, *cmd[1:], timeout=60)
+        one_line_exit_2(r, "[game].path", why)
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_a_batch_gradient_of_strings_is_refused(tmp_path):
+    """gradient_batch returning strings or bools: refused as the config is read (numpy's
+    astype(float) took ["1.5", ...] as numbers)."""
+    (tmp_path / "g.py").write_text(FAILING + "\nimport numpy as np\n"
+                                   "def batch(ids, Z, mode='nan'):\n"
+                                   "    return np.array([str(z[i] - 1) for i, z in zip(ids, Z)])\n")
+    (cfg := tmp_path / "bad.toml").write_text(FAILING_TOML.replace(
+        'gradient = "gradient"', 'gradient = "gradient"\ngradient_batch = "batch"'))
+    r = run_cli("simulate", cfg)
+    one_line_exit_2(r, "gradient_batch (path g.py: gradient) returned an array of <U", "not a float")
+
+
+def test_what_a_game_prints_goes_to_stderr(tmp_path):
+    """A print in the game's module or gradient: on stderr, so that `simulate --json` and
+    `design --json` still print one JSON object on stdout."""
+    (tmp_path / "g.py").write_text(
+        "print('loading the game')\n"
+        "def gradient(i, z):\n    print('gradient', i)\n    return z[i] - 1.0\n")
+    (cfg := tmp_path / "c.toml").write_text(FAILING_TOML.replace('params = { mode = "nan" }', ""))
+    for cmd in ("simulate", "design"):
+        r = run_cli(cmd, cfg, "--json")
+        assert r.returncode == 0, r.stderr
+        assert isinstance(json.loads(r.stdout), dict), r.stdout
+        assert "loading the game" in r.stderr and "gradient 0" in r.stderr
