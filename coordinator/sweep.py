@@ -35,7 +35,7 @@ from qnash.config import (
 )
 from qnash.errors import QnashError
 from qnash.outfile import take
-from qnash.players.game import GameEnded, GameError
+from qnash.players.game import GameEnded, GameError, PythonGame
 
 # the summary fields of a row, in order (wall_s and rounds_per_s are left out: timings)
 SUMMARY = ("rounds", "successful_rounds", "error_final", "x_final", "x_star", "theta_final",
@@ -46,6 +46,11 @@ SCHEDULE = ("jammed_rounds", "transitions", "resilience", "within_bound")
 
 class SweepError(ConfigError):
     """A bad --grid, --zip or --seeds: one line, exit 2."""
+
+
+class GameChanged(SweepError):
+    """A python game's source is not the one the sweep started with (edited meanwhile, or
+    another on a Dask worker): its rows would come from other code; the sweep stops."""
 
 
 class WorkerDied(QnashError, RuntimeError):
@@ -180,6 +185,7 @@ class Task:
     seed: int | None
     rounds: int | None
     folder: str | None = None  # a python game: the folder its path is relative to
+    digest: str | None = None  # and its source's digest when the sweep began: checked by each
 
 
 def tasks(text: str, where: str, pts: Sequence[dict[str, Any]], seeds: int | None,
@@ -187,7 +193,8 @@ def tasks(text: str, where: str, pts: Sequence[dict[str, Any]], seeds: int | Non
     """With seeds, each point runs with dos.seed = 0..seeds-1 where its schedule is random
     (the point's own dos.kind, after its overrides)."""
     out: list[Task] = []
-    folder = (game_origin(base) or {}).get("base")
+    origin = game_origin(base) or {}
+    folder, digest = origin.get("base"), origin.get("digest")
     for p in pts:
         kind = p.get("dos.kind", base.dos.get("kind", "none"))
         for seed in (range(seeds) if seeds and kind in ("random", "bernoulli") else [None]):
@@ -195,7 +202,8 @@ def tasks(text: str, where: str, pts: Sequence[dict[str, Any]], seeds: int | Non
                 raise SweepError(f"--seeds {seeds}: more than {MAX_RUNS} runs "
                                  f"({len(pts)} points × up to {seeds} seeds); a sweep has "
                                  f"at most {MAX_RUNS}")
-            out.append(Task(len(out), text, where, tuple(p.items()), seed, rounds, folder))
+            out.append(Task(len(out), text, where, tuple(p.items()), seed, rounds, folder,
+                            digest))
     return out
 
 
@@ -224,6 +232,13 @@ def run(task: Task) -> dict[str, Any]:
         raise  # the game tried to end the process: the sweep stops (the CLI's one line)
     except ConfigError as e:
         return {**row, "error": str(e)}
+    if isinstance(cfg.game, PythonGame):
+        row["game_digest"] = d = cfg.game.digest
+        if task.digest is not None and d != task.digest:
+            raise GameChanged(f"the game's source ({cfg.game.source}) changed "
+                              f"during the sweep (point {task.index}: {d[:19]}…, "
+                              f"at the start {task.digest[:19]}…); the rows before it are "
+                              "from the code the sweep began with")
     rounds = task.rounds or cfg.rounds
     row["seed"] = cfg.dos.get("seed")
     s = stats(cfg.schedule_for(rounds), rounds * cfg.Delta, cfg.Delta)
@@ -243,7 +258,9 @@ def run(task: Task) -> dict[str, Any]:
 
 
 def columns(grids: Sequence[Grid]) -> list[str]:
-    return ["point", *(g.key for g in grids), "seed", *SUMMARY, *SCHEDULE, "diverged", "error"]
+    # game_digest: a python game's source digest, empty for an affine game
+    return ["point", *(g.key for g in grids), "seed", *SUMMARY, *SCHEDULE, "game_digest",
+            "diverged", "error"]
 
 
 def cell(v: Any) -> Any:

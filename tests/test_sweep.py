@@ -715,3 +715,62 @@ def test_sigterm_before_the_first_row_leaves_the_header(tmp_path):
 def assert_png(path: Path) -> None:
     data = path.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 1000, path
+
+
+SLOW_GAME = """
+import time
+
+def gradient(i, z, pause=0.0):
+    time.sleep(pause)  # a point of 40 rounds x 2 players: ~0.25 s
+    return z[i] - 1.0
+"""
+
+SLOW_GAME_TOML = """
+[game]
+kind = "python"
+path = "g.py"
+gradient = "gradient"
+n = 2
+params = { pause = 0.003 }
+[graph]
+kind = "ring"
+[algorithm]
+h = 0.3
+delta = 0.01
+gamma1 = 0.995
+theta0 = 1.0
+R = 1000
+[run]
+Delta = 0.01
+rounds = 40
+"""
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_game_edited_during_a_sweep_stops_it(tmp_path, workers):
+    """Rows 0-5 and 6-7 came from different code, no error: each task carries the digest the
+    sweep began with, a worker whose source differs stops the sweep (one line, exit 2), and
+    every row written names the digest it ran (game_digest), all the first one's."""
+    (game := tmp_path / "g.py").write_text(SLOW_GAME)
+    (cfg := tmp_path / "c.toml").write_text(SLOW_GAME_TOML)
+    want = load(cfg).game.digest
+    out = tmp_path / "rows.csv"
+    p = subprocess.Popen([sys.executable, "-m", "qnash", "sweep", str(cfg), "--grid",
+                          "algorithm.h=0.1:0.4:0.01", "--workers", str(workers), "--out",
+                          str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not (out.exists() and len(out.read_text().splitlines()) >= 3):
+            assert p.poll() is None and time.monotonic() < deadline, p.communicate()
+            time.sleep(0.05)
+        game.write_text(SLOW_GAME + "\n# edited\n")
+        _, err = p.communicate(timeout=120)
+    finally:
+        p.kill()
+    r = subprocess.CompletedProcess(p.args, p.returncode, "", err)
+    one_line_exit_2(r, "qnash sweep: the game's source (path g.py: gradient) changed during "
+                    "the sweep (point ")
+    header, rows = read_csv(out)
+    assert "game_digest" in header and 2 <= len(rows) < 31
+    assert {row["game_digest"] for row in rows} == {want}
