@@ -165,6 +165,14 @@ def _looks_like(p: Path) -> str:
                 "")
 
 
+def _up(x: float, digits: int = 3) -> float:
+    """x rounded up to digits significant digits (a bound's hint: the value named meets it)."""
+    if not x > 0 or not math.isfinite(x):
+        return x
+    unit = 10.0 ** (math.floor(math.log10(x)) - digits + 1)
+    return math.ceil(x / unit * (1 - 1e-12)) * unit
+
+
 def _too_large(where: str, size: int | None, sets: str = "") -> NoReturn:
     big = "more than 1 MiB" if size is None else f"{size:,} bytes"  # (None: a pipe's, say)
     raise ConfigError(f"{where}: {big} of TOML{sets}: a config is at most 1 MiB "
@@ -627,11 +635,14 @@ def _schedule(t: _Table, rounds: int, Delta: float) -> Schedule:
         b = _budget(t)
         most = b.eta + horizon / b.tau_D
         if most > MAX_INTERVALS:
-            least = (f"tau_D >= {horizon / (MAX_INTERVALS - b.eta):.3g}"
-                     if b.eta < MAX_INTERVALS else "eta < 10^6")
-            raise t.err("tau_D", f"{b.tau_D!r} s allows up to {most:.3g} DoS intervals in "
+            if b.eta >= MAX_INTERVALS:  # eta alone: no tau_D helps
+                raise t.err("eta", f"{b.eta!r} allows {b.eta:,.0f} DoS intervals at once; at "
+                            f"most {MAX_INTERVALS:,} in all: eta < {MAX_INTERVALS:,}")
+            # the hint rounded up, so that the value it names meets the bound
+            raise t.err("tau_D", f"{b.tau_D!r} s allows up to {most:,.0f} DoS intervals in "
                         f"horizon_s = {horizon:g} s (eta + horizon_s/tau_D); at most "
-                        f"{MAX_INTERVALS}: {least}")
+                        f"{MAX_INTERVALS:,}: tau_D >= "
+                        f"{_up(horizon / (MAX_INTERVALS - b.eta)):.3g}")
         return attacker(b, Delta, horizon)
     if kind == "periodic":
         period = t.number("period_s", positive=True, **secs)

@@ -80,3 +80,16 @@ def test_a_config_that_is_no_text_names_what_it_is(tmp_path, kind):
                 ["sweep", "--grid", "algorithm.h=0.3,0.2", "--out", tmp_path / "r.csv"]):
         r = run_cli(cmd[0], cfg, *cmd[1:], timeout=60)
         one_line_exit_2(r, f"{cfg}: not a text file", why)
+
+
+@pytest.mark.parametrize("set_, key, hint", [
+    ("dos.eta=1e6", "[dos].eta", "eta < 1,000,000"),  # before: blamed tau_D
+    ("dos.tau_D=0.0015", "[dos].tau_D", "tau_D >= 0.00151"),  # before: ">= 0.0015", met
+    ("dos.tau_D=0.001", "[dos].tau_D", "allows up to 1,500,001 DoS intervals")])
+def test_a_budget_over_the_interval_bound_names_the_key_and_a_hint_that_meets_it(set_, key, hint):
+    r = run_cli("schedule", CONFIGS / "paper-budget.toml", "--set", set_)
+    line = one_line_exit_2(r, key, hint, f"(from --set {set_})")
+    if "tau_D >=" in hint:  # the hint's value is allowed
+        v = hint.split(">= ")[1]
+        assert run_cli("schedule", CONFIGS / "paper-budget.toml", "--set",
+                       f"dos.tau_D={v}", "--json").returncode == 0, line
