@@ -622,3 +622,21 @@ def test_what_a_game_prints_goes_to_stderr(tmp_path):
         assert r.returncode == 0, r.stderr
         assert isinstance(json.loads(r.stdout), dict), r.stdout
         assert "loading the game" in r.stderr and "gradient 0" in r.stderr
+
+
+def test_a_game_that_is_no_function_says_so_in_verify(tmp_path):
+    """A gradient that reads a random number: `replay --verify` said "config altered"; the
+    config and the digest match, so it says the game's output differs, and why."""
+    (tmp_path / "g.py").write_text(
+        "import random\n"
+        "def gradient(i, z):\n    return z[i] - 1.0 + 1e-9 * random.random()\n")
+    (cfg := tmp_path / "c.toml").write_text(FAILING_TOML.replace('params = { mode = "nan" }', ""))
+    out = tmp_path / "x.mcap"
+    r = run_cli("simulate", cfg, "--out", out)
+    assert r.returncode == 0, r.stderr
+    v = run_cli("replay", out, "--verify")
+    assert v.returncode == 1 and "Traceback" not in v.stderr, v.stdout + v.stderr
+    said = v.stdout + v.stderr
+    assert "config altered" not in said, said
+    assert "the game's output differs from the run's" in said, said
+    assert "gave" in said and "a game must be a function of its arguments" in said, said

@@ -13,6 +13,8 @@ import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from qnash import wire
 from qnash.config import Config
 from qnash.coordinator.simulate import team_summary
@@ -82,11 +84,41 @@ def verify(trace: Trace, progress: Callable[[int], None] | None = None) -> dict:
         if (e.k is not None and trace.summary is not None
                 and not (trace.decisions() == -1).any()  # a missing decision: that is named
                 and not _reproduces(trace, cfg)):
+            if (why := _not_deterministic(cfg)) is not None:  # not the config: the game
+                err = NotVerified(f"the game's output differs from the run's: {why} (first "
+                                  f"difference: {e})")
+                err.k, err.player, err.field = e.k, e.player, e.field
+                raise err from None
             err = NotVerified(f"config altered: the recorded config and decisions do not "
                               f"reproduce the recorded summary (first difference: {e})")
             err.k, err.player, err.field = e.k, e.player, e.field
             raise err from None
         raise
+
+
+def _not_deterministic(cfg: Config) -> str | None:
+    """Why a python game is no function of its arguments (its gradient gave two values at
+    one point: it reads a clock, a random number, a global it changes), else None. A re-run
+    that differs while the config and the game's digest match is that, not an alteration."""
+    from qnash.players.game import PythonGame
+
+    g = cfg.game
+    if not isinstance(g, PythonGame):
+        return None
+    n = g.n
+    rng = np.random.default_rng(0)
+    Z = np.vstack([np.tile(g.x0, (n, 1)), np.tile(g.x_star, (n, 1)),
+                   g.x_star + rng.uniform(-1, 1, (n, n))])
+    ids = np.tile(np.arange(n), 3)
+    try:
+        first, again = g.gradients(ids, Z.copy()), g.gradients(ids, Z.copy())
+    except QnashError as e:
+        return f"its gradient failed when called again ({e})"
+    if (d := np.flatnonzero(first.view(np.int64) != again.view(np.int64))).size:
+        p = int(d[0])
+        return (f"the gradient of player {int(ids[p]) + 1} ({g.source}) gave {first[p]!r} and "
+                f"then {again[p]!r} at one z: a game must be a function of its arguments")
+    return None
 
 
 def _reproduces(trace: Trace, cfg: Config) -> bool:
@@ -246,6 +278,10 @@ def _config(trace: Trace) -> Config:
                "bits_per_round": bits_per_round(cfg), "seed": cfg.dos.get("seed")}
         for key in ref:
             if s.get(key) != ref[key]:
+                if (why := _not_deterministic(cfg)) is not None:
+                    raise NotVerified(f"the game's output differs from the run's: the "
+                                      f"summary's {key} is {s.get(key)}, the re-run's "
+                                      f"{ref[key]}; {why}", field=key)
                 raise NotVerified(f"config altered: the summary's {key} is {s.get(key)}, the "
                                   f"config's is {ref[key]}", field=key)
     return cfg
