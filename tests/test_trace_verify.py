@@ -218,3 +218,30 @@ def test_info_describes_the_recording(paper):
     assert 0 < d["duration_s"] < res["wall_s"] + 30
     p = run_cli("info", path)
     assert p.returncode == 0 and "channels (" in p.stdout and "DoS share" in p.stdout
+
+
+def _nudged_x_star(by):
+    """The summary's x* (and error_final with it) moved: by(v) for each entry."""
+    def edit(name, m):
+        if name == "qnash.summary":
+            s = json.loads(m["json"])
+            s["x_star"] = [by(v) for v in s["x_star"]]
+            m["json"] = json.dumps(s)
+        return m
+    return edit
+
+
+def test_x_star_from_another_machines_lapack_verifies(paper, tmp_path):
+    """x* is solved by LAPACK, whose kernel (chosen per CPU) may round the last bit another
+    way: a recording of another machine differs there alone (tests/fixtures' v1 recordings
+    on this one's AVX-512 kernel: 11.538461538461537 for ...538). One ulp verifies; an x*
+    that is another game's does not."""
+    import numpy as np
+
+    ulp = verify(tampered(paper[0], tmp_path / "ulp.mcap",
+                          metadata=_nudged_x_star(lambda v: float(np.nextafter(v, np.inf)))))
+    assert ulp.returncode == 0, ulp.stderr
+    off = verify(tampered(paper[0], tmp_path / "off.mcap",
+                          metadata=_nudged_x_star(lambda v: v * (1 + 1e-9))))
+    assert off.returncode == 1 and "config altered: the summary's x_star is" in off.stderr, \
+        off.stderr

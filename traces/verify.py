@@ -96,6 +96,30 @@ def verify(trace: Trace, progress: Callable[[int], None] | None = None) -> dict:
         raise
 
 
+def _ulps(recorded: object, derived: list[float], most: int = 64) -> bool:
+    """Whether a recorded x* is the derived one to within a few units in the last place:
+    x* is solved by the machine's LAPACK, whose kernels (chosen per CPU) round differently,
+    so a recording made on another machine differs there, and in nothing else."""
+    if not (isinstance(recorded, list) and len(recorded) == len(derived)
+            and all(isinstance(v, float) for v in recorded)):
+        return False
+    a, b = np.array(recorded), np.array(derived)
+    return bool((np.abs(a - b) <= most * np.spacing(np.maximum(np.abs(a), np.abs(b)))).all())
+
+
+def _lapack_only(key: str, recorded: dict, rerun: dict) -> bool:
+    """x* and what is measured from it (error_final, ||x - x*||) may differ in their last
+    bits between machines (_ulps); every message and state is still compared bit for bit."""
+    xs = rerun["x_star"]
+    if key == "x_star":
+        return _ulps(recorded.get(key), xs)
+    if key == "error_final" and _ulps(recorded.get("x_star"), xs):
+        a, b = recorded.get(key), rerun[key]
+        slack = 64 * len(xs) * float(np.spacing(max(abs(v) for v in xs)))
+        return isinstance(a, float) and isinstance(b, float) and abs(a - b) <= slack
+    return False
+
+
 def _not_deterministic(cfg: Config) -> str | None:
     """Why a python game is no function of its arguments (its gradient gave two values at
     one point: it reads a clock, a random number, a global it changes), else None. A re-run
@@ -277,7 +301,7 @@ def _config(trace: Trace) -> Config:
         ref = {"rounds": trace.rounds, "x_star": [float(v) for v in cfg.game.x_star],
                "bits_per_round": bits_per_round(cfg), "seed": cfg.dos.get("seed")}
         for key in ref:
-            if s.get(key) != ref[key]:
+            if s.get(key) != ref[key] and not (key == "x_star" and _ulps(s.get(key), ref[key])):
                 if (why := _not_deterministic(cfg)) is not None:
                     raise NotVerified(f"the game's output differs from the run's: the "
                                       f"summary's {key} is {s.get(key)}, the re-run's "
@@ -461,7 +485,7 @@ def _check_summary(trace: Trace, cfg: Config, team: Players, rounds: int, rows) 
     s = trace.summary
     ref = team_summary(cfg, rounds, team, 1.0, first_below(rows, cfg.game.x_star))
     for key in SUMMARY_FIELDS:
-        if s.get(key) != ref[key]:
+        if s.get(key) != ref[key] and not _lapack_only(key, s, ref):
             raise NotVerified(f"summary: {key} is {s.get(key)} in the recording, {ref[key]} in the "
                               "re-run", field=f"summary.{key}")
 
