@@ -141,3 +141,42 @@ def test_monitor_foxglove_flags_are_checked():
     p = run_cli("monitor", "--foxglove", "--json")
     assert p.returncode == 2 and "Traceback" not in p.stderr
     assert p.stderr.strip() == "qnash monitor: --foxglove serves until Ctrl-C; drop --json"
+
+
+def test_garbage_clients_make_one_line_each_not_a_flood():
+    """Two clients sending 1,000 garbage frames each: one stderr line per client (before:
+    a line per frame, 150,880 in 40 s), and after `every` seconds one line with the count."""
+    import foxglove
+
+    from qnash.traces.foxglove import OncePerClient, quiet_sdk_log
+
+    lines: list[str] = []
+    quiet_sdk_log(lines.append)
+    ctx = foxglove.Context()
+    server = foxglove.start_server(name="t", host="127.0.0.1", port=0, context=ctx)
+
+    async def garbage():
+        async with websockets.connect(f"ws://127.0.0.1:{server.port}", close_timeout=0.2,
+                                      subprotocols=SUBPROTOCOLS) as ws:
+            for i in range(500):
+                await ws.send("garbage{" + str(i))
+                await ws.send(b"\x99\x00garbage")
+            await asyncio.sleep(0.3)
+    try:
+        asyncio.run(garbage())
+        asyncio.run(garbage())
+    finally:
+        server.stop()
+    assert len(lines) == 2 and all("Invalid message from 127.0.0.1:" in s for s in lines), lines
+    # the rate limit, on a clock of its own
+    now = [0.0]
+    said: list[str] = []
+    h = OncePerClient(said.append, every=10, clock=lambda: now[0])
+    log = __import__("logging").getLogger("t")
+    for t in range(25):
+        now[0] = t
+        h.emit(log.makeRecord("t", 40, "", 0, "Error sending message to 10.0.0.1:5: slow", (),
+                              None))
+    assert said == ["qnash monitor: foxglove: Error sending message to 10.0.0.1:5: slow"] + [
+        "qnash monitor: foxglove: Error sending message to 10.0.0.1:5: slow (9 more like it "
+        "in 10 s)"] * 2

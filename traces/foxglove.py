@@ -13,6 +13,9 @@ along it as fast as it computes), the wall clock in real time; each channel's me
 from __future__ import annotations
 
 import json
+import logging
+import re
+import sys
 import threading
 import time
 from collections import deque
@@ -31,6 +34,53 @@ HOST = "127.0.0.1"  # loopback only: the bus's data is not for the network at la
 EARLY = 200_000  # messages kept while the config is on its way (then the oldest go)
 
 
+class OncePerClient(logging.Handler):
+    """The SDK's log, a line per client and kind of message at most every `every` s, then
+    how many more there were: two clients sending garbage made 150,880 stderr lines in 40 s
+    ("Invalid message from 127.0.0.1:PORT: ..."), slow ones 3,825 "Error sending message"."""
+
+    _ADDR = re.compile(r"\d+\.\d+\.\d+\.\d+:\d+|\[[0-9a-f:]+\]:\d+")
+    _DETAIL = re.compile(r":.*$")  # what follows the first colon after the address varies
+
+    def __init__(self, write: Callable[[str], None], every: float = 10.0,
+                 clock: Callable[[], float] = time.monotonic, most: int = 1000) -> None:
+        super().__init__(logging.WARNING)
+        self.write, self.every, self.clock, self.most = write, every, clock, most
+        self.said: dict[tuple[str, str], list[float]] = {}  # kind -> [when said, not said]
+
+    def kind(self, msg: str) -> tuple[str, str]:
+        m = self._ADDR.search(msg)
+        who = m.group(0) if m else ""
+        head = msg[:m.end()] if m else msg
+        return who, self._DETAIL.sub("", head.replace(who, "")) if m else msg[:60]
+
+    def emit(self, record: logging.LogRecord) -> None:
+        msg = " ".join(record.getMessage().split())
+        k, now = self.kind(msg), self.clock()
+        seen = self.said.get(k)
+        if seen is not None and now - seen[0] < self.every:
+            seen[1] += 1
+            return
+        more = f" ({int(seen[1])} more like it in {now - seen[0]:.0f} s)" if seen and seen[1] else ""
+        if seen is None and len(self.said) >= self.most:  # bounded: the oldest kinds go
+            del self.said[next(iter(self.said))]
+        self.said[k] = [now, 0]
+        self.write(f"qnash monitor: foxglove: {msg[:300]}{more}")
+
+
+def quiet_sdk_log(write: Callable[[str], None] = lambda line: print(line, file=sys.stderr)
+                  ) -> OncePerClient:
+    """The SDK's loggers ('foxglove.*') through OncePerClient, warnings and errors only."""
+    log = logging.getLogger("foxglove")
+    for h in [h for h in log.handlers if isinstance(h, OncePerClient)]:
+        log.removeHandler(h)
+    handler = OncePerClient(write)
+    log.addHandler(handler)
+    log.setLevel(logging.WARNING)
+    log.propagate = False  # not also through the root logger's (or logging's last resort)
+    return handler
+
+
 class ServeError(RuntimeError):
     """The server cannot start (the port is taken): one line."""
 
@@ -43,6 +93,7 @@ class Live:
                  say=lambda line: None):
         self.view, self.say = view, say
         self._lock = threading.RLock()  # the backlog's handlers run inside _ready
+        quiet_sdk_log()
         self.ctx = foxglove.Context()
         try:
             self.server = foxglove.start_server(name=f"qnash {view.run}", host=HOST, port=port,
