@@ -187,17 +187,19 @@ class Pressed(NamedTuple):
     pid: int
 
 
-def ctrl_c_at_terminal(argv, when, within: float = 120, cwd=ROOT) -> Pressed:
-    """Run argv at a terminal and press Ctrl-C once when() is true (the terminal sends
-    SIGINT to the foreground group, as for a person); past `within` s, or 30 s after the
-    press, its process group is interrupted, then killed (by pid), and the test fails."""
+def ctrl_c_at_terminal(argv, when, within: float = 120, cwd=ROOT,
+                       seen: bytes = b"") -> Pressed:
+    """Run argv at a terminal and press Ctrl-C once when() is true and the screen so far
+    shows `seen` (the terminal sends SIGINT to the foreground group, as for a person); past
+    `within` s, or 30 s after the press, its process group is interrupted, then killed (by
+    pid), and the test fails."""
     pid, fd = spawn(argv, cwd)
     chunks: list[bytes] = []
     pressed = status = after = None
     deadline = time.monotonic() + within
     try:
         while time.monotonic() < deadline:
-            if pressed is None and when():
+            if pressed is None and seen in b"".join(chunks) and when():
                 os.write(fd, b"\x03")  # Ctrl-C
                 pressed = time.monotonic()
                 deadline = min(deadline, pressed + 30)
@@ -437,6 +439,30 @@ def test_monitor_with_no_flags_finds_a_running_up(tmp_path):
     assert p.returncode == 0 and p.stdout.startswith("verified "), p.stdout + p.stderr
 
 
+@pytest.mark.slow
+def test_ctrl_c_ends_the_live_monitor_with_130(tmp_path):
+    """The live table of a running up, then Ctrl-C: exit 130 like every command a Ctrl-C
+    stops, no traceback (it was 0 when the interrupt landed in the table's loop, else 130)."""
+    from tests.test_trace_monitor import router_endpoint
+
+    up = subprocess.Popen([*QNASH, "up", str(CONFIGS / "paper-nodos.toml"), "--rounds", "100000",
+                           "--out", str(tmp_path / "up.mcap")], cwd=ROOT, stdin=subprocess.DEVNULL,
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        ep = wait_for(lambda: router_endpoint(up.pid), 60, "the router of qnash up")
+        shown = time.monotonic()
+        rc, text, after, _ = ctrl_c_at_terminal(
+            qnash("monitor", "--connect", ep, "--timeout", 60),
+            lambda: time.monotonic() > shown + 2, seen=b"/ 100000")  # the table, a while
+        assert_clean(rc, text, 130)
+        assert any(re.search(r"\b\d+ / 100000\b", ln) for ln in text.lines), text
+        assert after is not None and after < 10, after
+        assert up.poll() is None  # the monitor's Ctrl-C was its own: the run goes on
+    finally:
+        up.send_signal(signal.SIGINT)
+        assert up.wait(60) == 130
+
+
 def _run_file_pid(run: str) -> int | None:
     from qnash import runfile
 
@@ -527,7 +553,7 @@ def test_monitor_foxglove_at_a_terminal():
             os.close(fd)
         text = Screen(raw.replace(b"\x03", b"").decode("utf-8", "replace"))
         assert status is not None, text
-        assert_clean(os.waitstatus_to_exitcode(status), text)
+        assert_clean(os.waitstatus_to_exitcode(status), text, 130)  # Ctrl-C: 130, as up's
         assert any(ln.startswith(f"qnash monitor: serving run 'default' to Foxglove at "
                                  f"ws://127.0.0.1:{port} ") for ln in text.lines), text
     finally:

@@ -20,6 +20,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from typing import NoReturn
 
 import foxglove
 import zenoh
@@ -212,15 +213,11 @@ class Live:
     def __exit__(self, *exc):
         self.close()
 
-    def serve(self, ready: Callable[[], None] | None = None) -> dict:
-        """Until Ctrl-C (or SIGTERM): the run may be replayed again, and a Foxglove window
-        keeps what it got. The last snapshot of the view. `ready` (the "Ctrl-C stops" line)
-        is called where a Ctrl-C is already this loop's to take."""
-        try:
-            if ready is not None:
-                ready()
-            while True:
-                time.sleep(0.25)
-        except KeyboardInterrupt:
-            pass
-        return self.view.snapshot()
+    def serve(self, ready: Callable[[], None] | None = None) -> NoReturn:
+        """Until Ctrl-C (or SIGTERM), which it raises: the run may be replayed again, and a
+        Foxglove window keeps what it got. `ready` (the "Ctrl-C stops" line) is called where
+        a Ctrl-C is already this loop's to take."""
+        if ready is not None:
+            ready()
+        while True:  # a KeyboardInterrupt goes on up: the command exits 130, every time
+            time.sleep(0.25)

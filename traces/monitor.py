@@ -201,12 +201,11 @@ class Watch:
         from rich.live import Live
 
         snap = self.view.snapshot()
-        try:
-            with Live(table(snap), refresh_per_second=4) as live:
-                while not snap["finished"]:
-                    time.sleep(0.25)
-                    snap = self.view.snapshot()
-                    live.update(table(snap))
-        except KeyboardInterrupt:
-            pass  # Ctrl-C is how a live view ends
+        # Ctrl-C ends the view and goes on up: the command exits 130, every time (it was 0
+        # here and 130 where the interrupt landed elsewhere)
+        with Live(table(snap), refresh_per_second=4) as live:
+            while not snap["finished"]:
+                time.sleep(0.25)
+                snap = self.view.snapshot()
+                live.update(table(snap))
         return snap
