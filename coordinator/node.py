@@ -87,6 +87,7 @@ class CoordinatorNode:
         self.rx_keys = [wire.rx_key(run, i) for i in range(1, n + 1)]
         self.resend_keys = [wire.resend_key(run, i) for i in range(1, n + 1)]
         self.medium_resend_key = wire.medium_resend_key(run)
+        self.awaiting_key = wire.awaiting_key(run)
         self.drops_prefix = wire.drops_key(run, "")  # + who
         self.senders = {"coordinator", "jammer", *(f"player{i}" for i in range(1, n + 1))}
         # what was recorded
@@ -112,6 +113,8 @@ class CoordinatorNode:
         # presence and the clocks (when, not what)
         self.present: set[str] = set()
         self.missing_since: float | None = None
+        # the medium's word on whom its open round waits (a diagnosis, so not recorded)
+        self.awaited: tuple[int, list[int]] | None = None
         self.t_wait = self.t_said = self.t0 = self.progress_t = self.state_t = math.nan
         self.last_progress = -1  # closed, when progress_t was last set
         self.asked_medium = -1e9
@@ -131,6 +134,8 @@ class CoordinatorNode:
                 self._on_round(data, now)
             elif topic in self.state_keys:
                 self._on_states(self.state_keys[topic], topic, data, now)
+            elif topic == self.awaiting_key:
+                self.awaited = wire.decode_awaiting(data, self.rounds, self.n)
             elif topic.startswith(self.drops_prefix) and "/" not in topic[len(self.drops_prefix):]:
                 self._on_drops(topic, data)
             elif topic != self.wake_key:
@@ -372,9 +377,19 @@ class CoordinatorNode:
                     f"with round {self.closed + 1} open")
         elif now - self.progress_t > self.idle_s:
             raise CoordinatorError(
-                f"no progress for {self.idle_s:g} s after round {self.closed}; missing: "
-                f"{', '.join(self.missing()) or 'nobody'}")
+                f"no progress for {self.idle_s:g} s after round {self.closed}; {self._stuck()}")
         return out
+
+    def _stuck(self) -> str:
+        """Who a round that does not close waits on: a process that left, or (every one is
+        here) the players whose message the medium lacks, stuck in their game, say."""
+        if missing := self.missing():
+            return f"missing: {', '.join(missing)}"
+        if self.awaited is not None and self.awaited[0] == self.closed + 1 and self.awaited[1]:
+            who = ", ".join(f"player/{i}" for i in self.awaited[1])
+            return (f"every process is here and round {self.closed + 1} waits on {who} "
+                    "(its game may be in a loop)")
+        return "every process is here (the medium did not say what its open round waits on)"
 
     def _ask_medium(self, now: float, every: float = 1.0) -> Out:
         """Rounds the medium closed but the recorder never got (its link lapsed, say): a gap

@@ -96,6 +96,14 @@ class Medium:
         return [c.bundle for c in self.kept
                 if any(c.k <= b and a < c.k + c.count for a, b in ranges)]
 
+    def awaiting(self) -> bytes | None:
+        """Whom the open round waits on, for the recorder (which asks for rounds again when
+        none closes: then it can name the player, which it cannot see). Real time: no round
+        waits on anyone."""
+        if self.realtime or self.k >= self.rounds:
+            return None
+        return wire.awaiting(self.k, [i for i in range(1, self.n + 1) if i not in self.got])
+
     def on_message(self, topic: str, data: bytes) -> list[Closed] | None:
         """The rounds this message closes (in order); None means stop."""
         try:
@@ -169,6 +177,7 @@ def run_jammer(run: str = "default", connect: list[str] | None = None,
         # rounds keep the deliveries' priority, so the recorder hears of a round before any
         # player can (a restart rebuilds from it); the drops go on a lower one.
         to_coordinator = b.publisher(wire.round_key(run), block=True)
+        awaiting = b.publisher(wire.awaiting_key(run), low=True)
         drops = b.publisher(wire.drops_key(run, "jammer"), block=True, low=True)
         # every player's integers and the clock, in order, through one subscriber
         inbox = b.subscribe(wire.key(run, "medium", "**"), 4096)
@@ -198,6 +207,8 @@ def run_jammer(run: str = "default", connect: list[str] | None = None,
             if key == medium.resend_key:
                 for m in medium.again(data):
                     to_coordinator.put(m)  # the recorder's alone: the players had theirs
+                if (w := medium.awaiting()) is not None:
+                    awaiting.put(w)
                 continue
             closed = medium.on_message(key, data)
             if closed is None:

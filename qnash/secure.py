@@ -7,7 +7,8 @@ each user send and declare only its own keys:
 
   playerI      put  medium/tx/I, coordinator/state/I, coordinator/drops/playerI;
                token alive/player/I; subscribe player/I/**
-  jammer       put  player/*/rx, coordinator/round, coordinator/drops/jammer;
+  jammer       put  player/*/rx, coordinator/round, coordinator/awaiting,
+               coordinator/drops/jammer;
                token alive/jammer; subscribe medium/**
   coordinator  put  medium/tick, medium/resend, player/*/tick, player/*/resend, coordinator/wake; token alive/coordinator;
                queryables (and replies) config, coordinator/**; subscribe **
@@ -69,7 +70,7 @@ def permissions(run: str, n: int) -> dict[str, dict[str, list[str]]]:
                         # one queryable on coordinator/** answers history/I and last
                         "serve": [k("config"), k("coordinator", "**")],
                         "read": [k("**")]},
-        "jammer": {"put": [wire.rx_key(run, "*"), wire.round_key(run),
+        "jammer": {"put": [wire.rx_key(run, "*"), wire.round_key(run), wire.awaiting_key(run),
                            wire.drops_key(run, "jammer")],
                    "token": [k("alive", "jammer")], "read": [k("medium", "**")]},
         "observer": {"read": [k("**")]},

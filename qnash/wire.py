@@ -128,6 +128,10 @@ def medium_resend_key(run: str) -> str:
     return key(run, "medium", "resend")
 
 
+def awaiting_key(run: str) -> str:
+    return key(run, "coordinator", "awaiting")
+
+
 def round_key(run: str) -> str:
     return key(run, "coordinator", "round")
 
@@ -551,6 +555,20 @@ def decode_resend(data: bytes, rounds: int) -> list[tuple[int, int]]:
             and 0 <= e[0] <= e[1] < rounds for e in m)):
         raise WireError(f"resend: expected [[a, b], ...] with 0 <= a <= b < {rounds}")
     return [(a, b) for a, b in m]
+
+
+def awaiting(k: int, ids: list[int]) -> bytes:
+    """The medium's answer to a resend request that names its open round k: the players
+    whose message of round k has not come (a player stuck in its game, say)."""
+    return pack([int(k), [int(i) for i in ids]])
+
+
+def decode_awaiting(data: bytes, rounds: int, n: int) -> tuple[int, list[int]]:
+    m = unpack(data)
+    if not (isinstance(m, list) and len(m) == 2 and _int(m[0]) and 0 <= m[0] < rounds
+            and isinstance(m[1], list) and all(_int(i) and 1 <= i <= n for i in m[1])):
+        raise WireError(f"awaiting: expected [k, [ids]] with 0 <= k < {rounds}, ids in 1..{n}")
+    return m[0], list(m[1])
 
 
 def history(closed: int, state_k: int, rx_bytes: list[bytes | None]) -> bytes:

@@ -643,6 +643,34 @@ def test_a_medium_in_real_time_takes_tick_rounds_and_drops_beyond():
     assert p.drops.total == {("player/1/tick", wire.OUT_OF_RANGE): 1}
 
 
+def test_the_medium_tells_the_recorder_whom_its_open_round_waits_on(tmp_path):
+    """Every process is up but round 0 does not close: player 3 has not sent it (its game
+    loops, say). The medium, asked for rounds again, says so; the coordinator takes that
+    for its watchdog's line, and drops a malformed answer like any bad message."""
+    m = Medium(NODOS, ROUNDS, RUN, realtime=False)
+    players = {i: PlayerNode(NODOS, ROUNDS, i, RUN) for i in range(1, N + 1)}
+    m.on_message(m.tick_key, wire.tick(3))
+    for i, p in players.items():
+        for kind, data in p.on_message(p.tick_key, wire.tick(3)) or []:
+            if kind == "tx" and i != 3:
+                assert m.on_message(wire.tx_key(RUN, i), data) == []  # round 0 stays open
+    said = m.awaiting()
+    assert said is not None and wire.decode_awaiting(said, ROUNDS, N) == (0, [3])
+    assert Medium(NODOS, ROUNDS, RUN, realtime=True).awaiting() is None  # nobody waits there
+    c = CoordinatorNode(NODOS, ROUNDS, "lockstep", RUN, Recorder(tmp_path / "c.mcap", NODOS,
+                        ROUNDS, "lockstep", RUN), log=lambda s: None)
+    for bad in (wire.pack([0, [N + 1]]), wire.pack([ROUNDS, [1]]), wire.pack("3"), b"\xc1"):
+        c.on_message(wire.awaiting_key(RUN), bad, 0.0)
+    assert c.awaited is None and c.drops.total == {("coordinator/awaiting", wire.MALFORMED): 4}
+    c.on_message(wire.awaiting_key(RUN), said, 0.0)
+    c.present = set(c.needed())
+    assert c._stuck() == ("every process is here and round 0 waits on player/3 (its game "
+                          "may be in a loop)")
+    c.present.discard("player/2")
+    assert c._stuck() == "missing: player/2"
+    c.rec.close()
+
+
 # -- the coordinator --------------------------------------------------------------------------
 
 class Fed:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import subprocess
 import time
 from pathlib import Path
@@ -161,6 +162,8 @@ def gradient(i, z, mode="nan"):
     if i == 2 and 0.40 < z[i] < 0.41:
         if mode == "raise":
             raise ValueError("boom")
+        while mode == "loop":  # a game that never returns (its process stays up)
+            pass
         return {"str": "1.5", "bool": True, "none": None}.get(mode, math.nan)
     return z[i] - 1.0
 
@@ -410,6 +413,26 @@ def test_up_stops_on_a_failing_gradient_naming_the_player_and_round(failing, tmp
     assert "player3 exited with code 2" in r.stderr
     info = run_cli("info", out)
     assert "complete)" not in info.stdout.splitlines()[0], info.stdout
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("secure", [(), ("--secure",)], ids=["open", "secure"])
+def test_up_names_the_player_a_looping_game_holds_up(failing, tmp_path, secure):
+    """Player 3's gradient loops for ever at round 51: every process stays up, so the
+    coordinator's watchdog stops the run after 30 s without progress. It names the player
+    the open round waits on, which the medium tells it (it said 'missing: nobody'); with
+    --secure too, whose access control must let the medium say it."""
+    out = tmp_path / "x.mcap"
+    r = run_cli("up", failing, "--set", "game.params.mode='loop'", "--out", out, *secure,
+                timeout=300)
+    assert r.returncode != 0 and "Traceback" not in r.stderr, r.stderr
+    assert ("no progress for 30 s after round 51; every process is here and round 52 waits "
+            "on player/3 (its game may be in a loop)") in r.stderr, r.stderr
+    info = run_cli("info", out)
+    assert "complete)" not in info.stdout.splitlines()[0], info.stdout
+    v = run_cli("replay", out, "--verify")  # what it holds is the run's, as far as it goes
+    assert v.returncode == 0 and re.match(r"verified \d+ rounds of 200: the run was cut short",
+                                          v.stdout), v.stdout
 
 
 # -- a game whose code ends its process: a failed run, in one line, in every command ---------
