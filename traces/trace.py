@@ -157,9 +157,9 @@ def _message_index(buf, pos: int, end: int):
     channel, size = struct.unpack_from("<HI", buf, pos + 9)
     if size % 16 or pos + 15 + size > end:
         raise _Bad(f"message index record: {size} bytes of entries in {end - pos - 15}")
-    flat = struct.unpack_from(f"<{size // 8}Q", buf, pos + 15)
-    it = iter(flat)
-    return MessageIndex(channel, list(zip(it, it))), None, end, pos + 15 + size
+    # (log time, offset) rows, as an array: len() and iteration as the list mcap makes
+    rows = np.frombuffer(buf, "<u8", count=size // 8, offset=pos + 15).reshape(-1, 2).copy()
+    return MessageIndex(channel, rows), None, end, pos + 15 + size  # type: ignore[arg-type]
 
 
 _HEAD = struct.Struct("<BQ")
@@ -196,6 +196,58 @@ def _breakup(chunk: Chunk) -> list:
                 _Exact(io.BytesIO(data[body:end]))))
         pos = end
     return out
+
+
+class Layout(NamedTuple):
+    """Where a chunk's messages are, off its message index records, checked against its
+    bytes: per channel, the offsets (file order), lengths and sequence numbers."""
+    at: dict[int, np.ndarray]
+    length: dict[int, np.ndarray]
+    first: int  # log times
+    last: int
+
+    def datas(self, data: bytes, channel: int) -> tuple[list[bytes], list[int]]:
+        at = self.at.get(channel)
+        if at is None:
+            return [], []
+        start, end = (at + 31).tolist(), (at + 9 + self.length[channel]).tolist()
+        return [data[a:b] for a, b in zip(start, end)], _field(data, at, 11, 4).tolist()
+
+
+def _field(data: bytes, at: np.ndarray, offset: int, width: int) -> np.ndarray:
+    """The little-endian unsigned field at each offset + `offset` of data (width 2, 4, 8):
+    the bytes gathered in one take, then viewed as integers."""
+    u8 = np.frombuffer(data, dtype=np.uint8)
+    rows = np.lib.stride_tricks.sliding_window_view(u8, width)[at + offset]
+    return np.ascontiguousarray(rows).view(f"<u{width}")[:, 0].astype(np.uint64)
+
+
+def layout(data: bytes, index: dict[int, np.ndarray]) -> Layout | None:
+    """The Layout of a chunk's data (its CRC checked) given its message index (channel ->
+    (log time, offset) rows), when the index accounts for every byte of it: a message record
+    at each offset, of that channel and log time, end to end. None otherwise (a channel or
+    schema record inside, an index lost with a torn tail): read it record by record."""
+    size = len(data)
+    index = {ch: rows for ch, rows in index.items() if len(rows)}
+    if not index:
+        return None
+    rows = np.concatenate(list(index.values())).astype(np.uint64)
+    channel = np.repeat(np.array(list(index), dtype=np.uint64), [len(r) for r in index.values()])
+    order = np.argsort(rows[:, 1], kind="stable")
+    at, times, channel = rows[order, 1], rows[order, 0], channel[order]
+    if int(at[-1]) > size - 31:
+        return None
+    i = at.astype(np.intp)
+    length = _field(data, i, 1, 8)
+    if not ((np.frombuffer(data, dtype=np.uint8)[i] == Opcode.MESSAGE).all()
+            and (length >= 22).all() and int(at[0]) == 0
+            and (_field(data, i, 9, 2) == channel).all() and (_field(data, i, 15, 8) == times).all()
+            and (at[1:] == at[:-1] + np.uint64(9) + length[:-1]).all()
+            and int(at[-1] + np.uint64(9) + length[-1]) == size):
+        return None
+    pos = {ch: i[channel == ch] for ch in index}
+    return Layout(pos, {ch: length[channel == ch].astype(np.intp) for ch in index},
+                  int(times.min()), int(times.max()))
 
 
 def _plausible(buf, pos: int, limit: int) -> bool:
@@ -259,7 +311,7 @@ def _crc(buf, start: int, end: int, crc: int = 0) -> int:
 
 
 def read_records(f, strict: bool = False, skipped: list | None = None, known=(),
-                 data_end: int | None = None) -> Iterator:
+                 data_end: int | None = None, whole: list | None = None) -> Iterator:
     """Every record of the data section in file order, to its DataEnd (or Footer) record.
 
     Each record is read whole, a chunk's records yielded only once its CRC checks; at the
@@ -269,7 +321,9 @@ def read_records(f, strict: bool = False, skipped: list | None = None, known=(),
     length was damaged). Any other record that does not read is damage: TraceError naming
     its byte, or, given a list `skipped`, a Damage noted there and reading goes on at the next
     record that reads (a chunk whose CRC checks, or an offset in `known`). data_end: where
-    the summary says the DataEnd record is (nothing after it is read)."""
+    the summary says the DataEnd record is (nothing after it is read). Given a list `whole`,
+    a chunk is yielded itself (its CRC checked), not its records, and (offset, length)
+    appended there."""
     name = getattr(f, "name", "the file")
     buf, release = _view(f)
     try:
@@ -279,7 +333,7 @@ def read_records(f, strict: bool = False, skipped: list | None = None, known=(),
         prev = pos = natural = len(MAGIC)  # natural: where the last record's fields ended
         while pos < limit:
             try:
-                r, inner, end, used = record(buf, pos, limit)
+                r, inner, end, used = record(buf, pos, limit, records=whole is None)
             except _Bad as e:
                 # A length too long for its record hides the records it overlaps: look again
                 # from where that record's fields ended (first of all, right there).
@@ -305,6 +359,8 @@ def read_records(f, strict: bool = False, skipped: list | None = None, known=(),
                     return
                 prev = pos = natural = nxt
                 continue
+            if whole is not None and isinstance(r, Chunk):
+                whole.append((pos, end - pos))
             yield from (inner if inner is not None else (r,))
             if isinstance(r, DataEnd):
                 if r.data_section_crc and not skipped and _crc(buf, 0, pos) != r.data_section_crc:
@@ -433,6 +489,10 @@ class Trace:
         self.damage: list[Damage] = []  # what did not read, found on opening
         self.known: tuple[int, ...] = ()  # where the summary says records start
         self.chunks: tuple[tuple[int, int], ...] = ()  # (offset, length) of each, by the summary
+        # each chunk's message index (channel -> (log time, offset) rows), or where it is
+        # in the file (a finished file: read when wanted); None: read the chunk record by record
+        self._index: list[dict[int, np.ndarray] | dict[int, int] | None] = []
+        self._layout_used: list[bool] = []  # per chunk, the last reading: off its index?
         self.data_end = self.data_crc = None
         # complete: the writer finished (footer); else it was killed and the tail is torn
         self.complete = tail == MAGIC and self._read_summary()
@@ -461,6 +521,7 @@ class Trace:
             finally:
                 release()
         self.chunks = tuple((c.chunk_start_offset, c.chunk_length) for c in s.chunk_indexes)
+        self._index = [dict(c.message_index_offsets) for c in s.chunk_indexes]
         self.known = tuple([c.chunk_start_offset for c in s.chunk_indexes]
                            + [m.offset for m in s.metadata_indexes] + [self.data_end])
         self.channels, self.schemas = dict(s.channels), dict(s.schemas)
@@ -471,20 +532,61 @@ class Trace:
         return True
 
     def _scan(self) -> None:
-        """Everything a killed writer left, record by record (and what did not read)."""
-        with open(self.path, "rb") as f:
-            for r in read_records(f, skipped=self.damage):
+        """Everything a killed writer left, record by record (and what did not read). A chunk
+        is counted off the message index records after it where they account for every byte
+        of it (no object per message: 0.6 s for a 20 MB copy of the paper's recording, 9 s
+        read message by message), else read record by record."""
+        whole: list[tuple[int, int]] = []
+        pending: tuple[Chunk, list[MessageIndex]] | None = None
+        loose = False  # a message outside any chunk: payloads() would not see it
+
+        def take(rs) -> None:
+            for r in rs:
                 if isinstance(r, Message):
                     self.counts[r.channel_id] = self.counts.get(r.channel_id, 0) + 1
-                    t = r.log_time
-                    self.start_ns = t if self.start_ns is None else min(self.start_ns, t)
-                    self.end_ns = t if self.end_ns is None else max(self.end_ns, t)
+                    self._saw(r.log_time, r.log_time)
                 elif isinstance(r, Channel):
                     self.channels.setdefault(r.id, r)
                 elif isinstance(r, Schema):
                     self.schemas.setdefault(r.id, r)
+
+        def settle() -> None:
+            if pending is None:
+                return
+            chunk, indexes = pending
+            index = {ix.channel_id: ix.records for ix in indexes}
+            stream, size = get_chunk_data_stream(chunk, validate_crc=True)
+            got = layout(stream.read(size), index) if len(index) == len(indexes) else None
+            self._index.append(index if got is not None else None)
+            self._layout_used.append(got is not None)
+            if got is None:
+                take(_breakup(chunk))
+                return
+            for ch, at in got.at.items():
+                self.counts[ch] = self.counts.get(ch, 0) + len(at)
+            self._saw(got.first, got.last)
+
+        with open(self.path, "rb") as f:
+            for r in read_records(f, skipped=self.damage, whole=whole):
+                if isinstance(r, MessageIndex) and pending is not None:
+                    pending[1].append(r)
+                    continue
+                settle()
+                pending = None
+                if isinstance(r, Chunk):
+                    pending = (r, [])
                 elif isinstance(r, Metadata):
                     self.metadata[r.name] = dict(r.metadata)
+                else:
+                    loose = loose or isinstance(r, Message)
+                    take((r,))
+            settle()
+        # clean and all in chunks: read by chunk, as a finished file is (payloads)
+        self.chunks = () if self.damage or loose else tuple(whole)
+
+    def _saw(self, first: int, last: int) -> None:
+        self.start_ns = first if self.start_ns is None else min(self.start_ns, first)
+        self.end_ns = last if self.end_ns is None else max(self.end_ns, last)
 
     def check(self) -> None:
         """TraceError unless the recording reads back as it was written, without parsing its
@@ -630,8 +732,9 @@ class Trace:
         numbers), each in file order, read chunk by chunk where the summary says the chunks
         are, in one loop of struct reads (no object per message). TraceError if a chunk
         does not read (messages() then says where); for a killed writer's file, messages()."""
-        if not self.complete:
-            raise TraceError(f"{self.path}: not finished; read it message by message")
+        if not self.complete and not self.chunks:
+            raise TraceError(f"{self.path}: damaged or not in chunks; read it message by "
+                             "message")
         kinds = set(kinds)
         want = {cid: c.topic for cid, c in self.channels.items()
                 if topic_kind(c.topic)[0] in kinds}
@@ -644,10 +747,11 @@ class Trace:
         data_of: list[list[bytes] | None] = [datas.get(cid) for cid in range(top)]
         seq_of: list[list[int] | None] = [seqs.get(cid) for cid in range(top)]
         head, full = _HEAD.unpack_from, _HEAD_MESSAGE.unpack_from
+        used = self._layout_used = [False] * len(self.chunks)
         with open(self.path, "rb") as f:
             buf, release = _view(f)
             try:
-                for at, length in self.chunks:
+                for j, (at, length) in enumerate(self.chunks):
                     try:  # the chunk record read, then decompressed and checked once
                         opcode, n = _HEAD.unpack_from(buf, at)
                         if opcode != Opcode.CHUNK or 9 + n != length or at + length > len(buf):
@@ -657,6 +761,15 @@ class Trace:
                         data = stream.read(size)
                     except Exception as e:  # noqa: BLE001 (whatever damaged bytes make a parser raise)
                         raise TraceError(f"{self.path}: damaged at byte {at} ({e})") from None
+                    # where the index says the messages are (checked), wanted ones alone
+                    got = self._layout(buf, j, data)
+                    if got is not None:
+                        used[j] = True
+                        for cid in want:
+                            ds, ss = got.datas(data, cid)
+                            datas[cid] += ds
+                            seqs[cid] += ss
+                        continue
                     pos = 0
                     while pos < size:
                         if size - pos >= 15:  # a message's head and ids in one read
@@ -680,12 +793,41 @@ class Trace:
                 release()
         return {topic: (datas[cid], seqs[cid]) for cid, topic in want.items() if datas[cid]}
 
+    def _layout(self, buf, j: int, data: bytes) -> Layout | None:
+        """Chunk j's Layout, off its message index (read from buf if the summary says where)."""
+        index = self._index[j] if j < len(self._index) else None
+        if index is None:
+            return None
+        rows: dict[int, np.ndarray] = {}
+        for ch, ix in index.items():
+            if not isinstance(ix, int):
+                rows[ch] = ix
+                continue
+            try:
+                r = record(buf, ix, len(buf))[0]
+            except _Bad:
+                return None
+            if not isinstance(r, MessageIndex) or r.channel_id != ch:
+                return None
+            rows[ch] = r.records  # type: ignore[assignment]
+        return layout(data, rows)
+
+    def _datas(self, kind: str) -> list[bytes]:
+        """The data of every message of this kind, each topic's in file order: by chunk
+        where that reads (payloads), else message by message."""
+        if self.chunks:
+            try:
+                return [d for datas, _ in self.payloads((kind,)).values() for d in datas]
+            except TraceError:
+                pass
+        return [m.data for m in self.messages((kind,))]
+
     def decisions(self) -> np.ndarray:
         """The medium's decision per round (wire.DELIVERED, JAMMED, INCOMPLETE), -1 if none."""
         d = np.full(self.rounds, -1, dtype=np.int8)
-        for m in self.messages(("round",)):
+        for data in self._datas("round"):
             try:
-                k, code = wire.decode_round(m.data)
+                k, code = wire.decode_round(data)
             except wire.WireError:
                 continue  # shown as missing here; `replay --verify` names it
             if 0 <= k < len(d):
@@ -784,19 +926,23 @@ def lacking(trace: Trace, n: int) -> str | None:
 
 # the id and k a state record starts with (wire.state_record); anything else is parsed whole
 _STATE_HEAD = re.compile(rb'^\{"id": (\d+), "k": (\d+),', re.MULTILINE)
+_STATE_HEAD_BYTES = 40  # ids and rounds of up to 10 digits each; longer: parsed whole
 
 
 def _final(trace: Trace, cfg: Config):
     """x, theta and ||x - x*|| after the last round every player reported. Only that
     round's states are parsed; the others' ids and rounds are read off their records'
     first bytes (a file of a killed writer: every state is read, once)."""
-    datas = [m.data for m in trace.messages(("state",))]
-    heads = _STATE_HEAD.findall(b"\n".join(datas)) if datas else []
-    if len(heads) != len(datas) or any(b"\n" in d for d in datas):
+    datas = trace._datas("state")
+    # the first bytes of each record are enough for its id and k (the pattern is anchored
+    # at each line, so only that much is searched: 65 MB of records are 17 MB of heads)
+    joined = b"\n".join([d[:_STATE_HEAD_BYTES] for d in datas]) if datas else b""
+    heads = _STATE_HEAD.findall(joined) if datas else []
+    if len(heads) != len(datas) or joined.count(b"\n") != len(datas) - 1:
         return _final_each(datas, cfg)
     n = cfg.n
-    ids = np.array([int(i) for i, _ in heads], dtype=np.int64)
-    ks = np.array([int(k) for _, k in heads], dtype=np.int64)
+    ids = np.array([i for i, _ in heads]).astype(np.int64)
+    ks = np.array([k for _, k in heads]).astype(np.int64)
     ok = (ids >= 1) & (ids <= n)
     pairs = np.unique(ks[ok] * (n + 1) + ids[ok])
     rounds, per = np.unique(pairs // (n + 1), return_counts=True)
