@@ -230,6 +230,8 @@ def report(
                                      "rasterized.", min=10, max=1200)] = 100,
     no_title: Annotated[bool, typer.Option("--no-title", help="No titles on the figures (a "
                                            "paper's captions replace them).")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Write over a report that DIR holds "
+                                        "already.")] = False,
     json: JsonOpt = False,
 ) -> None:
     """Figures like the paper's for FILE, and report.md with its summary table.
@@ -239,19 +241,27 @@ def report(
     row per player, up to 8 players; else their range over the players). fig4: ||x(k) - x*||
     quantized versus unquantized (the same config and deliveries re-run with exact values),
     its data in fig4.csv."""
-    from qnash.traces.report import FORMATS, Style
+    from qnash.traces.report import FORMATS, Style, report_files
     from qnash.traces.report import report as write
 
     if format not in FORMATS:
         fail(f"qnash report: --format {format!r}: one of {', '.join(FORMATS)}")
     if out.exists() and not out.is_dir():
         fail(f"qnash report: --out {out}: exists and is not a directory")
+    # an earlier report is not written over unless asked, like every other --out
+    held = [f for f in report_files(format) if (out / f).exists()]
+    if held and not force:
+        fail(f"qnash report: --out {out} holds a report already ({held[0]}): give --force to "
+             "write over it, or another folder")
+    created = not out.exists()
     style = Style(format, dpi, not no_title)
     trace = _trace("report", file)
     try:
         res = _or_fail("report", lambda: write(trace, out, style), file)
     except OSError as e:
         fail(f"qnash report: --out {out}: {e.strerror}")
+    if created:
+        print(f"qnash report: created the folder {out}", file=sys.stderr)
     if json:
         return output.emit_json(res)
     print(f"report of {file}: {res['rounds']} rounds, ||x - x*|| = {res['error_final']:.6g} "

@@ -32,7 +32,7 @@ from tests.trace_recordings import messages
 pytestmark = pytest.mark.slow
 
 COMMANDS = {"info": lambda out: ["info"], "verify": lambda out: ["replay", "--verify"],
-            "report": lambda out: ["report", "--out", out / "report"],
+            "report": lambda out: ["report", "--out", out / "report", "--force"],
             # (--force: each command runs again on the same out, for every file a test makes)
             "recover": lambda out: ["recover", "-o", out / "recovered.mcap", "--force"]}
 TIMEOUT = 60  # s: every answer comes well within it; more is a hang
@@ -417,7 +417,7 @@ def test_a_summary_with_a_key_renamed_or_of_another_type(short, tmp_path):
             rewrite(short, p, metadata=lambda n, m: {**m, "json": json.dumps(change(
                 json.loads(m["json"])))} if n == "qnash.summary" else m)
             for cmd in (["info", p], ["replay", p, "--verify"],
-                        ["report", p, "--out", tmp_path / "r"]):
+                        ["report", p, "--out", tmp_path / "r", "--force"]):
                 rc, _, err = inproc(*cmd)
                 assert rc in (0, 1, 2) and "Traceback" not in err, (key, how, cmd[0], err)
                 if rc != 0:

@@ -211,6 +211,28 @@ def test_report_format_dpi_and_no_title_at_the_command_line(simulated, tmp_path)
     assert p.stderr.strip() == "qnash report: --format 'jpg': one of png, pdf, svg"
 
 
+def test_a_report_is_not_written_over_without_force(simulated, tmp_path):
+    """An earlier report in --out DIR: refused in one line (it was written over silently);
+    --force writes over it; a folder that did not exist is said to be created."""
+    out = tmp_path / "new" / "figs"
+    first = run_cli("report", simulated[0], "--out", out)
+    assert first.returncode == 0, first.stderr
+    assert f"qnash report: created the folder {out}" in first.stderr.splitlines()
+    md = (out / "report.md").read_bytes()
+    (out / "report.md").write_text("my notes")
+    again = run_cli("report", simulated[0], "--out", out, "--format", "pdf")
+    assert again.returncode == 2 and again.stdout == "", again.stderr
+    assert again.stderr.strip() == (f"qnash report: --out {out} holds a report already "
+                                    "(fig4.csv): give --force to write over it, or another folder")
+    assert (out / "report.md").read_text() == "my notes" and not list(out.glob("*.pdf"))
+    forced = run_cli("report", simulated[0], "--out", out, "--force")
+    assert forced.returncode == 0 and "created" not in forced.stderr, forced.stderr
+    assert (out / "report.md").read_bytes() == md
+    empty = tmp_path / "empty"
+    empty.mkdir()  # a folder of one's own that holds no report: taken as it is
+    assert run_cli("report", simulated[0], "--out", empty).returncode == 0
+
+
 @pytest.mark.slow
 def test_report_pdf_png_dpi_and_the_same_files_again(simulated, tmp_path):
     trace = Trace(simulated[0])

@@ -178,9 +178,8 @@ def report(trace: Trace, out: Path, style: Style | None = None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     s = Series(trace)
     ext = style.format
-    paths = {"fig1": out / f"fig1.{ext}", "fig3": out / f"fig3.{ext}",
-             "fig4": out / f"fig4.{ext}", "fig4_csv": out / "fig4.csv",
-             "report": out / "report.md"}
+    paths = {name: out / f for name, f in zip(("fig1", "fig3", "fig4", "fig4_csv", "report"),
+                                              report_files(ext))}
     _save(_fig1(s, style), paths["fig1"], style)
     _save(_fig3(s, style), paths["fig3"], style)
     _save(_fig4(s, style), paths["fig4"], style)
@@ -238,6 +237,11 @@ def _bands(ax, s: Series) -> None:
         for q, (a, b) in enumerate(zip(starts, ends)):
             ax.axvspan(a * s.Delta, b * s.Delta, color=colour, lw=0, zorder=0,
                        label=label if q == 0 else None)
+
+
+def report_files(ext: str) -> list[str]:
+    """The names of what a report writes into its folder (figures in format ext)."""
+    return [f"fig1.{ext}", f"fig3.{ext}", f"fig4.{ext}", "fig4.csv", "report.md"]
 
 
 def _fig1(s: Series, style: Style) -> Figure:
