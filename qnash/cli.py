@@ -33,9 +33,27 @@ app = typer.Typer(
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     rich_markup_mode=None,
-    help="Quantized distributed Nash equilibrium seeking under DoS attacks: design, "
-    "simulate and emulate the algorithm of Feng, Ye, Xie and Xu.",
 )
+
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            v = version("qnash")
+        except PackageNotFoundError:  # python -m qnash in a checkout never installed
+            v = "(not installed)"
+        print(f"qnash {v}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _qnash(version: Annotated[bool, typer.Option(
+        "--version", help="Print qnash's version and exit.", is_eager=True,
+        callback=_version)] = False) -> None:
+    """Quantized distributed Nash equilibrium seeking under DoS attacks: design, simulate and
+    emulate the algorithm of Feng, Ye, Xie and Xu."""
+
 
 ConfigArg = Annotated[Path, typer.Argument(help="Run config (TOML), e.g. configs/paper.toml.",
                                            show_default=False, metavar="CONFIG")]
@@ -80,7 +98,8 @@ def design(config: ConfigArg, json: JsonOpt = False, sets: SetOpt = None) -> Non
         ("mu (Assumption 2)", d.mu), ("l (Assumption 1)", d.l),
         *([("x* residual ||P(x*)||", d.x_star_residual)] if d.x_star_residual is not None else []),
         ("rho(Hbar): Lemma 3's bound", d.rho_Hbar),
-        ("admissible gamma1 (Lemma 3)", f"({d.rho_Hbar:.6f}, 1)"),
+        ("admissible gamma1 (Lemma 3)", f"({d.rho_Hbar:.6f}, 1)" if d.rho_Hbar < 1 else
+         f"none (rho(Hbar) = {d.rho_Hbar:.6f} >= 1)"),
         ("rho(A): the closed loop itself", na if rcl is None else rcl),
         ("reading of y_jj (self_estimate)", d.self_estimate),
         ("gamma1 the closed loop needs", na if rcl is None else "none (rho(A) >= 1)"
@@ -88,8 +107,15 @@ def design(config: ConfigArg, json: JsonOpt = False, sets: SetOpt = None) -> Non
         ("gamma1", d.gamma1),
         ("gamma = rho(Hbar)/gamma1", d.gamma), ("C_gamma", d.C_gamma), ("C (eq. 44)", d.C),
         ("(2R+1)/2 for x >= (36)", d.half_range_x), ("(2R+1)/2 for y >= (37)", d.half_range_y),
-        ("smallest R for x", d.R_x_bound), ("smallest R for y", d.R_y_bound), ("R", d.R),
+        # Theorem 1 gives no finite range when gamma >= 1 (C_gamma infinite)
+        ("smallest R for x", _or_none(d.R_x_bound, "(gamma >= 1: Theorem 1 gives no finite range)")),
+        ("smallest R for y", _or_none(d.R_y_bound, "(gamma >= 1: Theorem 1 gives no finite range)")),
+        ("R", d.R),
     ], d.warnings)
+
+
+def _or_none(v: object, why: str) -> object:
+    return f"none {why}" if v is None else v
 
 
 @app.command()

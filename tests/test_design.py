@@ -13,7 +13,7 @@ from qnash.players import Game, Graph
 from qnash.players.design import closed_loop, design, rho_closed_loop
 from qnash.players.player import Players
 from qnash.players.unquantized import stepper, unquantized
-from tests.conftest import CONFIGS, cli_json
+from tests.conftest import CONFIGS, cli_json, run_cli
 
 
 def test_paper_design_matches_section_v():
@@ -200,3 +200,18 @@ def test_gamma1_limit_is_rho_closed_loop_measured():
     for g1 in (0.9978, 0.998):
         rate = _scaled_error_rate(_with(text, gamma1=g1))
         assert rate == pytest.approx(math.log(RHO_PAPER / g1), abs=1e-5)
+
+
+def test_design_says_none_where_no_interval_or_range_exists():
+    """Cournot: rho(Hbar) > 1 and gamma > 1. The table said 'admissible gamma1 (1.034081, 1)'
+    (an empty interval shown as a range) and 'smallest R for x None'."""
+    p = run_cli("design", CONFIGS / "cournot.toml")
+    assert p.returncode == 0, p.stderr
+    rows = {ln[:33].strip(): ln[33:].strip() for ln in p.stdout.splitlines()[1:]
+            if not ln.strip().startswith("warning:")}
+    assert rows["admissible gamma1 (Lemma 3)"] == "none (rho(Hbar) = 1.034081 >= 1)"
+    for name in ("x", "y"):
+        assert rows[f"smallest R for {name}"] == "none (gamma >= 1: Theorem 1 gives no finite range)"
+    assert "None" not in p.stdout
+    paper = run_cli("design", CONFIGS / "paper.toml").stdout
+    assert "  admissible gamma1 (Lemma 3)      (0.999141, 1)" in paper.splitlines()

@@ -392,6 +392,19 @@ def test_info_at_a_terminal(recording):
     assert any(ln.strip().startswith("channels (") for ln in lines), text
 
 
+def test_version_at_a_terminal():
+    """`qnash --version`, as people type it first (it was 'No such option')."""
+    from importlib.metadata import version
+
+    rc, text = at_terminal(qnash("--version"), 60)
+    assert_clean(rc, text)
+    assert text.lines == [f"qnash {version('qnash')}"], text
+    rc, text = at_terminal(qnash("--help"), 60)
+    assert_clean(rc, text)
+    assert any(ln.split() == ["--version", "Print", "qnash's", "version", "and", "exit."]
+               for ln in text.lines), text
+
+
 # -- monitor --------------------------------------------------------------------------------
 
 @pytest.mark.slow
