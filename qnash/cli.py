@@ -533,8 +533,8 @@ def up(
         if json:
             output.emit_json(res)
         else:
-            _print_summary(f"emulation of {config} ({cfg.n} players, trace: {res['mcap']})", res)
-            print(f"  exit codes  {res['exit_codes']}")
+            _print_summary(f"emulation of {config} ({cfg.n} players, trace: {res['mcap']})", res,
+                           (("exit codes", _exit_codes(res["exit_codes"])),))
     if rc:
         fail(f"qnash up: {why}", rc)
 
@@ -619,7 +619,15 @@ def secure_files(
           f"     qnash player --id 1 --run {run} --zenoh-config {files['player1']}")
 
 
-def _print_summary(title: str, res: dict) -> None:
+def _exit_codes(codes: dict[str, int]) -> str:
+    """Every process's exit code in a few words: '0 (all 8 processes)', or the others'."""
+    if set(codes.values()) == {0}:
+        return f"0 (all {len(codes)} processes)"
+    bad = [f"{who} {rc}" for who, rc in codes.items() if rc != 0]
+    return ", ".join(bad) + f"; the other {len(codes) - len(bad)} 0"
+
+
+def _print_summary(title: str, res: dict, more: tuple[tuple[str, object], ...] = ()) -> None:
     output.emit_table(title, [
         ("rounds", res["rounds"]), ("successful rounds", res["successful_rounds"]),
         ("x_final", res["x_final"]), ("x*", res["x_star"]), ("||x - x*||", res["error_final"]),
@@ -628,7 +636,8 @@ def _print_summary(title: str, res: dict) -> None:
         ("bits per round", res["bits_per_round"]), ("wall (s)", res["wall_s"]),
         ("rounds/s", res["rounds_per_s"]),
     ] + [(k, res[k]) for k in ("decisions", "tick_lateness_ms", "late_rounds", "late_share",
-                               "repaired", "lost") if k in res], res.get("warnings", []))
+                               "repaired", "lost") if k in res] + list(more),
+        res.get("warnings", []))
 
 
 # The roles of a run: a Zenoh session's threads live in them until the end

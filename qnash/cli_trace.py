@@ -260,16 +260,17 @@ def report(
         res = _or_fail("report", lambda: write(trace, out, style), file)
     except OSError as e:
         fail(f"qnash report: --out {out}: {e.strerror}")
-    if created:
-        print(f"qnash report: created the folder {out}", file=sys.stderr)
     if json:
-        return output.emit_json(res)
-    print(f"report of {file}: {res['rounds']} rounds, ||x - x*|| = {res['error_final']:.6g} "
-          f"(unquantized {res['error_final_unquantized']:.6g})")
-    for name, p in res["files"].items():
-        print(f"  {name:<8}  {p}")
-    if res["stops"]:
-        print(f"  warning: {res['stops']}")
+        output.emit_json(res)
+    else:
+        print(f"report of {file}: {res['rounds']} rounds, ||x - x*|| = "
+              f"{res['error_final']:.6g} (unquantized {res['error_final_unquantized']:.6g})")
+        for name, p in res["files"].items():
+            print(f"  {name:<8}  {p}")
+        if res["stops"]:
+            print(f"  warning: {res['stops']}")
+    if created:  # last, after what it holds
+        print(f"qnash report: created the folder {out}", file=sys.stderr)
 
 
 def export(

@@ -36,6 +36,8 @@ def _fmt(v) -> str:
         return "inf" if math.isinf(v) else f"{v:.6g}"
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    if isinstance(v, dict):  # a count per kind, say: read as words, not as a Python dict
+        return ", ".join(f"{k} {_fmt(x)}" for k, x in v.items()) if v else "none"
     return str(v)
 
 

@@ -280,7 +280,13 @@ def test_up_at_a_terminal(tmp_path):
     assert_summary(text, 1500)
     codes = [ln for ln in text.lines if ln.strip().startswith("exit codes")]
     assert len(codes) == 1, text
-    assert "'coordinator': 0" in codes[0] and "'player5': 0" in codes[0], codes[0]
+    assert codes[0].split() == ["exit", "codes", "0", "(all", "8", "processes)"], codes[0]
+    # no Python reprs: the decisions in words, in the table's columns
+    (dec,) = [ln for ln in text.lines if ln.strip().startswith("decisions")]
+    assert dec.split()[1:] == ["delivered", "1500,", "jammed", "0,", "incomplete", "0"], dec
+    assert dec.find("delivered") == codes[0].find("0 (all"), text  # one column of values
+    table = text.lines[next(i for i, ln in enumerate(text.lines) if ln.startswith("emulation of")):]
+    assert not [ln for ln in table if "{" in ln or "'" in ln], text
     assert_verifies(out, 1500)
 
 
