@@ -151,8 +151,9 @@ def schedule(config: ConfigArg, json: JsonOpt = False, rounds: RoundsOpt = None,
         rows += [
             ("budget eta, kappa, tau_D, T", f"{b.eta:g}, {b.kappa:g} s, {b.tau_D:g} s, {b.T:g}"),
             ("over every window", "satisfied" if sat else "violated"),
-            ("  needs eta, kappa", f"{float(need.eta):.6g}, {float(need.kappa):.6g} s"),
-            ("  1/T + Delta/tau_D", b.resilience(cfg.Delta)),
+            ("  needs eta, kappa at its tau_D, T",
+             f"{float(need.eta):.6g}, {float(need.kappa):.6g} s"),
+            ("  its 1/T + Delta/tau_D", b.resilience(cfg.Delta)),
             (f"Lemma 1 floor at k = {k}", bound),
             ("successful rounds", f"{ok} (floor + {ok - bound:.6g})"),
         ]
@@ -162,7 +163,10 @@ def schedule(config: ConfigArg, json: JsonOpt = False, rounds: RoundsOpt = None,
                       f"{k} rounds = {s.horizon_s:g} s", [
         ("jammed rounds", f"{out['jammed_rounds']} ({out['jammed_rounds'] / k:.1%})"),
         ("n(0,t) transitions", s.transitions), ("|Xi(0,t)| (s)", s.dos_duration_s),
-        ("tau_D (s)", s.tau_D), ("1/T", s.inv_T), ("eta", s.eta), ("kappa", s.kappa),
+        # the schedule's own averages over [0, t], and the least eta and kappa that every
+        # window [tau, t] needs at them (Assumptions 3, 4); a budget's are below, at its own
+        ("tau_D = t / n(0,t) (s)", s.tau_D), ("1/T = |Xi(0,t)| / t", s.inv_T),
+        ("eta, kappa at that tau_D, T", f"{s.eta:.6g}, {s.kappa:.6g} s"),
         ("1/T + Delta/tau_D", s.resilience),
         ("Theorem 1 (< 1)", "holds" if s.within_bound else "violated: convergence not guaranteed"),
         *rows,

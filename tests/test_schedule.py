@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from qnash.jammer.budget import Budget, needed
 from qnash.jammer.dos import Schedule, stats
-from tests.conftest import CONFIGS
+from tests.conftest import CONFIGS, run_cli
 
 
 def test_round_jammed_iff_k_delta_in_an_interval():
@@ -147,3 +147,18 @@ def test_schedule_with_a_budget_at_a_terminal():
                                  *_budget_sets(2, 30, 30, 1.02)), 120)
     assert_clean(rc, text)
     assert "over every window violated" in [" ".join(ln.split()) for ln in text.lines], text
+
+
+def test_each_kappa_and_resilience_row_says_whose_it_is():
+    """With a budget, schedule printed 'kappa' and 'needs eta, kappa' and '1/T + Delta/tau_D'
+    twice without saying which tau_D and T each is at: every row's name is its own."""
+    p = run_cli("schedule", CONFIGS / "paper-budget.toml")
+    assert p.returncode == 0, p.stderr
+    names = [ln.strip().split("  ")[0] for ln in p.stdout.splitlines()[1:]]
+    assert len(names) == len(set(names)), names
+    rows = {ln.strip().split("  ")[0]: ln.split("  ")[-1].strip()
+            for ln in p.stdout.splitlines()[1:]}
+    assert rows["tau_D = t / n(0,t) (s)"] == "30"
+    assert rows["eta, kappa at that tau_D, T"] == "1, 0.685971 s"
+    assert rows["needs eta, kappa at its tau_D, T"] == "1, 0.699767 s"
+    assert rows["its 1/T + Delta/tau_D"] == "0.977" and rows["1/T + Delta/tau_D"] == "0.97746"
