@@ -214,6 +214,11 @@ def _verify(trace, file: Path, json: bool) -> None:
     m = res["messages"]
     cut = "" if res["complete"] else (f" of {res['of']}: the run was cut short (no summary); "
                                       "these are the rounds it holds")
+    if not res["complete"] and res["decided"] > res["rounds"]:  # one count, or both explained
+        late = res["decided"] - res["rounds"]
+        cut += (f" whole, of the {res['decided']} whose decision it holds (info's rounds "
+                f"recorded): from round {res['rounds']} on, {late} lack messages that never "
+                "reached the recorder")
     print(f"verified {res['rounds']} rounds{cut} ({m['tx']} tx, {m['rx']} rx, {m['state']} "
           "state messages bit for bit)")
 

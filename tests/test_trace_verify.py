@@ -8,7 +8,7 @@ import pytest
 from qnash import wire
 from qnash.traces.recover import rewrite
 from qnash.traces.trace import topic_kind
-from tests.conftest import cli_json, run_cli
+from tests.conftest import CONFIGS, cli_json, run_cli
 from tests.emulation import decisions
 from tests.trace_recordings import messages, official_reader_check, recording
 
@@ -245,3 +245,24 @@ def test_x_star_from_another_machines_lapack_verifies(paper, tmp_path):
                           metadata=_nudged_x_star(lambda v: v * (1 + 1e-9))))
     assert off.returncode == 1 and "config altered: the summary's x_star is" in off.stderr, \
         off.stderr
+
+
+def test_a_cut_short_run_explains_its_two_round_counts(tmp_path):
+    """After a Ctrl-C, info said 2141 rounds recorded and --verify 'verified 2110 rounds':
+    the verify line now says what the other number is (the last states never came)."""
+    src, cut = tmp_path / "run.mcap", tmp_path / "cut.mcap"
+    assert run_cli("simulate", CONFIGS / "paper.toml", "--rounds", 300, "--out", src).returncode == 0
+    # no summary (the run was cut short) and player 3's states from round 290 on never came
+    rewrite(src, cut, message=lambda topic, data: None if topic.endswith("/state/3") and
+            json.loads(data)["k"] >= 290 else data,
+            metadata=lambda name, m: None if name == "qnash.summary" else m)
+    info = run_cli("info", cut)
+    assert "  rounds recorded  300 of 300 (Delta = 0.01 s)" in info.stdout.splitlines(), info.stdout
+    v = run_cli("replay", cut, "--verify")
+    assert v.returncode == 0, v.stderr
+    assert v.stdout.startswith(
+        "verified 290 rounds of 300: the run was cut short (no summary); these are the rounds it "
+        "holds whole, of the 300 whose decision it holds (info's rounds recorded): from round "
+        "290 on, 10 lack messages that never reached the recorder ("), v.stdout
+    whole = run_cli("replay", src, "--verify").stdout
+    assert whole.startswith("verified 300 rounds (") and "decision" not in whole, whole

@@ -268,7 +268,10 @@ def _by_round(trace: Trace, cfg: Config, progress: Callable[[int], None] | None 
             raise NotVerified(f"the recording ends after round {verified - 1}; the run had "
                               f"{rounds} rounds", verified)
         _check_summary(trace, cfg, team, rounds, rows)
-    return {"rounds": verified, "of": rounds, "complete": finished, "messages": counts}
+    out = {"rounds": verified, "of": rounds, "complete": finished, "messages": counts}
+    if not finished:  # info's "rounds recorded": the medium's decisions the file holds
+        out["decided"] = sum(wire.tally(trace.decisions()).values())
+    return out
 
 
 def _config(trace: Trace) -> Config:
