@@ -107,6 +107,11 @@ class Up:
             if name != "router":
                 self._start(name)
         pids = ", ".join(f"{name} {p.pid}" for name, p in self.procs.items())
+        if not self._chosen and not self.endpoint.endswith(":7447"):
+            # the default port is someone else's: a calm line, and how to watch this run
+            print(f"qnash up: 7447 is taken (another run?): this run's router is on "
+                  f"{self.endpoint} (qnash monitor --connect {self.endpoint} watches it)",
+                  file=sys.stderr, flush=True)
         print(f"qnash up: router on {self.endpoint}; pids: {pids}", file=sys.stderr, flush=True)
 
     def _start_router(self, tries: int = 3) -> None:

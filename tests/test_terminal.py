@@ -291,6 +291,32 @@ def test_up_at_a_terminal(tmp_path):
 
 
 @pytest.mark.slow
+def test_up_beside_another_run_says_its_port_calmly(tmp_path):
+    """7447 taken (by another run, here a socket of ours): one calm line naming this run's
+    router and how to watch it; the run is whole."""
+    s = socket.socket()
+    try:
+        s.bind(("127.0.0.1", 7447))
+    except OSError:
+        pytest.skip("something else holds tcp/127.0.0.1:7447")
+    s.listen()
+    try:
+        out = tmp_path / "b.mcap"
+        rc, text = at_terminal(qnash("up", CONFIG, "--rounds", 300, "--out", out), 300)
+    finally:
+        s.close()
+    assert_clean(rc, text)
+    said = [ln for ln in text.lines if "7447" in ln]
+    assert len(said) == 1, text
+    m = re.fullmatch(r"qnash up: 7447 is taken \(another run\?\): this run's router is on "
+                     r"(tcp/127\.0\.0\.1:\d+) \(qnash monitor --connect \1 watches it\)", said[0])
+    assert m, said
+    assert any(ln.startswith(f"qnash up: router on {m[1]}; pids: ") for ln in text.lines), text
+    assert_summary(text, 300)
+    assert_verifies(out, 300)
+
+
+@pytest.mark.slow
 def test_up_json_at_a_terminal(tmp_path):
     out = tmp_path / "j.mcap"
     rc, text = at_terminal(qnash("up", CONFIG, "--rounds", 1500, "--out", out, "--json"), 300)
