@@ -173,8 +173,8 @@ SetOpt = Annotated[Optional[list[str]], typer.Option(
     help="Override one key of the config (repeatable, in order; the last of a key wins). "
     "VALUE is a TOML value: --set algorithm.R=1, --set 'algorithm.quantizer=\"half\"', "
     "--set 'dos.intervals=[[0, 5]]'; a bare word that is not TOML is a string: --set "
-    "dos.kind=periodic. Checked as the file's keys are; the effective config is what runs, "
-    "is served to the players and is recorded.")]
+    "dos.kind=periodic. Checked as the file's keys are; the config with its overrides is "
+    "what runs, and what a recording holds (an emulation's players get it too).")]
 """design, schedule, simulate, up, coordinator: overrides of the CONFIG's keys."""
 
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print exactly one JSON object on stdout.")]

@@ -364,6 +364,8 @@ def test_simulate_at_a_terminal():
     assert_clean(rc, text)
     assert_summary(text, 20000)
     assert re.search(r"\b\d+/20000\b", text), text  # the bar was drawn at least once
+    # it names its unit, its rate (once measured) and the time left
+    assert re.search(r"\b\d+/20000 rounds ·( [\d.]+( k| M| G)?/s ·)? \S+ left", text), text
     assert not any("/20000" in ln for ln in text.lines), text.lines  # and erased at the end
     assert re.fullmatch(r"simulate \S*paper-nodos\.toml", text.lines[0]), text.lines
 
@@ -400,6 +402,8 @@ def test_replay_verify_shows_its_progress_at_a_terminal(tmp_path):
         rc, text = at_terminal(qnash("replay", path, "--verify"), 300)
         assert_clean(rc, text, rc_want)
         assert re.search(r"verify .*\b\d+/40000\b", text), text  # the bar was drawn
+        # in its unit, at a rate, with the time left: `2000/40000 rounds · 8.1 k/s · 0:00:05 left`
+        assert re.search(r"\b\d+/40000 rounds · [\d.]+( k| M)?/s · \d+:\d\d:\d\d left", text), text
         assert not any("/40000" in ln for ln in text.lines), text.lines  # and erased
         assert len(text.lines) == 1 and text.lines[0].startswith("verified "), text.lines
 
