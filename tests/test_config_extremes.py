@@ -251,7 +251,11 @@ def test_a_diverging_run_names_the_first_round_and_player(tmp_path, change):
     p.write_text(toml(doc))
     r = run_cli("simulate", p, "--json")
     assert r.returncode == 2 and r.stdout == "", r.stderr
-    _rejected(r.stderr, f"qnash: config error: {line}")
+    # the schedule's 3 s end before the run's 30 s: said in a note first, then the one line
+    note, error = r.stderr.splitlines()
+    assert note == ("qnash: note: [dos].horizon_s = 3 s ends the DoS schedule at round 300 of "
+                    "3000: no later round is jammed"), r.stderr
+    _rejected(error, f"qnash: config error: {line}")
 
 
 def test_players_nonfinite_names_the_held_player():
