@@ -45,6 +45,15 @@ def free_port(prefer: int = 0) -> int:
     raise OSError("no free port on 127.0.0.1")
 
 
+def _listening(port: int) -> bool:
+    """Whether something listens on that loopback port."""
+    try:
+        socket.create_connection(("127.0.0.1", port), timeout=1).close()
+        return True
+    except OSError:
+        return False
+
+
 def _die_with(parent: int):
     """In the child, before exec: SIGTERM when `up` dies, however it dies (SIGKILL, the
     OOM killer, a CI timeout), so nothing of a run outlives it."""
@@ -107,8 +116,9 @@ class Up:
             if name != "router":
                 self._start(name)
         pids = ", ".join(f"{name} {p.pid}" for name, p in self.procs.items())
-        if not self._chosen and not self.endpoint.endswith(":7447"):
+        if not self._chosen and not self.endpoint.endswith(":7447") and _listening(7447):
             # the default port is someone else's: a calm line, and how to watch this run
+            # (a port left in TIME_WAIT by the last run is nobody's: nothing to say)
             print(f"qnash up: 7447 is taken (another run?): this run's router is on "
                   f"{self.endpoint} (qnash monitor --connect {self.endpoint} watches it)",
                   file=sys.stderr, flush=True)

@@ -295,6 +295,7 @@ def test_up_beside_another_run_says_its_port_calmly(tmp_path):
     """7447 taken (by another run, here a socket of ours): one calm line naming this run's
     router and how to watch it; the run is whole."""
     s = socket.socket()
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # the last run's TIME_WAIT is no one's
     try:
         s.bind(("127.0.0.1", 7447))
     except OSError:
