@@ -45,8 +45,9 @@ def free_port(prefer: int = 0) -> int:
     raise OSError("no free port on 127.0.0.1")
 
 
-def _listening(port: int) -> bool:
-    """Whether something listens on that loopback port."""
+def listening(port: int) -> bool:
+    """Whether something listens on that loopback port (one left in TIME_WAIT by the last
+    run is nobody's)."""
     try:
         socket.create_connection(("127.0.0.1", port), timeout=1).close()
         return True
@@ -116,7 +117,7 @@ class Up:
             if name != "router":
                 self._start(name)
         pids = ", ".join(f"{name} {p.pid}" for name, p in self.procs.items())
-        if not self._chosen and not self.endpoint.endswith(":7447") and _listening(7447):
+        if not self._chosen and not self.endpoint.endswith(":7447") and listening(7447):
             # the default port is someone else's: a calm line, and how to watch this run
             # (a port left in TIME_WAIT by the last run is nobody's: nothing to say)
             print(f"qnash up: 7447 is taken (another run?): this run's router is on "

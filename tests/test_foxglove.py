@@ -18,7 +18,7 @@ import time
 
 import pytest
 
-from qnash.coordinator.up import free_port
+from qnash.coordinator.up import free_port, listening
 from tests.conftest import CONFIGS, ROOT, run_cli
 from tests.emulation import QNASH, verify, wait_for
 from tests.test_export import read_all
@@ -75,7 +75,7 @@ def test_foxglove_serves_the_run_as_recorded(tmp_path):
                                 "--connect", ep], cwd=ROOT, stderr=subprocess.PIPE, text=True)
         want = {"/state/1", "/state/4", "/tx/2", "/coordinator/round", "/dos", "/convergence"}
         url = f"ws://127.0.0.1:{port}"
-        wait_for(lambda: _listening(port), 30, "the Foxglove server")
+        wait_for(lambda: listening(port), 30, "the Foxglove server")
         info, channels, got = asyncio.run(listen(url, want, time.monotonic() + 8))
         assert up.wait(300) == 0
     finally:  # nothing left running, whatever failed
@@ -128,13 +128,6 @@ def test_foxglove_serves_the_run_as_recorded(tmp_path):
             assert t == v["k"] * ns and v["error"] >= 0 and len(v["x"]) == 5
     assert seen.get("state", 0) > 100 and seen.get("dos", 0) > 100 and seen.get("2", 0) > 0, seen
     assert seen.get("round", 0) > 100 and seen.get("convergence", 0) > 10, seen
-
-
-def _listening(port: int) -> bool:
-    import socket
-
-    with socket.socket() as s:
-        return s.connect_ex(("127.0.0.1", port)) == 0
 
 
 def test_monitor_foxglove_flags_are_checked():

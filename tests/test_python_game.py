@@ -31,7 +31,7 @@ from tests.conftest import CONFIGS, ROOT, one_line_exit_2, run_cli
 from tests.emulation import assert_same_result, assert_whole, start, stop, up, wait_for
 from tests.test_reference import run as reference_run
 from tests.test_simrecord import assert_same_payloads
-from tests.test_terminal import _listening, assert_clean, at_terminal, ctrl_c_at_terminal, qnash
+from tests.test_terminal import assert_clean, at_terminal, ctrl_c_at_terminal, qnash
 
 
 # -- independent costs f_i of the two shipped games, written from their docstrings ------------
@@ -278,7 +278,7 @@ def test_up_lockstep_is_simulate_bit_for_bit(tmp_path, name, rounds):
 def test_a_player_with_another_module_refuses_at_a_terminal(tmp_path):
     """A coordinator started with one module; the module then changes on 'this host': the
     player typed at a terminal refuses in one line, exit code 2."""
-    from qnash.coordinator.up import free_port
+    from qnash.coordinator.up import free_port, listening
 
     games = tmp_path / "games"
     games.mkdir()
@@ -294,7 +294,7 @@ def test_a_player_with_another_module_refuses_at_a_terminal(tmp_path):
         # the coordinator listens once it has loaded the config and its module (a fixed
         # sleep lost that race beside CPU hogs)
         port = int(ep.rsplit(":", 1)[1])
-        wait_for(lambda: _listening(port), 60, "the coordinator listening")
+        wait_for(lambda: listening(port), 60, "the coordinator listening")
         (games / "cournot.py").write_text((games / "cournot.py").read_text() + "\n# edited\n")
         rc, screen = at_terminal(qnash("player", "--id", 1, "--connect", ep), timeout=60)
         assert_clean(rc, screen, want=2)

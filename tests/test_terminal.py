@@ -25,7 +25,7 @@ from typing import NamedTuple
 
 import pytest
 
-from qnash.coordinator.up import free_port
+from qnash.coordinator.up import free_port, listening
 from tests.conftest import CONFIGS, ROOT, run_cli
 from tests.emulation import QNASH, alive, children, start, stop, verify, wait_for
 
@@ -522,20 +522,12 @@ def _run_file_pid(run: str) -> int | None:
         return None
 
 
-def _listening(port: int) -> bool:
-    """A router (anyone's) listens there; a port only in TIME_WAIT after a run is not one."""
-    try:
-        socket.create_connection(("127.0.0.1", port), timeout=1).close()
-        return True
-    except OSError:
-        return False
-
 
 def test_monitor_with_nothing_running_says_how_to_start_one():
     # nothing of ours runs now; a run name nobody uses, so no stray run can answer; and the
     # default endpoint free, else a router there would answer (that is another message)
     try:
-        wait_for(lambda: not _listening(7447), 60, "nothing listening on tcp/127.0.0.1:7447")
+        wait_for(lambda: not listening(7447), 60, "nothing listening on tcp/127.0.0.1:7447")
     except AssertionError:
         pytest.skip("something else listens on tcp/127.0.0.1:7447")
     t0 = time.monotonic()
