@@ -200,10 +200,11 @@ def _breakup(chunk: Chunk) -> list:
 
 class Layout(NamedTuple):
     """Where a chunk's messages are, off its message index records, checked against its
-    bytes: per channel, the offsets (file order), lengths and sequence numbers."""
+    bytes: per channel, their offsets (in file order) and lengths; the chunk's first and last
+    log time."""
     at: dict[int, np.ndarray]
     length: dict[int, np.ndarray]
-    first: int  # log times
+    first: int
     last: int
 
     def datas(self, data: bytes, channel: int) -> tuple[list[bytes], list[int]]:
