@@ -33,6 +33,11 @@ class UpError(QnashError, RuntimeError):
 EARLY_S = 10.0  # s the coordinator has to exit after a process left before the run's end
 
 
+# qnash.bus.DEFAULT_ENDPOINT's port (not imported: that would load zenoh into `up`), where
+# `qnash monitor` looks when given no --connect
+DEFAULT_PORT = 7447
+
+
 def free_port(prefer: int = 0) -> int:
     """`prefer` if it is free on loopback, else any free port."""
     for port in ((prefer, 0) if prefer else (0,)):
@@ -70,8 +75,8 @@ class Up:
                  extra: list[str] = (), zenoh_configs: dict[str, Path] | None = None,
                  endpoint: str | None = None, fds: dict[str, list[int]] | None = None,
                  sets: Sequence[str] = (), out_fd: int | None = None):
-        # 7447 when free, so that `qnash monitor` finds the run with no flags
-        self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port(7447)}"
+        # the default port when free, so that `qnash monitor` finds the run with no flags
+        self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port(DEFAULT_PORT)}"
         self.run = run
         q = [sys.executable, "-m", "qnash"]
         bus = ["--connect", self.endpoint, "--run", run]
@@ -83,7 +88,7 @@ class Up:
         self.summary_file = Path(f"/proc/self/fd/{self._summary.fileno()}")
         # the router says where the run is (a run file, while it serves; `up` already
         # printed the endpoint, so it does not)
-        self._chosen = endpoint is not None  # else 7447 may be taken by the time we bind
+        self._chosen = endpoint is not None  # else the default may be taken by the time we bind
         self.router_argv = q + ["router", "--quiet", "--announce", run, "--listen"]
         self.argv = {"router": [*self.router_argv, self.endpoint]}
         self.argv["coordinator"] = (q + ["coordinator", str(config), *bus, "--out", str(out),
@@ -117,10 +122,11 @@ class Up:
             if name != "router":
                 self._start(name)
         pids = ", ".join(f"{name} {p.pid}" for name, p in self.procs.items())
-        if not self._chosen and not self.endpoint.endswith(":7447") and listening(7447):
+        if (not self._chosen and not self.endpoint.endswith(f":{DEFAULT_PORT}")
+                and listening(DEFAULT_PORT)):
             # the default port is someone else's: a calm line, and how to watch this run
             # (a port left in TIME_WAIT by the last run is nobody's: nothing to say)
-            print(f"qnash up: 7447 is taken (another run?): this run's router is on "
+            print(f"qnash up: {DEFAULT_PORT} is taken (another run?): this run's router is on "
                   f"{self.endpoint} (qnash monitor --connect {self.endpoint} watches it)",
                   file=sys.stderr, flush=True)
         print(f"qnash up: router on {self.endpoint}; pids: {pids}", file=sys.stderr, flush=True)

@@ -59,3 +59,10 @@ def test_a_role_process_ends_without_interpreter_teardown():
     p = subprocess.run([sys.executable, "-c", ROLE, "schedule", "--help"], capture_output=True,
                        text=True, timeout=60)
     assert p.returncode == 0 and "teardown" in p.stdout
+
+
+def test_up_and_the_bus_name_one_default_port():
+    from qnash.bus import DEFAULT_ENDPOINT
+    from qnash.coordinator.up import DEFAULT_PORT
+
+    assert DEFAULT_ENDPOINT == f"tcp/127.0.0.1:{DEFAULT_PORT}"
