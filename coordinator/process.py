@@ -29,6 +29,7 @@ from qnash.bus import open_bus
 from qnash.config import Config, game_origin
 from qnash.output import clean
 from qnash.recording import SUMMARY
+from qnash.stderr import say
 from qnash.transport import Bus
 
 from .node import CoordinatorError, CoordinatorNode, Phase, ranges  # noqa: F401  (their home)
@@ -48,7 +49,7 @@ def run_coordinator(cfg: Config, rounds: int, mode: str = "lockstep", run: str =
     lacks anything after asking again. With summary_file, the summary is also written
     there (atomically): a channel no terminal, logger or library can redirect. On `bus`
     (an in-memory one, say) instead of a Zenoh session of its own when given."""
-    log = log or (lambda m: print(m, file=sys.stderr, flush=True))
+    log = log or say
     out = out or Path("runs") / f"{run}.mcap"
     try:
         rec = Recorder(out, cfg, rounds, mode, run)

@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from qnash.errors import BAD_INPUT, QnashError
+from qnash.stderr import say
 
 _libc = ctypes.CDLL(None, use_errno=True)
 PR_SET_PDEATHSIG = 1
@@ -126,10 +127,9 @@ class Up:
                 and listening(DEFAULT_PORT)):
             # the default port is someone else's: a calm line, and how to watch this run
             # (a port left in TIME_WAIT by the last run is nobody's: nothing to say)
-            print(f"qnash up: {DEFAULT_PORT} is taken (another run?): this run's router is on "
-                  f"{self.endpoint} (qnash monitor --connect {self.endpoint} watches it)",
-                  file=sys.stderr, flush=True)
-        print(f"qnash up: router on {self.endpoint}; pids: {pids}", file=sys.stderr, flush=True)
+            say(f"qnash up: {DEFAULT_PORT} is taken (another run?): this run's router is on "
+                f"{self.endpoint} (qnash monitor --connect {self.endpoint} watches it)")
+        say(f"qnash up: router on {self.endpoint}; pids: {pids}")
 
     def _start_router(self, tries: int = 3) -> None:
         """The router first, and the others only once it listens: a port found free can be
@@ -198,8 +198,8 @@ class Up:
                 # the router holds no state: a new one on the same endpoint, and every
                 # session reconnects to it (what was in flight is resent or dropped whole)
                 self._start_router(tries=1)
-                print(f"qnash up: the router exited (code {code}); restarted it, pid "
-                      f"{self.procs['router'].pid}", file=sys.stderr, flush=True)
+                say(f"qnash up: the router exited (code {code}); restarted it, pid "
+                    f"{self.procs['router'].pid}")
             for name in self.procs:
                 if name in ("coordinator", "router"):
                     continue

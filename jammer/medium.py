@@ -12,7 +12,6 @@ Zenoh. A restarted jammer resumes after the last round the coordinator recorded.
 
 from __future__ import annotations
 
-import sys
 from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -25,6 +24,7 @@ from qnash.bus import open_bus
 from qnash.config import Config
 from qnash.errors import QnashError
 from qnash.output import Lines
+from qnash.stderr import say
 from qnash.transport import Bus, check_absent, fetch, query, watch_coordinator
 from qnash.wire import STRETCH
 
@@ -187,7 +187,7 @@ def run_jammer(run: str = "default", connect: list[str] | None = None,
         except wire.WireError as e:
             raise JammerError(f"the coordinator's last round is unreadable ({e})") from None
         if resent:
-            print(f"jammer: resuming run {run!r} at round {medium.k}", file=sys.stderr)
+            say(f"jammer: resuming run {run!r} at round {medium.k}")
 
         def publish(closed: list[Closed]) -> None:
             for c in closed:
@@ -200,7 +200,7 @@ def run_jammer(run: str = "default", connect: list[str] | None = None,
 
         publish([resent] if resent else [])
         b.token(wire.key(run, "alive", "jammer"))
-        say = Lines("jammer")
+        drop_line = Lines("jammer")
         watch_coordinator(b, run, "jammer")
         while True:
             key, data = inbox.recv()
@@ -217,4 +217,4 @@ def run_jammer(run: str = "default", connect: list[str] | None = None,
             if (d := medium.drops.take()) is not None:
                 drops.put(d)
                 if medium.drops.bad:
-                    say(f"jammer: dropped a bad message on {key}")
+                    drop_line(f"jammer: dropped a bad message on {key}")

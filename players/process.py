@@ -11,7 +11,6 @@ what the medium sent it, then rejoins at the open round.
 
 from __future__ import annotations
 
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -22,6 +21,7 @@ from qnash.bus import open_bus
 from qnash.config import Config, Diverged
 from qnash.errors import QnashError
 from qnash.output import Lines
+from qnash.stderr import say
 from qnash.transport import Bus, check_absent, fetch, query, watch_coordinator
 from qnash.wire import BATCH
 
@@ -227,13 +227,13 @@ def run_player(i: int, run: str = "default", connect: list[str] | None = None,
         except wire.WireError as e:
             raise PlayerError(f"the coordinator's history is unreadable ({e})") from None
         if closed >= 0:
-            print(f"player {i}: rebuilt rounds 0..{closed} from the coordinator's recording; "
-                  f"rejoining at round {node.k}", file=sys.stderr)
+            say(f"player {i}: rebuilt rounds 0..{closed} from the coordinator's recording; "
+                f"rejoining at round {node.k}")
         m: bytes | None  # a state batch may be cut to nothing (_state_cut)
         for kind, m in out:
             pubs[kind].put(m)
         b.token(wire.key(run, "alive", "player", i))
-        say = Lines(f"player {i}")
+        drop_line = Lines(f"player {i}")
         watch_coordinator(b, run, f"player {i}")
         while True:
             key, data = inbox.recv()
@@ -252,7 +252,7 @@ def run_player(i: int, run: str = "default", connect: list[str] | None = None,
                     continue
                 pubs[kind].put(m)
                 if kind == "drops" and node.drops.bad:
-                    say(f"player {i}: dropped a bad message on {key}")
+                    drop_line(f"player {i}: dropped a bad message on {key}")
 
 
 def _state_cut(i: int) -> tuple[Callable[[bytes], bytes | None] | None, bool]:
@@ -282,11 +282,11 @@ def _catch_up(bus: Bus, node: PlayerNode, wait_s: float) -> list[tuple[str, byte
             query(bus, wire.history_key(node.run, node.i), max(wait_s, 60.0), timeout=30.0))
         out = node.catch_up(rx_bytes)
     except wire.WireError as e:
-        print(f"player {node.i}: cannot catch up ({e})", file=sys.stderr)
+        say(f"player {node.i}: cannot catch up ({e})")
         return []
     if node.k > k:
-        print(f"player {node.i}: fell behind at round {k}; caught up to round {node.k} from "
-              "the coordinator's history", file=sys.stderr)
+        say(f"player {node.i}: fell behind at round {k}; caught up to round {node.k} from "
+            "the coordinator's history")
     return out + node.poll()
 
 
@@ -301,9 +301,9 @@ def _resend(bus: Bus, node: PlayerNode, data: bytes, wait_s: float) -> list[tupl
         out = node.recompute(rx_bytes, ranges)
     except wire.WireError as e:
         node.drops.count(wire.resend_key(node.run, node.i), e.reason)
-        print(f"player {node.i}: cannot resend states ({e})", file=sys.stderr)
+        say(f"player {node.i}: cannot resend states ({e})")
         return node.poll()
     n = sum(b - a + 1 for a, b in ranges)
-    print(f"player {node.i}: sent {n} state(s) again from round {ranges[0][0]}, recomputed from "
-          "the coordinator's history", file=sys.stderr)
+    say(f"player {node.i}: sent {n} state(s) again from round {ranges[0][0]}, recomputed from "
+        "the coordinator's history")
     return out

@@ -27,6 +27,7 @@ from .cli_common import (
 )
 from .config import MAX_ROUNDS, Config, ConfigError, load
 from .errors import INTERRUPTED, QnashError
+from .stderr import say
 
 app = typer.Typer(
     add_completion=False,
@@ -78,7 +79,7 @@ def _schedule_ends(cfg: Config, rounds: int) -> Optional[str]:
 
 def _say_schedule_ends(cfg: Config, rounds: int) -> None:
     if (note := _schedule_ends(cfg, rounds)) is not None:
-        print(f"qnash: note: {note}", file=sys.stderr)
+        say(f"qnash: note: {note}")
 
 
 @app.command()
@@ -379,8 +380,7 @@ def router(listen: Annotated[Optional[list[str]], typer.Option(
 
         with open_session(listen=listen, user_config=zenoh_config, wait_s=0):
             if not quiet:
-                print(f"qnash router listening on {', '.join(listen)}", file=sys.stderr,
-                      flush=True)
+                say(f"qnash router listening on {', '.join(listen)}")
             if announce:
                 runfile.write(announce, listen[0])
             if ready_fd is not None:  # qnash up starts the others once we listen
@@ -570,10 +570,9 @@ def _up(config: Path, cfg: Config, out: Path, out_fd: int, realtime: bool,
         finally:
             if not secure_dir:
                 shutil.rmtree(where, ignore_errors=True)
-        print("qnash up: --secure: credentials and access control "
-              + (f"in {where}" if secure_dir else "held in memory only (their temporary "
-                                                  "files are removed before the run starts)"),
-              file=sys.stderr, flush=True)
+        say("qnash up: --secure: credentials and access control "
+            + (f"in {where}" if secure_dir else "held in memory only (their temporary "
+                                                "files are removed before the run starts)"))
     mode = Mode.realtime if realtime else Mode.lockstep
     return run_up(config, cfg.n, mode.value, rounds, out, zenoh_configs=files,
                   endpoint=endpoint, fds=fds, sets=sets or (), out_fd=out_fd)
@@ -664,7 +663,7 @@ def main(argv: list[str] | None = None) -> None:
     except SystemExit as e:
         code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
         if not isinstance(e.code, (int, type(None))):
-            print(e.code, file=sys.stderr)
+            say(str(e.code))
     for f in (sys.stdout, sys.stderr):
         try:
             f.flush()

@@ -23,6 +23,7 @@ import typer
 from . import outfile
 from .config import ConfigError, parse_set
 from .errors import BAD_INPUT, QnashError
+from .stderr import say
 from .wire import Mode  # noqa: F401  (a mode travels in the config reply: its home is the wire)
 
 
@@ -50,8 +51,7 @@ def errors_to_exit(prefix: str = "qnash"):
     try:
         yield
     except QnashError as e:
-        sys.stderr.write(f"{prefix}: {one_line(e)}\n")
-        sys.stderr.flush()
+        say(f"{prefix}: {one_line(e)}")
         raise typer.Exit(e.exit_code) from None
 
 
@@ -66,7 +66,7 @@ def bus_errors(fn):
 
 def fail(line: str, code: int = BAD_INPUT) -> NoReturn:
     """One line on stderr and exit with code (default 2: bad input)."""
-    sys.stderr.write(line + "\n")
+    say(line)
     sys.exit(code)
 
 

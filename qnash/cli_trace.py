@@ -9,7 +9,6 @@ of a running or replayed run). A bad file or flag is one line and exit code 2.
 from __future__ import annotations
 
 import signal
-import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -28,6 +27,7 @@ from .cli_common import (
 )
 from .interrupts import interrupt
 from .outfile import OutFileError
+from .stderr import say
 
 McapArg = Annotated[Path, typer.Argument(
     metavar="FILE", help="A recording written by `qnash up` or `qnash coordinator`.",
@@ -173,8 +173,7 @@ def replay(
     def run(connect):
         with open_session(connect=connect, user_config=zenoh_config, wait_s=_wait(wait)) as session:
             served = serve_config(session, trace)
-            print(f"qnash replay: {file} at rate {rate:g}" + (", looping" if loop else ""),
-                  file=sys.stderr, flush=True)
+            say(f"qnash replay: {file} at rate {rate:g}" + (", looping" if loop else ""))
             try:
                 return play(trace, session, rate, loop, start_offset or 0.0, keys)
             finally:
@@ -275,7 +274,7 @@ def report(
         if res["stops"]:
             print(f"  warning: {res['stops']}")
     if created:  # last, after what it holds
-        print(f"qnash report: created the folder {out}", file=sys.stderr)
+        say(f"qnash report: created the folder {out}")
 
 
 def export(
@@ -350,7 +349,7 @@ def recover(
     if res["lost"]:  # damaged parts skipped: what is in OUT is all there is
         fail(f"qnash recover: {res['lost']}", 1)
     if res["note"]:
-        print(f"qnash recover: {res['note']}", file=sys.stderr)
+        say(f"qnash recover: {res['note']}")
 
 
 def monitor(
@@ -406,17 +405,17 @@ def _serve_foxglove(connect, run: str, zenoh_config, wait, port: int) -> None:
     from qnash.traces.foxglove import Live, ServeError
     from qnash.traces.monitor import View
 
-    def say(line: str) -> None:
-        print(f"qnash monitor: {line}", file=sys.stderr, flush=True)
+    def tell(line: str) -> None:
+        say(f"qnash monitor: {line}")
 
     def serve(connect):
         with open_session(connect=connect, user_config=zenoh_config, wait_s=_wait(wait)) as s:
             try:
-                live = Live(s, View(run), port, say)
+                live = Live(s, View(run), port, tell)
             except ServeError as e:
                 fail(f"qnash monitor: {e}")
             with live:
-                return live.serve(lambda: say(
+                return live.serve(lambda: tell(
                     f"serving run {run!r} to Foxglove at ws://127.0.0.1:{live.port} (in "
                     "Foxglove: Open connection, Foxglove WebSocket); Ctrl-C stops"))
     _find_run("monitor", run, connect, zenoh_config, serve)

@@ -6,6 +6,8 @@ import json
 import math
 import sys
 
+from .stderr import say
+
 
 def clean(v):
     """JSON has no infinity: an unbounded figure is null."""
@@ -49,7 +51,7 @@ class Lines:
         import time
 
         self.who, self.every, self._clock = who, every, time.monotonic
-        self._write = write or (lambda line: print(line, file=sys.stderr, flush=True))
+        self._write = write or say
         self._said, self._unsaid = -1e9, 0
 
     def __call__(self, line: str) -> None:

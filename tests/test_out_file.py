@@ -100,13 +100,17 @@ def test_coordinator_refuses_an_existing_out_file_before_opening_a_session(tmp_p
 # -- two writers, one file: taking the output is one step (qnash/outfile.py)
 
 BUSY = "is being written by another qnash process"
+MEANWHILE = "was written by another process meanwhile; pass --force"
 
 
 def refused(p, path) -> str:
-    """The loser of two writers: exit code 2 and one line naming the file."""
+    """The loser of two writers: exit code 2 and one line naming the file. Which line
+    depends on when the winner's finish fell: while the loser took OUT (busy), before it
+    began (exists), or while it ran (the loser then finds OUT written meanwhile)."""
     assert p.returncode == 2, (p.returncode, p.stdout, p.stderr)
     line = one_line(p)
-    assert str(path) in line and (BUSY in line or "exists; pass --force" in line), line
+    assert str(path) in line and any(w in line for w in (BUSY, "exists; pass --force",
+                                                         MEANWHILE)), line
     return line
 
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import logging
 import re
-import sys
 import threading
 import time
 from collections import deque
@@ -26,6 +25,7 @@ import foxglove
 import zenoh
 
 from qnash import wire
+from qnash.stderr import say
 from qnash.wire import BATCH
 
 from .export import SCHEMAS, Convergence, dos_row, round_row, tx_row
@@ -69,7 +69,7 @@ class OncePerClient(logging.Handler):
         self.write(f"qnash monitor: foxglove: {msg[:300]}{more}")
 
 
-def quiet_sdk_log(write: Callable[[str], None] = lambda line: print(line, file=sys.stderr)
+def quiet_sdk_log(write: Callable[[str], None] = say
                   ) -> OncePerClient:
     """The SDK's loggers ('foxglove.*') through OncePerClient, warnings and errors only."""
     log = logging.getLogger("foxglove")
