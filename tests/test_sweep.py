@@ -9,6 +9,7 @@ computed here, bit for bit.
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import os
 import signal
@@ -16,9 +17,12 @@ import struct
 import subprocess
 import sys
 import time
+from decimal import Decimal
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from qnash.config import ConfigError, load, parse
 from qnash.coordinator import sweep as sw
@@ -205,6 +209,62 @@ def test_bad_grids_are_one_line(given):
     assert isinstance(e.value, ConfigError)  # exit code 2 with the CLI's other bad input
     msg = str(e.value)
     assert msg.startswith("--grid ") and "\n" not in msg and len(msg) < 300, msg
+
+
+GRID_TEXT = st.one_of(
+    st.text(max_size=40),  # anything at all
+    st.builds(lambda k, v: f"{k}={v}", st.sampled_from(["algorithm.h", "dos.kind", "x", ""]),
+              st.text(alphabet='0123456789.,:-+e[]{}"\' =abinf', max_size=30)),
+)
+
+
+@settings(max_examples=500, deadline=None)
+@given(text=GRID_TEXT)
+def test_any_grid_is_a_grid_or_one_line(text):
+    """Whatever follows --grid: its values, or one line saying what is wrong (exit code 2
+    at the CLI), never another exception."""
+    try:
+        g = sw.parse_grid(text)
+    except sw.SweepError as e:
+        msg = str(e)
+        assert msg.startswith("--grid ") and "\n" not in msg, msg
+    else:
+        assert g.key == text.partition("=")[0].strip() and 1 <= len(g.values) <= 100_000
+
+
+DECIMAL = st.decimals(min_value=-1000, max_value=1000, places=3)
+
+
+@settings(max_examples=300, deadline=None)
+@given(start=DECIMAL, stop=DECIMAL, step=DECIMAL.filter(lambda d: d != 0))
+def test_a_range_is_every_step_from_start_to_stop(start, stop, step):
+    """START:STOP:STEP in decimal: START + i STEP for i = 0.. while within STOP (STOP
+    included when landed on), each value as short as its decimal; or one line."""
+    given = f"algorithm.h={start}:{stop}:{step}"
+    n = (stop - start) / step
+    if n < 0 or n >= 100_000:
+        with pytest.raises(sw.SweepError):
+            sw.parse_grid(given)
+        return
+    values = sw.parse_grid(given).values
+    want = [start + i * step for i in range(int(n) + 1)]
+    assert [Decimal(repr(v)) for v in values] == want
+
+
+@settings(max_examples=200, deadline=None)
+@given(sizes=st.lists(st.integers(1, 4), min_size=1, max_size=4), i=st.integers(-300, 300))
+def test_points_index_as_the_product_lists(sizes, i):
+    """Points[i] (made on demand, never the whole product) is itertools.product's i-th."""
+    grids = [sw.Grid(f"k{j}", tuple(range(10 * j, 10 * j + n)), "") for j, n in enumerate(sizes)]
+    listed = [dict(zip((g.key for g in grids), c))
+              for c in itertools.product(*(g.values for g in grids))]
+    pts = sw.points(grids)
+    assert len(pts) == len(listed) and list(pts) == listed
+    if -len(listed) <= i < len(listed):
+        assert pts[i] == listed[i]
+    else:
+        with pytest.raises(IndexError):
+            pts[i]
 
 
 @pytest.mark.slow  # 100,000 TOML values: ~1.5 s
