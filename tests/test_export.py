@@ -17,6 +17,8 @@ import subprocess
 from pathlib import Path
 
 import jsonschema
+import jsonschema.protocols
+import jsonschema.validators
 import msgpack
 import numpy as np
 import pytest

@@ -3,12 +3,14 @@ qnash.traces), never as generic top-level names; a source tree also runs uninsta
 
 from __future__ import annotations
 
+import json
 import os
 import pathlib
 import shutil
 import subprocess
 import sys
 import sysconfig
+import tarfile
 import zipfile
 
 import pytest
@@ -22,18 +24,33 @@ def test_a_source_tree_uses_its_own_roles(tmp_path):
     """`python -m qnash` in a copy of the repository: the copy's folders, not an installed
     qnash's, and a run works."""
     src = tmp_path / "src"
-    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".git", "*.egg-info", "runs",
-                                                             "__pycache__", "wheels", ".venv",
-                                                             "node_modules"))
+    shutil.copytree(ROOT, src, symlinks=True,  # qnash/players & co. stay symlinks, as in git
+                    ignore=shutil.ignore_patterns(".git", "*.egg-info", "runs", "__pycache__",
+                                                  "wheels", ".venv", "node_modules"))
     probe = "import qnash.players.game as g, qnash.traces.trace as t; print(g.__file__, t.__file__)"
     p = subprocess.run([sys.executable, "-c", probe], cwd=src, capture_output=True, text=True,
                        timeout=60)
     assert p.returncode == 0, p.stderr
-    assert p.stdout.split() == [str(src / "players" / "game.py"), str(src / "traces" / "trace.py")]
+    found = [pathlib.Path(f) for f in p.stdout.split()]
+    assert found == [src / "qnash" / "players" / "game.py", src / "qnash" / "traces" / "trace.py"]
+    assert [f.resolve() for f in found] == [src / "players" / "game.py", src / "traces" / "trace.py"]
     p = subprocess.run([sys.executable, "-m", "qnash", "simulate", "configs/paper-nodos.toml",
                         "--rounds", "50", "--json"], cwd=src, capture_output=True, text=True,
                        timeout=120)
     assert p.returncode == 0 and '"rounds": 50' in p.stdout, p.stderr
+
+
+def modules() -> set[str]:
+    """Every module of the code as the wheel names it: qnash/*.py and qnash/<role>/*.py."""
+    out = {f"qnash/{p.relative_to(ROOT / 'qnash')}" for p in (ROOT / "qnash").glob("*.py")}
+    return out | {f"qnash/{r}/{p.name}" for r in ROLES for p in (ROOT / r).glob("*.py")}
+
+
+def test_each_role_is_a_symlink_in_qnash():
+    """The layout every tool reads without help: qnash/<role> -> ../<role>."""
+    for r in ROLES:
+        link = ROOT / "qnash" / r
+        assert link.is_symlink() and os.readlink(link) == f"../{r}", r
 
 
 @pytest.mark.slow
@@ -47,7 +64,19 @@ def test_the_wheel_holds_only_qnash(tmp_path):
     (wheel,) = (tmp_path / "whl").glob("qnash-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     assert {n.split("/")[0] for n in names} == {"qnash", wheel.name.split("-py")[0] + ".dist-info"}
-    assert all(any(n.startswith(f"qnash/{r}/") for n in names) for r in ROLES)
+    assert {n for n in names if n.endswith(".py")} == modules()
+    # the sdist carries them too (as files: a symlink does not survive every unpacker)
+    sdist = tmp_path / "sdist"
+    p = subprocess.run([sys.executable, "-c", "import sys; from setuptools import build_meta; "
+                        f"build_meta.build_sdist({str(sdist)!r})"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    (tgz,) = sdist.glob("qnash-*.tar.gz")
+    with tarfile.open(tgz) as t:
+        members = t.getmembers()
+    top = members[0].name.split("/")[0]
+    held = {m.name.removeprefix(top + "/") for m in members if m.isfile()}
+    assert modules() <= held
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
     py = venv / "bin" / "python"
@@ -126,3 +155,24 @@ def test_every_import_is_declared():
                     bad.append(f"{rel}:{node.lineno} imports {top} "
                                f"({', '.join(sorted(owners)) or 'not installed'})")
     assert not bad, "undeclared in pyproject.toml:\n" + "\n".join(bad)
+
+
+PYRIGHT = ROOT / "tests" / "node" / "node_modules" / ".bin" / "pyright"
+
+
+@pytest.mark.slow  # ~2 min: pyright reads the whole tree
+def test_an_editor_resolves_every_import():
+    """pyright (the engine of VS Code's Pylance), in its basic mode, on this checkout as
+    README installs it: no import unresolved. Before the symlinks, qnash.players & co. were
+    found only through package-dir and an import hook, and 142 imports showed red."""
+    if not PYRIGHT.exists():
+        pytest.skip("tests/node has no node_modules: run `npm ci` in tests/node (.ci/run does)")
+    p = subprocess.run([str(PYRIGHT), "--pythonpath", sys.executable, "--outputjson", "."],
+                       cwd=ROOT, capture_output=True, text=True, timeout=900)
+    found = json.loads(p.stdout)
+    assert found["summary"]["filesAnalyzed"] > 50, found["summary"]
+    said = ("could not be resolved", "is not a known attribute of module")
+    unresolved = [f"{pathlib.Path(d['file']).relative_to(ROOT)}:{d['range']['start']['line'] + 1}"
+                  f": {d['message']}" for d in found["generalDiagnostics"]
+                  if any(w in d["message"] for w in said)]
+    assert unresolved == []

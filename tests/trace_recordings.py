@@ -11,6 +11,7 @@ import json
 from pathlib import Path
 
 import jsonschema
+import jsonschema.validators
 import msgpack
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
