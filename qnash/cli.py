@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -696,3 +697,17 @@ def _main(argv: list[str] | None) -> None:
 # module; registered last, so that --help lists them after the run commands, as always.
 for _command in cli_trace.COMMANDS:
     app.command()(_command)
+
+
+class _Command(typer.core.TyperCommand):
+    """typer's command with its usage line as click, argparse and man pages write it:
+    `qnash simulate [OPTIONS] CONFIG`, not typer 0.29's `{CONFIG}` for a required one."""
+
+    def collect_usage_pieces(self, ctx: typer.Context) -> list[str]:
+        return [re.sub(r"^\{(.+)\}((?:\.\.\.)?)$", r"\1\2", piece)
+                for piece in super().collect_usage_pieces(ctx)]
+
+
+for _info in app.registered_commands:
+    if _info.cls in (None, typer.core.TyperCommand):
+        _info.cls = _Command

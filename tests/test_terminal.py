@@ -123,8 +123,8 @@ def _env(env: dict | None) -> dict:
     return e
 
 
-def spawn(argv, cwd=ROOT, env: dict | None = None) -> tuple[int, int]:
-    """argv on a new pseudo-terminal of ROWS x COLS (its stdin, stdout, stderr and
+def spawn(argv, cwd=ROOT, env: dict | None = None, cols: int = COLS) -> tuple[int, int]:
+    """argv on a new pseudo-terminal of ROWS x cols (its stdin, stdout, stderr and
     controlling terminal): (pid, the terminal's master fd)."""
     argv = [str(a) for a in argv]
     env = _env(env)
@@ -135,17 +135,18 @@ def spawn(argv, cwd=ROOT, env: dict | None = None) -> tuple[int, int]:
             os.execvpe(argv[0], argv, env)
         finally:
             os._exit(127)
-    fcntl.ioctl(fd, termios.TIOCSWINSZ, struct.pack("HHHH", ROWS, COLS, 0, 0))
+    fcntl.ioctl(fd, termios.TIOCSWINSZ, struct.pack("HHHH", ROWS, cols, 0, 0))
     return pid, fd
 
 
-def at_terminal(argv, timeout: float, cwd=ROOT, env: dict | None = None) -> tuple[int, Screen]:
+def at_terminal(argv, timeout: float, cwd=ROOT, env: dict | None = None,
+                cols: int = COLS) -> tuple[int, Screen]:
     """Run argv with a pseudo-terminal as its stdin, stdout and stderr (and controlling
     terminal); (exit code, what it wrote with the ANSI escapes stripped, whose .lines are
     what is left on the screen). Past `timeout`
     seconds the child is interrupted, then killed (by pid), and the test fails with what
     was on the screen so far."""
-    pid, fd = spawn(argv, cwd, env)
+    pid, fd = spawn(argv, cwd, env, cols)
     chunks: list[bytes] = []
     deadline = time.monotonic() + timeout
     status = None
@@ -440,6 +441,25 @@ def test_version_at_a_terminal():
     assert_clean(rc, text)
     assert any(ln.split() == ["--version", "Print", "qnash's", "version", "and", "exit."]
                for ln in text.lines), text
+
+
+def test_help_fits_a_narrow_terminal_and_names_its_arguments_plainly():
+    """--help wraps to the terminal it is shown at, and a usage line reads `CONFIG`, as
+    click, argparse and man pages write it (typer 0.29 wrote `{CONFIG}`)."""
+    rc, text = at_terminal(qnash("simulate", "--help"), 60, cols=60)
+    assert_clean(rc, text)
+    assert text.lines[0] == "Usage: qnash simulate [OPTIONS] CONFIG", text
+    assert max(len(ln) for ln in text.lines) <= 60, text
+    assert any("Override one key of the config" in ln for ln in text.lines), text
+    from typer.testing import CliRunner
+
+    from qnash.cli import app
+
+    names = [c.name or c.callback.__name__ for c in app.registered_commands]
+    assert {"simulate", "up", "sweep", "info", "replay", "secure"} <= set(names)
+    for name in names:
+        usage = CliRunner().invoke(app, [name, "--help"], prog_name="qnash").output.splitlines()[0]
+        assert usage.startswith(f"Usage: qnash {name} [OPTIONS]") and "{" not in usage, usage
 
 
 # -- monitor --------------------------------------------------------------------------------
