@@ -10,7 +10,9 @@ bit for bit (tested). What it leaves out is only the network: no router, no sess
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from qnash.config import Config
 from qnash.jammer.medium import run_jammer
@@ -21,12 +23,14 @@ from .process import run_coordinator
 
 
 def run_in_process(cfg: Config, rounds: int, out: Path, mode: str = "lockstep",
-                   run: str = "memory", window: int = 256, log=None, wait_s: float = 30.0) -> dict:
+                   run: str = "memory", window: int = 256,
+                   log: Callable[[str], None] | None = None,
+                   wait_s: float = 30.0) -> dict[str, Any]:
     """The summary of a run of every role in this process; an error of any role is raised."""
     net = MemoryNet()
     failed: list[BaseException] = []
 
-    def role(target, *args) -> threading.Thread:
+    def role(target: Callable[..., object], *args: int) -> threading.Thread:
         def go() -> None:
             try:
                 target(*args, run=run, wait_s=wait_s, bus=net.bus())

@@ -22,7 +22,9 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from qnash import wire
 from qnash.bus import open_bus
@@ -40,11 +42,13 @@ HEARTBEAT = 0.1  # s: the main loop wakes at least this often (the node's clock 
 
 
 def run_coordinator(cfg: Config, rounds: int, mode: str = "lockstep", run: str = "default",
-                    listen=None, connect=None, zenoh_config=None, out: Path | None = None,
+                    listen: list[str] | None = None, connect: list[str] | None = None,
+                    zenoh_config: Path | None = None, out: Path | None = None,
                     wait_s: float = 60.0, idle_s: float = 30.0, window: int = 256,
-                    progress=None, log=None, on_missing: str = "wait",
+                    progress: Callable[[int], None] | None = None,
+                    log: Callable[[str], None] | None = None, on_missing: str = "wait",
                     summary_file: Path | None = None, repair_s: float = 15.0,
-                    bus: Bus | None = None) -> dict:
+                    bus: Bus | None = None) -> dict[str, Any]:
     """The run's summary; `lost` in it (and a non-zero exit of the CLI) when the recording
     lacks anything after asking again. With summary_file, the summary is also written
     there (atomically): a channel no terminal, logger or library can redirect. On `bus`
@@ -82,7 +86,7 @@ def run_coordinator(cfg: Config, rounds: int, mode: str = "lockstep", run: str =
             pass  # already said
 
 
-def write_summary(path: Path, res: dict) -> None:
+def write_summary(path: Path, res: dict[str, Any]) -> None:
     text = json.dumps(clean(res), allow_nan=False) + "\n"
     if str(path).startswith("/proc/self/fd/"):  # a file handed to us (qnash up's)
         path.write_text(text)
@@ -97,14 +101,17 @@ class Loop:
     the liveliness callback, the heartbeat, the real-time ticker and the history server
     only enqueue for it (and wake it with a put on its own wake key)."""
 
-    def __init__(self, bus: Bus, node: CoordinatorNode, rounds: int, Delta: float):
+    def __init__(self, bus: Bus, node: CoordinatorNode, rounds: int, Delta: float) -> None:
         self.bus, self.node, self.rounds, self.Delta = bus, node, rounds, Delta
         run = node.run
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
-        self._presence: deque = deque()  # (role, here), from the liveliness callback
-        self._ticked: deque = deque()  # (k, t_ns), from the ticker, before each publish
-        self._asks: deque = deque()  # (i, reply slot), from the history server
+        # (role, here), from the liveliness callback
+        self._presence: deque[tuple[str, bool]] = deque()
+        # (k, t_ns), from the ticker, before each publish
+        self._ticked: deque[tuple[int, int]] = deque()
+        # (i, reply slot, done), from the history server
+        self._asks: deque[tuple[int, list[int], threading.Event]] = deque()
         self.lateness: list[float] = []  # the ticker's
         bus.answer(wire.key(run, "config"), wire.run_info(node.cfg.text, rounds, node.mode,
                                                            game_origin(node.cfg)))
@@ -175,7 +182,7 @@ class Loop:
             i = self.history_keys.get(q.key)
             if i is None:
                 continue
-            slot: list = []
+            slot: list[int] = []
             done = threading.Event()
             self._asks.append((i, slot, done))
             self._wake()
@@ -226,7 +233,7 @@ class Loop:
             self._publish(node.on_presence(*self._presence.popleft(), now))
         self._publish(node.on_clock(now))
 
-    def run(self, progress=None) -> dict:
+    def run(self, progress: Callable[[int], None] | None = None) -> dict[str, Any]:
         node = self.node
         self._spawn(self._heartbeat)
         self._spawn(self._serve_history)
@@ -258,7 +265,7 @@ class Loop:
                 t.join()  # no put may race the session's close
             node.close()
 
-    def _spawn(self, target) -> threading.Thread:
+    def _spawn(self, target: Callable[[], None]) -> threading.Thread:
         self._threads.append(threading.Thread(target=target, daemon=True))
         self._threads[-1].start()
         return self._threads[-1]

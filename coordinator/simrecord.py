@@ -17,8 +17,10 @@ import json
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any, Final
 
 import numpy as np
+from numpy.typing import NDArray
 
 from qnash import wire
 from qnash.config import Config
@@ -38,7 +40,7 @@ Emit = Callable[[str, str, int, list[bytes]], None]
 
 def play(cfg: Config, rounds: int, run: str, emit: Emit,
          progress: Callable[[int], None] | None = None, every: int = 2000
-         ) -> tuple[Players, np.ndarray, list]:
+         ) -> tuple[Players, NDArray[np.int8], list[tuple[int, NDArray[np.float64]]]]:
     """Every message a lockstep emulation of `rounds` rounds records on its tx, rx, round
     and state channels, channel by channel through `emit`; (the players after the last
     round, each round's decision, (k, x) after each round x moved: first_below's rows).
@@ -54,7 +56,7 @@ def play(cfg: Config, rounds: int, run: str, emit: Emit,
     keys = (rx_keys, state_keys, round_key)
     team = Players(cfg.game, cfg.graph, cfg.algo, range(n))
     decisions = np.full(rounds, -1, dtype=np.int8)
-    rows: list = []
+    rows: list[tuple[int, NDArray[np.float64]]] = []
     told = 0
     with np.errstate(all="ignore"):
         k = 0
@@ -91,7 +93,8 @@ def play(cfg: Config, rounds: int, run: str, emit: Emit,
 
 
 def record(cfg: Config, rounds: int, out: Path, run: str = "default",
-           progress: Callable[[int], None] | None = None, every: int = 2000) -> dict:
+           progress: Callable[[int], None] | None = None,
+           every: int = 2000) -> dict[str, Any]:
     """Simulate `rounds` rounds into the MCAP `out`; the summary (with "mcap")."""
     rec = Recorder(out, cfg, rounds, "lockstep", run)
 
@@ -130,7 +133,8 @@ def _held(emit: Emit, team: Players, k: int, count: int, code: int,
     for key in rx_keys:
         emit(key, "rx", k, rxs)
     emit(round_key, "round", k, [wire.round_(j, code) for j in range(k, k + count)])
-    s = 5  # saturations in a report (x, theta, successes, max|Q_x|, max|Q_y|, saturations, ...)
+    # saturations in a report (x, theta, successes, max|Q_x|, max|Q_y|, saturations, ...)
+    s: Final = 5  # Final: a[s] is a[5], the int
     times = wire.state_times(k + 1, count - 1, Delta)
     for i, (a, b) in enumerate(zip(first, last), start=1):
         # round k as reported (round 0 encodes nothing, so its max |Q| may differ), then

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -32,7 +33,8 @@ def runs(jammed: np.ndarray) -> list[tuple[int, int, bool]]:
 
 
 def simulate(cfg: Config, rounds: int | None = None, jammed: np.ndarray | None = None,
-             progress: Callable[[int], None] | None = None, every: int = 2000) -> dict:
+             progress: Callable[[int], None] | None = None,
+             every: int = 2000) -> dict[str, Any]:
     """Run `rounds` rounds; `jammed` overrides the config's schedule (e.g. a recorded one)."""
     rounds = cfg.rounds if rounds is None else rounds
     jammed = np.asarray(cfg.jammed(rounds) if jammed is None else jammed, dtype=bool)
@@ -75,7 +77,7 @@ def simulate(cfg: Config, rounds: int | None = None, jammed: np.ndarray | None =
 
 
 def team_summary(cfg: Config, rounds: int, team: Players, wall: float,
-                 first_round_below: dict[str, int | None] | None) -> dict:
+                 first_round_below: dict[str, int | None] | None) -> dict[str, Any]:
     """The summary of a run all of whose players are `team` (simulate, verify)."""
     return summary(cfg, rounds, team.x, team.theta[0], int(team.successes[0]),
                    team.max_abs_q_x, team.max_abs_q_y, team.saturations, wall,

@@ -3,10 +3,16 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Mapping
+from typing import TYPE_CHECKING, Any, SupportsFloat, SupportsInt
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from qnash.config import Config
+
+if TYPE_CHECKING:
+    from .node import Gap
 
 
 def bits_per_round(cfg: Config) -> int:
@@ -19,13 +25,14 @@ def bits_per_round(cfg: Config) -> int:
 EPSILONS = ("1", "0.1", "0.01", "0.001")
 
 
-def error(x, x_star) -> float:
+def error(x: Iterable[SupportsFloat], x_star: Iterable[SupportsFloat]) -> float:
     """||x - x*||, the same bits wherever it is computed (x_i - x*_i as float64, then hypot:
     no overflow where x is finite)."""
     return math.hypot(*(float(a) - float(b) for a, b in zip(x, x_star)))
 
 
-def first_below(rows, x_star) -> dict[str, int | None]:
+def first_below(rows: Iterable[tuple[SupportsInt, Iterable[SupportsFloat]]],
+                x_star: Iterable[SupportsFloat]) -> dict[str, int | None]:
     """rows: (k, x after round k) in ascending k, each holding until the next: the first
     round k after which ||x - x*|| <= eps, per eps (None: never)."""
     out: dict[str, int | None] = {e: None for e in EPSILONS}
@@ -39,16 +46,18 @@ def first_below(rows, x_star) -> dict[str, int | None]:
     return out
 
 
-def _range(r) -> list[int] | None:
+def _range(r: ArrayLike) -> list[int] | None:
     """Per player [min, max] -> the run's [min, max] (None: nothing was delivered)."""
     r = np.asarray(r, dtype=np.int64).reshape(-1, 2)
     lo, hi = int(r[:, 0].min()), int(r[:, 1].max())
     return None if lo > hi else [lo, hi]
 
 
-def summary(cfg: Config, rounds: int, x, theta: float, successes: int, max_q_x, max_q_y,
-            saturations, wall_s: float, q_x=None, q_y=None, saturations_delivered=None,
-            first_round_below=None) -> dict:
+def summary(cfg: Config, rounds: int, x: ArrayLike, theta: float, successes: int,
+            max_q_x: ArrayLike, max_q_y: ArrayLike, saturations: Iterable[SupportsInt],
+            wall_s: float, q_x: ArrayLike | None = None, q_y: ArrayLike | None = None,
+            saturations_delivered: Iterable[SupportsInt] | None = None,
+            first_round_below: dict[str, int | None] | None = None) -> dict[str, Any]:
     """q_x, q_y: per player [min, max] of the signed Q it delivered; first_round_below: from
     first_below()."""
     x = np.asarray(x, dtype=float)
@@ -75,7 +84,7 @@ def summary(cfg: Config, rounds: int, x, theta: float, successes: int, max_q_x, 
     }
 
 
-def describe_lost(lost: dict) -> str:
+def describe_lost(lost: Mapping[str, Mapping[str, Gap]]) -> str:
     """One line: what a recording lacks, from the summary's `lost`."""
     parts = []
     for who, kinds in lost.items():

@@ -285,7 +285,8 @@ def local(ts: Sequence[Task], workers: int) -> Iterator[dict[str, Any]]:
         yield from map(run, ts)
         return
     pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_quiet)
-    procs = list(pool._pool)  # its workers, to watch (the pool's own list)
+    # its workers, to watch (the pool's own list; typeshed leaves out the private _pool)
+    procs = list(pool._pool)  # type: ignore[attr-defined]
     try:
         rows = pool.imap_unordered(run, ts)
         while True:
@@ -318,7 +319,7 @@ def on_dask(ts: Sequence[Task], address: str) -> Iterator[dict[str, Any]]:
         raise SweepError("--dask needs dask.distributed: pip install 'qnash[dask]'") from None
     _probe(address)
     try:
-        client = Client(address, timeout="10s")
+        client = Client(address, timeout="10s")  # type: ignore[no-untyped-call]  # unannotated
     except (OSError, TimeoutError) as e:
         raise SweepError(f"--dask {address}: no scheduler there ({e})") from None
     except ValueError as e:  # tcp://HOST without a port, a port that is no number
@@ -339,8 +340,7 @@ def _probe(address: str) -> None:
     import socket
     import struct
 
-    from distributed.comm import parse_address
-    from distributed.comm.addressing import parse_host_port
+    from distributed.comm.addressing import parse_address, parse_host_port
 
     try:
         scheme, loc = parse_address(address)
@@ -376,7 +376,7 @@ def _dask_rows(client: Any, ts: Sequence[Task]) -> Iterator[dict[str, Any]]:
 
     futures = client.map(run, ts, pure=False)
     try:
-        for fut in as_completed(futures):
+        for fut in as_completed(futures):  # type: ignore[no-untyped-call]  # unannotated
             yield fut.result()
     except BaseException:
         client.cancel(futures)
@@ -389,12 +389,14 @@ class Rows:
     """The rows file: CSV, one row flushed as each point finishes; .parquet (pyarrow) is
     written at the end from rows kept meanwhile in FILE.partial.csv."""
 
-    def __init__(self, out: Path, cols: list[str]):
+    rows: list[dict[str, Any]]
+
+    def __init__(self, out: Path, cols: list[str]) -> None:
         self.out, self.cols, self.rows = out, cols, []
         self.parquet = out.suffix == ".parquet"
         if self.parquet:
             try:
-                import pyarrow  # noqa: F401
+                import pyarrow  # type: ignore[import-untyped]  # noqa: F401  (no stubs)
             except ImportError:
                 raise SweepError(f"--out {out}: a .parquet file needs pyarrow "
                                  "(pip install pyarrow); or give a .csv name") from None
@@ -426,7 +428,7 @@ class Rows:
 
     def _parquet(self) -> None:
         import pyarrow as pa
-        import pyarrow.parquet as pq
+        import pyarrow.parquet as pq  # type: ignore[import-untyped]  # no type hints of its own
 
         def column(k: str) -> Any:
             vs = [cell(r.get(k)) if isinstance(r.get(k), (list, dict)) else r.get(k)
@@ -442,7 +444,8 @@ class Rows:
 
 
 def sweep(ts: Sequence[Task], out: Path, cols: list[str], workers: int,
-          dask: str | None = None, progress: Callable[[int], None] | None = None) -> list[dict]:
+          dask: str | None = None,
+          progress: Callable[[int], None] | None = None) -> list[dict[str, Any]]:
     """Every task's row into `out`, in the order they finish; the rows."""
     found = on_dask(ts, dask) if dask else local(ts, workers)  # a bad --dask: before `out`
     rows = Rows(out, cols)
@@ -481,11 +484,11 @@ def plot(rows: Sequence[dict[str, Any]], grids: Sequence[Grid], where: Path) -> 
     def at(k: int, v: Any) -> float:
         return float(v) if nums[k] else float(grids[k].values.index(v))
 
-    by: dict[tuple, list[dict]] = {}
+    by: dict[tuple[float, ...], list[dict[str, Any]]] = {}
     for r in ok:
         by.setdefault(tuple(at(k, r[key]) for k, key in enumerate(keys)), []).append(r)
 
-    def med(rs: list[dict], f: str) -> float:
+    def med(rs: list[dict[str, Any]], f: str) -> float:
         return float(np.median([float(r[f]) for r in rs]))
     table = [{**{key: rs[0][key] for key in keys}, "error_final_median": med(rs, "error_final"),
               "resilience": med(rs, "resilience"), "runs": len(rs)} for rs in by.values()]

@@ -17,8 +17,10 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from types import FrameType
+from typing import Any, NoReturn
 
 from qnash.errors import BAD_INPUT, QnashError
 from qnash.stderr import say
@@ -47,7 +49,7 @@ def free_port(prefer: int = 0) -> int:
                 s.bind(("127.0.0.1", port))
             except OSError:
                 continue
-            return s.getsockname()[1]
+            return int(s.getsockname()[1])
     raise OSError("no free port on 127.0.0.1")
 
 
@@ -61,10 +63,10 @@ def listening(port: int) -> bool:
         return False
 
 
-def _die_with(parent: int):
+def _die_with(parent: int) -> Callable[[], None]:
     """In the child, before exec: SIGTERM when `up` dies, however it dies (SIGKILL, the
     OOM killer, a CI timeout), so nothing of a run outlives it."""
-    def arm():
+    def arm() -> None:
         _libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
         if os.getppid() != parent:  # it died before the line above
             os._exit(1)
@@ -73,9 +75,9 @@ def _die_with(parent: int):
 
 class Up:
     def __init__(self, config: Path, n: int, mode: str, rounds: int | None, out: Path, run: str,
-                 extra: list[str] = (), zenoh_configs: dict[str, Path] | None = None,
+                 extra: Sequence[str] = (), zenoh_configs: dict[str, Path] | None = None,
                  endpoint: str | None = None, fds: dict[str, list[int]] | None = None,
-                 sets: Sequence[str] = (), out_fd: int | None = None):
+                 sets: Sequence[str] = (), out_fd: int | None = None) -> None:
         # the default port when free, so that `qnash monitor` finds the run with no flags
         self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port(DEFAULT_PORT)}"
         self.run = run
@@ -113,7 +115,7 @@ class Up:
         self.fds.setdefault("coordinator", []).append(self._summary.fileno())
         if out_fd is not None:
             self.fds["coordinator"].append(out_fd)
-        self.procs: dict[str, subprocess.Popen] = {}
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self.cpu_s: dict[str, float] = {}  # user + system CPU seconds of each exited process
         self.rss_mb: dict[str, float] = {}  # and its peak resident memory
 
@@ -156,17 +158,18 @@ class Up:
             for argv in self.argv.values():
                 argv[:] = [self.endpoint if a == old else a for a in argv]
 
-    def _start(self, name: str, extra_fds=()) -> None:
+    def _start(self, name: str, extra_fds: Sequence[int] = ()) -> None:
         # own session: a Ctrl-C reaches `up` alone, which then stops everyone in order
         self.procs[name] = subprocess.Popen(
             self.argv[name], start_new_session=True, stdin=subprocess.DEVNULL,
             stdout=subprocess.DEVNULL, preexec_fn=_die_with(os.getpid()),
             pass_fds=[*self.fds.get(name, ()), *extra_fds])
 
-    def summary(self) -> dict | None:
+    def summary(self) -> dict[str, Any] | None:
         try:
             self._summary.seek(0)
-            return json.loads(self._summary.read())
+            res: dict[str, Any] = json.loads(self._summary.read())  # the coordinator's
+            return res
         except (OSError, ValueError):
             return None
 
@@ -240,9 +243,10 @@ class Up:
 
 
 def up(config: Path, n: int, mode: str, rounds: int | None, out: Path, run: str = "default",
-       extra: list[str] = (), zenoh_configs: dict[str, Path] | None = None,
+       extra: Sequence[str] = (), zenoh_configs: dict[str, Path] | None = None,
        endpoint: str | None = None, fds: dict[str, list[int]] | None = None,
-       sets: Sequence[str] = (), out_fd: int | None = None) -> tuple[int, dict | None, str]:
+       sets: Sequence[str] = (), out_fd: int | None = None
+       ) -> tuple[int, dict[str, Any] | None, str]:
     """Returns (exit code, summary or None, a one-line reason when it failed). sets: the
     config's --set overrides (SECTION.KEY=VALUE), passed to the coordinator; out_fd: `out`
     already open and locked (qnash.outfile.keep), which the coordinator inherits."""
@@ -283,5 +287,5 @@ def up(config: Path, n: int, mode: str, rounds: int | None, out: Path, run: str 
     return (1 if bad else 0), res, (f"{', '.join(bad)} did not exit cleanly" if bad else "")
 
 
-def _raise_interrupt(signum, frame):
+def _raise_interrupt(signum: int, frame: FrameType | None) -> NoReturn:
     raise KeyboardInterrupt

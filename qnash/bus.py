@@ -15,7 +15,8 @@ from typing import TypedDict
 import zenoh
 
 from .errors import BAD_INPUT
-from .transport import AlreadyPresent, BusError  # noqa: F401  (raised here, named there)
+from .transport import AlreadyPresent as AlreadyPresent  # (raised here, named there)
+from .transport import BusError as BusError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 

@@ -6,7 +6,7 @@ import math
 import os
 import sys
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Any, Optional
 
 import typer
 
@@ -133,6 +133,7 @@ def schedule(config: ConfigArg, json: JsonOpt = False, rounds: RoundsOpt = None,
     jammed = cfg.jammed(k)
     s = stats(cfg.schedule_for(k), k * cfg.Delta, cfg.Delta)
     ok = k - int(jammed.sum())
+    out: dict[str, Any]  # JSON: the summary, with budget and lemma1_bound filled in below
     out = {"rounds": k, "jammed_rounds": k - ok, "transitions": s.transitions,
            "dos_duration_s": s.dos_duration_s, "tau_D": s.tau_D, "inv_T": s.inv_T, "eta": s.eta,
            "kappa": s.kappa, "resilience": s.resilience, "within_bound": s.within_bound,
@@ -375,7 +376,7 @@ def router(listen: Annotated[Optional[list[str]], typer.Option(
     signal.signal(signal.SIGTERM, lambda *a: stopped.append(1))
     signal.signal(signal.SIGINT, lambda *a: stopped.append(1))
 
-    def serve():
+    def serve() -> None:
         from qnash import runfile
 
         with open_session(listen=listen, user_config=zenoh_config, wait_s=0):
@@ -545,7 +546,7 @@ def up(
 
 def _up(config: Path, cfg: Config, out: Path, out_fd: int, realtime: bool,
         rounds: Optional[int], secure: bool, secure_dir: Optional[Path],
-        sets: Optional[list[str]]) -> tuple[int, Optional[dict], str]:
+        sets: Optional[list[str]]) -> tuple[int, Optional[dict[str, Any]], str]:
     import shutil
     import tempfile
 
@@ -630,7 +631,8 @@ def _exit_codes(codes: dict[str, int]) -> str:
     return ", ".join(bad) + f"; the other {len(codes) - len(bad)} 0"
 
 
-def _print_summary(title: str, res: dict, more: tuple[tuple[str, object], ...] = ()) -> None:
+def _print_summary(title: str, res: dict[str, Any],
+                   more: tuple[tuple[str, object], ...] = ()) -> None:
     output.emit_table(title, [
         ("rounds", res["rounds"]), ("successful rounds", res["successful_rounds"]),
         ("x_final", res["x_final"]), ("x*", res["x_star"]), ("||x - x*||", res["error_final"]),

@@ -14,9 +14,10 @@ import enum
 import os
 import sys
 import tempfile
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, BinaryIO, NoReturn, Optional
+from typing import Annotated, BinaryIO, NoReturn, Optional, TypeVar
 
 import typer
 
@@ -24,7 +25,9 @@ from . import outfile
 from .config import ConfigError, parse_set
 from .errors import BAD_INPUT, QnashError
 from .stderr import say
-from .wire import Mode  # noqa: F401  (a mode travels in the config reply: its home is the wire)
+from .wire import Mode as Mode  # re-export: a mode travels in the config reply; its home: wire
+
+T = TypeVar("T")
 
 
 class OnMissing(str, enum.Enum):
@@ -45,7 +48,7 @@ def one_line(e: QnashError) -> str:
 
 
 @contextmanager
-def errors_to_exit(prefix: str = "qnash"):
+def errors_to_exit(prefix: str = "qnash") -> Iterator[None]:
     """A QnashError raised inside (a `with` block, or a function it decorates) becomes one
     line on stderr, `PREFIX: ...`, and `typer.Exit(e.exit_code)`; anything else passes."""
     try:
@@ -55,7 +58,7 @@ def errors_to_exit(prefix: str = "qnash"):
         raise typer.Exit(e.exit_code) from None
 
 
-def bus_errors(fn):
+def bus_errors(fn: Callable[[], T]) -> T:
     """fn(), with bus and run failures (a QnashError: BusError, Refused, NoCoordinator,
     PlayerError, JammerError, CoordinatorError, ...) one line and their exit code. Zenoh's
     own errors reach here as BusError (qnash.bus.open_session); any other exception is a bug

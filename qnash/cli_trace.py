@@ -9,8 +9,9 @@ of a running or replayed run). A bad file or flag is one line and exit code 2.
 from __future__ import annotations
 
 import signal
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Any, NoReturn, Optional, TypeVar
 
 import typer
 
@@ -29,6 +30,11 @@ from .interrupts import interrupt
 from .outfile import OutFileError
 from .stderr import say
 
+if TYPE_CHECKING:
+    from qnash.traces.trace import Trace
+
+T = TypeVar("T")
+
 McapArg = Annotated[Path, typer.Argument(
     metavar="FILE", help="A recording written by `qnash up` or `qnash coordinator`.",
     exists=True, dir_okay=False, show_default=False)]
@@ -38,7 +44,8 @@ def _wait(wait: float | None) -> float:
     return 5.0 if wait is None else wait
 
 
-def _find_run(cmd: str, run: str, connect, zenoh_config, fn):
+def _find_run(cmd: str, run: str, connect: list[str] | None, zenoh_config: Path | None,
+              fn: Callable[[list[str] | None], T]) -> T:
     """fn(connect): with no --connect or --zenoh-config, at the router of this machine's
     `qnash up` of that run (its run file), else the default endpoint; a run not found is one
     line with a hint."""
@@ -56,7 +63,7 @@ def _find_run(cmd: str, run: str, connect, zenoh_config, fn):
              "--connect ENDPOINT", 1)
 
 
-def _trace(cmd: str, path: Path):
+def _trace(cmd: str, path: Path) -> Trace:
     from qnash.traces.trace import Trace, TraceError
 
     try:
@@ -67,12 +74,12 @@ def _trace(cmd: str, path: Path):
         _too_large(cmd, path)
 
 
-def _too_large(cmd: str, path) -> None:
+def _too_large(cmd: str, path: Path | None) -> NoReturn:
     fail(f"qnash {cmd}: " + (f"{path}: " if path is not None else "") + "asks for more memory "
          "than this machine has (a damaged or altered recording, or one too large to read here)")
 
 
-def _or_fail(cmd: str, fn, file=None):
+def _or_fail(cmd: str, fn: Callable[[], T], file: Path | None = None) -> T:
     """A recording that lacks what the command needs is bad input: one line, exit 2."""
     from qnash.config import ConfigError
     from qnash.traces.trace import TraceError
@@ -170,7 +177,7 @@ def replay(
         fail(f"qnash replay: {e}")
     signal.signal(signal.SIGTERM, interrupt)  # a loop ends cleanly on SIGTERM, as on Ctrl-C
 
-    def run(connect):
+    def run(connect: list[str] | None) -> dict[str, Any]:
         with open_session(connect=connect, user_config=zenoh_config, wait_s=_wait(wait)) as session:
             served = serve_config(session, trace)
             say(f"qnash replay: {file} at rate {rate:g}" + (", looping" if loop else ""))
@@ -187,7 +194,7 @@ def replay(
           f"({res['passes']} pass{'es' if res['passes'] != 1 else ''})")
 
 
-def _verify(trace, file: Path, json: bool) -> None:
+def _verify(trace: Trace, file: Path, json: bool) -> None:
     from qnash.config import ConfigError
     from qnash.progress import Progress
     from qnash.traces.trace import TraceError
@@ -385,10 +392,11 @@ def monitor(
                  + " and ".join(f for f, v in (("--once", once), ("--json", json)) if v))
         return _serve_foxglove(connect, run, zenoh_config, wait, port)
 
-    def watch(connect):
+    def watch(connect: list[str] | None) -> dict[str, Any] | None:
         with open_session(connect=connect, user_config=zenoh_config, wait_s=_wait(wait)) as s:
             with Watch(s, View(run)) as w:
-                return w.once(for_s, timeout) if once or json else w.live()
+                got: dict[str, Any] | None = w.once(for_s, timeout) if once or json else w.live()
+                return got
     snap = _find_run("monitor", run, connect, zenoh_config, watch)
     if snap is None:
         fail(f"qnash monitor: nothing from run {run!r} within {timeout:g} s", 1)
@@ -400,7 +408,8 @@ def monitor(
         Console().print(table(snap))
 
 
-def _serve_foxglove(connect, run: str, zenoh_config, wait, port: int) -> None:
+def _serve_foxglove(connect: list[str] | None, run: str, zenoh_config: Path | None,
+                    wait: float | None, port: int) -> None:
     from qnash.bus import open_session
     from qnash.traces.foxglove import Live, ServeError
     from qnash.traces.monitor import View
@@ -408,14 +417,14 @@ def _serve_foxglove(connect, run: str, zenoh_config, wait, port: int) -> None:
     def tell(line: str) -> None:
         say(f"qnash monitor: {line}")
 
-    def serve(connect):
+    def serve(connect: list[str] | None) -> None:
         with open_session(connect=connect, user_config=zenoh_config, wait_s=_wait(wait)) as s:
             try:
                 live = Live(s, View(run), port, tell)
             except ServeError as e:
                 fail(f"qnash monitor: {e}")
-            with live:
-                return live.serve(lambda: tell(
+            with live:  # until Ctrl-C: Live.serve never returns
+                live.serve(lambda: tell(
                     f"serving run {run!r} to Foxglove at ws://127.0.0.1:{live.port} (in "
                     "Foxglove: Open connection, Foxglove WebSocket); Ctrl-C stops"))
     _find_run("monitor", run, connect, zenoh_config, serve)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import signal
 import threading
+from types import FrameType
 
 
 class _Held:
@@ -33,7 +34,7 @@ class _Held:
     def __enter__(self) -> None:
         self.depth += 1
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.depth -= 1
         if self.pending and not self.depth and exc[0] is None:
             self.pending = False
@@ -47,7 +48,7 @@ held = _Held()
 signals = 0
 
 
-def interrupt(signum, frame) -> None:
+def interrupt(signum: int, frame: FrameType | None) -> None:
     """The handler: KeyboardInterrupt now, or when the write it arrived in is whole."""
     global signals
     signals += 1
@@ -67,7 +68,7 @@ def install() -> None:
         signal.signal(signal.SIGTERM, interrupt)
 
 
-def ctrl_c(signum, frame) -> None:
+def ctrl_c(signum: int, frame: FrameType | None) -> None:
     """SIGINT as Python's own handler takes it (KeyboardInterrupt), counted."""
     global signals
     signals += 1

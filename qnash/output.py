@@ -5,11 +5,13 @@ from __future__ import annotations
 import json
 import math
 import sys
+from collections.abc import Callable, Sequence
+from typing import Any
 
 from .stderr import say
 
 
-def clean(v):
+def clean(v: Any) -> Any:
     """JSON has no infinity: an unbounded figure is null."""
     if isinstance(v, float) and not math.isfinite(v):
         return None
@@ -20,11 +22,12 @@ def clean(v):
     return v
 
 
-def emit_json(obj: dict) -> None:
+def emit_json(obj: dict[str, Any]) -> None:
     sys.stdout.write(json.dumps(clean(obj), allow_nan=False) + "\n")
 
 
-def emit_table(title: str, rows: list[tuple[str, object]], notes: list[str] = ()) -> None:
+def emit_table(title: str, rows: list[tuple[str, object]],
+               notes: Sequence[str] = ()) -> None:
     print(title)
     width = max(len(k) for k, _ in rows)
     for k, v in rows:
@@ -33,7 +36,7 @@ def emit_table(title: str, rows: list[tuple[str, object]], notes: list[str] = ()
         print(f"  warning: {n}")
 
 
-def _fmt(v) -> str:
+def _fmt(v: object) -> str:
     if isinstance(v, float):
         return "inf" if math.isinf(v) else f"{v:.6g}"
     if isinstance(v, (list, tuple)):
@@ -47,7 +50,8 @@ class Lines:
     """Lines about bad input on stderr: at most one per `every` s, then how many were left
     unsaid, so that a flood cannot bury the terminal (the counts are in the summary)."""
 
-    def __init__(self, who: str, every: float = 0.2, write=None):
+    def __init__(self, who: str, every: float = 0.2,
+                 write: Callable[[str], None] | None = None) -> None:
         import time
 
         self.who, self.every, self._clock = who, every, time.monotonic

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import rich.progress
 from rich import filesize
 from rich.console import Console
@@ -22,7 +24,7 @@ class _Rate(rich.progress.ProgressColumn):
 class Progress:
     """A bar that names its unit and rate: `33017/150000 rounds · 2.1 k/s · 0:01:00 left`."""
 
-    def __init__(self, what: str, total: int, min_total: int = 20000, unit: str = "rounds"):
+    def __init__(self, what: str, total: int, min_total: int = 20000, unit: str = "rounds") -> None:
         self.enabled = total >= min_total
         self._p = rich.progress.Progress(
             rich.progress.TextColumn(f"{what}"), rich.progress.BarColumn(),
@@ -34,11 +36,11 @@ class Progress:
             redirect_stdout=False)
         self._task = self._p.add_task(what, total=total)
 
-    def __enter__(self):
+    def __enter__(self) -> Progress:
         self._p.__enter__()
         return self
 
-    def __exit__(self, *exc):
+    def __exit__(self, *exc: Any) -> None:
         return self._p.__exit__(*exc)
 
     def update(self, done: int) -> None:

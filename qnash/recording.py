@@ -10,6 +10,8 @@ repaired states begin. `qnash export --foxglove` (traces/export.py) makes a json
 
 from __future__ import annotations
 
+from typing import Any
+
 from . import wire
 
 CONFIG = "qnash.config"  # toml, rounds, mode, run, Delta, seed; a python game: game_base, game_digest
@@ -22,7 +24,7 @@ _INT = {"type": "integer"}
 _INTS = {"type": "array", "items": _INT}
 
 
-def _tuple(*items: dict) -> dict:
+def _tuple(*items: dict[str, Any]) -> dict[str, Any]:
     """An array of exactly these items (so strict validators, Ajv's strictTuples, accept it)."""
     return {"type": "array", "prefixItems": list(items), "minItems": len(items), "items": False}
 

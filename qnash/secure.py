@@ -27,7 +27,9 @@ from __future__ import annotations
 import json
 import os
 import secrets
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from . import wire
 
@@ -62,7 +64,7 @@ def permissions(run: str, n: int) -> dict[str, dict[str, list[str]]]:
     """What each user may do: the keys it may `put`, the liveliness `token`s it may
     declare, the queryables it may `serve` (declare, and reply on), and what it may `read`
     (subscribe to, and be delivered)."""
-    k = lambda *p: wire.key(run, *p)  # noqa: E731
+    k: Callable[..., str] = lambda *p: wire.key(run, *p)  # noqa: E731
     perms = {
         "coordinator": {"put": [k("medium", "tick"), k("medium", "resend"), k("player", "*", "tick"),
                                 k("player", "*", "resend"), k("coordinator", "wake")],
@@ -82,12 +84,12 @@ def permissions(run: str, n: int) -> dict[str, dict[str, list[str]]]:
     return perms
 
 
-def _rule(id: str, flow: str, messages: list[str], keys: list[str]) -> dict:
+def _rule(id: str, flow: str, messages: list[str], keys: list[str]) -> dict[str, Any]:
     return {"id": id, "permission": "allow", "flows": [flow], "messages": messages,
             "key_exprs": keys}
 
 
-def access_control(run: str, n: int) -> dict:
+def access_control(run: str, n: int) -> dict[str, Any]:
     """The router's `access_control` section: default deny (both ways), then allow rules.
     Ingress (what a session sends the router) is what each user may say; egress (what the
     router sends a session) is what it may hear."""
@@ -121,7 +123,8 @@ def access_control(run: str, n: int) -> dict:
             "subjects": subjects, "policies": policies}
 
 
-def router_config(run: str, n: int, dictionary: str, listen: list[str] | None = None) -> dict:
+def router_config(run: str, n: int, dictionary: str,
+                  listen: list[str] | None = None) -> dict[str, Any]:
     """A router that authenticates every session against `dictionary` and enforces
     access_control(run, n)."""
     return {"mode": "router", "listen": {"endpoints": list(listen or [DEFAULT_ENDPOINT])},
@@ -130,7 +133,8 @@ def router_config(run: str, n: int, dictionary: str, listen: list[str] | None = 
             "access_control": access_control(run, n)}
 
 
-def client_config(user: str, password: str, connect: list[str] | None = None) -> dict:
+def client_config(user: str, password: str,
+                  connect: list[str] | None = None) -> dict[str, Any]:
     """A client of the router, logging in as `user`."""
     return {"mode": "client", "connect": {"endpoints": list(connect or [DEFAULT_ENDPOINT])},
             "scouting": {"multicast": {"enabled": False}},
@@ -159,7 +163,7 @@ def write(dir: Path, run: str, n: int, connect: list[str] | None = None,
     return files
 
 
-def _json(cfg: dict) -> str:
+def _json(cfg: dict[str, Any]) -> str:
     return json.dumps(cfg, indent=2) + "\n"
 
 
