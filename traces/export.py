@@ -22,7 +22,7 @@ import json
 import math
 from collections.abc import Callable
 from pathlib import Path
-from typing import cast
+from typing import Any, BinaryIO, cast
 
 from qnash import wire
 from qnash.config import Config
@@ -40,7 +40,7 @@ _INT, _NUM = {"type": "integer"}, {"type": "number"}
 _INTS, _NUMS = {"type": "array", "items": _INT}, {"type": "array", "items": _NUM}
 
 
-def _object(title: str, **props: dict) -> dict:
+def _object(title: str, **props: dict[str, Any]) -> dict[str, Any]:
     return {"$schema": DRAFT, "title": title, "type": "object", "properties": props,
             "required": list(props), "additionalProperties": False}
 
@@ -87,14 +87,14 @@ class Convergence:
         mid-batch never gets some); None: all (a recording has every state)."""
         self.cfg, self.n, self.Delta, self.keep = cfg, cfg.n, cfg.Delta, keep
         self.x_star = [float(v) for v in cfg.game.x_star]
-        self.pending: dict[int, dict[int, dict]] = {}
+        self.pending: dict[int, dict[int, dict[str, Any]]] = {}
         self.qr = [0, 0, 0, 0]  # q_x_min, q_x_max, q_y_min, q_y_max over all players
 
-    def initial(self) -> dict:
+    def initial(self) -> dict[str, Any]:
         """x(0) = x0 and theta(0) = theta0, before anything moved."""
         return self.row(0, [float(v) for v in self.cfg.game.x0], self.cfg.algo.theta0)
 
-    def add(self, st: dict) -> dict | None:
+    def add(self, st: dict[str, Any]) -> dict[str, Any] | None:
         """The row of x(k + 1) if st (the state after round k) completes it, else None;
         ValueError if it is not finite."""
         by = self.pending.setdefault(st["k"], {})
@@ -111,7 +111,7 @@ class Convergence:
                 self.qr[2], self.qr[3] = min(self.qr[2], s["q_y_min"]), max(self.qr[3], s["q_y_max"])
         return self.row(st["k"] + 1, [by[i]["x"] for i in range(1, self.n + 1)], by[1]["theta"])
 
-    def row(self, k: int, x: list[float], theta: float) -> dict:
+    def row(self, k: int, x: list[float], theta: float) -> dict[str, Any]:
         e = error(x, self.x_star)  # the summary's ||x - x*||, the same bits
         if not (math.isfinite(e) and math.isfinite(theta)):
             raise ValueError(f"x({k}) or theta({k}) is not finite")
@@ -121,15 +121,15 @@ class Convergence:
                 "q_x_min": q[0], "q_x_max": q[1], "q_y_min": q[2], "q_y_max": q[3]}
 
 
-def dos_row(k: int, code: int, Delta: float) -> dict:
+def dos_row(k: int, code: int, Delta: float) -> dict[str, Any]:
     return {"k": k, "t": k * Delta, "dos": int(code == wire.JAMMED), "decision": code}
 
 
-def round_row(k: int, code: int, Delta: float) -> dict:
+def round_row(k: int, code: int, Delta: float) -> dict[str, Any]:
     return {"k": k, "t": k * Delta, "decision": code, "name": wire.DECISIONS[code]}
 
 
-def tx_row(i: int, k: int, q: list[int], Delta: float) -> dict:
+def tx_row(i: int, k: int, q: list[int], Delta: float) -> dict[str, Any]:
     return {"id": i, "k": k, "t": k * Delta, "Q": q, "Q_x": q[i - 1]}
 
 
@@ -137,7 +137,7 @@ class _Out:
     """The export's writer: channels made on first use, messages in log-time order within
     WINDOW rounds (the recorder writes states some rounds after their round)."""
 
-    def __init__(self, f, reach_ns: int):
+    def __init__(self, f: BinaryIO, reach_ns: int) -> None:
         self.w = McapWriter(f, profile="", library="qnash export")
         self.w.start()
         self.schema: dict[str, int] = {}
@@ -145,7 +145,7 @@ class _Out:
         self.heap: list[tuple[int, int, int, bytes]] = []
         self.reach, self.top, self.seq, self.written = reach_ns, 0, 0, 0
 
-    def add(self, topic: str, kind: str, t_ns: int, obj: dict | bytes) -> None:
+    def add(self, topic: str, kind: str, t_ns: int, obj: dict[str, Any] | bytes) -> None:
         ch = self.channels.get(topic)
         if ch is None:
             sid = self.schema.get(kind)
@@ -179,7 +179,7 @@ def not_an_export(trace: Trace) -> None:
 
 
 def export(trace: Trace, out: Path, progress: Callable[[int], None] | None = None,
-           force: bool = True) -> dict:
+           force: bool = True) -> dict[str, Any]:
     """Write the Foxglove view of `trace` into `out`: {"messages", "channels", "time", ...};
     without force, not over an `out` that another writer finished meanwhile."""
     not_an_export(trace)
@@ -226,14 +226,15 @@ def export(trace: Trace, out: Path, progress: Callable[[int], None] | None = Non
                 first = False
                 o.add(conv_key, "convergence", 0 if lockstep else m.log_time, conv.initial())
             if m.kind == "round":
-                o.add(dos_key, "dos", t_ns, dos_row(obj["k"], obj["decision"], Delta))
-                done = max(done, obj["k"] + 1)
+                row_of = cast("dict[str, Any]", obj)  # a round's is round_row's dict (_convert)
+                o.add(dos_key, "dos", t_ns, dos_row(row_of["k"], row_of["decision"], Delta))
+                done = max(done, row_of["k"] + 1)
                 if progress is not None and done - told >= 2000:
                     progress(done)
                     told = done
             elif m.kind == "state":
                 try:
-                    row = conv.add(st)
+                    row = conv.add(cast("dict[str, Any]", st))  # a state's, parsed (_convert)
                 except ValueError as e:
                     raise TraceError(f"{trace.path}: {e}") from None
                 if row is not None:
@@ -245,7 +246,7 @@ def export(trace: Trace, out: Path, progress: Callable[[int], None] | None = Non
 
 
 def _convert(m: Msg, n: int, R: int, Delta: float, width: int
-             ) -> tuple[int | None, dict | bytes, dict | None]:
+             ) -> tuple[int | None, dict[str, Any] | bytes, dict[str, Any] | None]:
     """(round k or None, the message as a JSON object; a recorded state as its JSON bytes,
     and a state, parsed); width: integers in a message (N, or N + 1 in the separate
     reading)."""

@@ -19,7 +19,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from typing import NoReturn
+from typing import Any, NoReturn, Self
 
 import foxglove
 import zenoh
@@ -91,7 +91,7 @@ class Live:
     asks for the config and follows who is on the bus)."""
 
     def __init__(self, session: zenoh.Session, view: View, port: int,
-                 say=lambda line: None):
+                 say: Callable[[str], None] = lambda line: None) -> None:
         self.view, self.say = view, say
         self._lock = threading.RLock()  # the backlog's handlers run inside _ready
         quiet_sdk_log()
@@ -111,8 +111,8 @@ class Live:
         self._early: deque[tuple[Callable[[str, bytes], None], str, bytes]] = deque(maxlen=EARLY)
         run = view.run
 
-        def guard(fn):
-            def cb(sample):
+        def guard(fn: Callable[[str, bytes], None]) -> Callable[[zenoh.Sample], None]:
+            def cb(sample: zenoh.Sample) -> None:
                 try:
                     fn(str(sample.key_expr), sample.payload.to_bytes())
                 except (wire.WireError, ValueError, KeyError, TypeError):
@@ -150,10 +150,11 @@ class Live:
 
     def _t(self, k: int) -> int:
         if self.log_time == "k*Delta":
+            assert self.view.cfg is not None  # the log time is set once the config is here
             return round(k * self.view.cfg.Delta * 1e9)
         return time.time_ns()
 
-    def _publish(self, topic: str, kind: str, t_ns: int, obj: dict | bytes) -> None:
+    def _publish(self, topic: str, kind: str, t_ns: int, obj: dict[str, Any] | bytes) -> None:
         ch = self._channels.get(topic)
         if ch is None:
             schema = foxglove.Schema(name=f"qnash.{kind}", encoding="jsonschema",
@@ -171,6 +172,7 @@ class Live:
         with self._lock:
             if not self._ready(self._on_round, topic, data):
                 return
+            assert self.view.cfg is not None  # _ready: the config is here
             Delta = self.view.cfg.Delta
             for j in range(k, k + count):
                 t = self._t(j)
@@ -181,7 +183,7 @@ class Live:
         with self._lock:
             if not self._ready(self._on_state, topic, data):
                 return
-            assert self._conv is not None
+            assert self._conv is not None and self.view.cfg is not None
             Delta = self.view.cfg.Delta
             for st in wire.decode_states(data):  # a player's batch, or one state (a replay)
                 t = self._t(st["k"] + 1)  # x(k+1) holds from (k + 1) Delta on
@@ -198,19 +200,20 @@ class Live:
             if not self._ready(self._on_tx, topic, data):
                 return
             cfg = self.view.cfg
+            assert cfg is not None  # _ready: the config is here
             i, k, q = wire.decode_tx(data, cfg.n, cfg.algo.R, cfg.width)
             self._publish(topic, "tx", self._t(k), tx_row(i, k, q, cfg.Delta))
 
     def close(self) -> None:
         for s in self._subs:
-            s.undeclare()
+            s.undeclare()  # type: ignore[no-untyped-call]  # unannotated in zenoh's stub
         self.watch.close()
         self.server.stop()
 
-    def __enter__(self):
+    def __enter__(self) -> Self:
         return self
 
-    def __exit__(self, *exc):
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
     def serve(self, ready: Callable[[], None] | None = None) -> NoReturn:

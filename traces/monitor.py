@@ -10,30 +10,33 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
+from typing import Any, Self, cast
 
 import numpy as np
 import zenoh
 from rich.table import Table
 
 from qnash import wire
-from qnash.config import ConfigError, parse
+from qnash.config import Config, ConfigError, parse
 from qnash.wire import BATCH
 
 
 class View:
     """What the monitor knows of a run. Bus callbacks write it, the display reads it."""
 
-    def __init__(self, run: str):
+    def __init__(self, run: str) -> None:
         self.run = run
         self._lock = threading.Lock()
-        self.cfg = None
-        self.rounds = self.mode = None
+        self.cfg: Config | None = None
+        self.rounds: int | None = None
+        self.mode: str | None = None
         self.k = -1  # the last round the medium decided
         self.decision: int | None = None
         self.seen = {name: 0 for name in wire.DECISIONS.values()}  # since the monitor joined
-        self.states: dict[int, dict] = {}  # latest per player
+        self.states: dict[int, wire.State] = {}  # latest per player
         self._x: dict[int, dict[int, float]] = {}  # k -> {player: x}, the last few rounds
-        self._pace: deque = deque()  # (time, k) over the last few seconds
+        self._pace: deque[tuple[float, int]] = deque()  # (time, k) over the last few seconds
         self.present: set[str] = set()
         self.coordinator_left = False
         self.first_t: float | None = None
@@ -62,7 +65,7 @@ class View:
                 for old in [k for k in self._x if abs(k - st["k"]) > 4 * BATCH]:
                     del self._x[old]
 
-    def on_alive(self, sample) -> None:
+    def on_alive(self, sample: zenoh.Sample) -> None:
         role = str(sample.key_expr).split("/alive/", 1)[-1]
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
@@ -79,7 +82,7 @@ class View:
             self.cfg, self.rounds, self.mode = cfg, rounds, mode
 
     # -- read by the display
-    def snapshot(self) -> dict:
+    def snapshot(self) -> dict[str, Any]:
         with self._lock:
             n = self.cfg.n if self.cfg else (max(self.states) if self.states else 0)
             full = [k for k, by in self._x.items() if n and len(by) == n]
@@ -97,7 +100,9 @@ class View:
                 self.rounds is not None and error_k == self.rounds - 1)
             return {
                 "run": self.run, "mode": self.mode, "rounds": self.rounds,
-                "round": self.k, "dos": wire.DECISIONS.get(self.decision),
+                "round": self.k,
+                # the cast: get(None), before the first decision, is None
+                "dos": cast("dict[int | None, str]", wire.DECISIONS).get(self.decision),
                 "seen": dict(self.seen),
                 "error": error, "error_round": error_k, "x": x,
                 "theta": self.states[min(self.states)]["theta"] if self.states else None,
@@ -110,7 +115,7 @@ class View:
             }
 
 
-def table(s: dict) -> Table:
+def table(s: dict[str, Any]) -> Table:
     t = Table(title=f"qnash run {s['run']!r}" + (f" ({s['mode']})" if s["mode"] else ""),
               show_header=False, title_justify="left")
     t.add_column(style="bold")
@@ -137,12 +142,12 @@ def table(s: dict) -> Table:
 class Watch:
     """The view's subscriptions on a session, and a thread asking for the run's config."""
 
-    def __init__(self, session: zenoh.Session, view: View):
+    def __init__(self, session: zenoh.Session, view: View) -> None:
         self.view, self._stop = view, threading.Event()
         run = view.run
 
-        def guard(fn):
-            def cb(sample):
+        def guard(fn: Callable[[bytes], None]) -> Callable[[zenoh.Sample], None]:
+            def cb(sample: zenoh.Sample) -> None:
                 try:
                     fn(sample.payload.to_bytes())
                 except wire.WireError:
@@ -175,15 +180,15 @@ class Watch:
         self._stop.set()
         self._asker.join(timeout=3)
         for s in self._subs:
-            s.undeclare()
+            s.undeclare()  # type: ignore[no-untyped-call]  # unannotated in zenoh's stub
 
-    def __enter__(self):
+    def __enter__(self) -> Self:
         return self
 
-    def __exit__(self, *exc):
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def once(self, for_s: float, timeout: float) -> dict | None:
+    def once(self, for_s: float, timeout: float) -> dict[str, Any] | None:
         """The snapshot after for_s seconds of messages; None if none came within timeout."""
         deadline = time.monotonic() + timeout
         while self.view.first_t is None:
@@ -196,7 +201,7 @@ class Watch:
             time.sleep(0.05)
         return self.view.snapshot()
 
-    def live(self) -> dict:
+    def live(self) -> dict[str, Any]:
         """Redraw the table four times a second until the run finishes or Ctrl-C."""
         from rich.live import Live
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, cast
 
 from mcap.records import (
     Attachment,
@@ -34,14 +35,17 @@ from qnash.outfile import whole_file
 
 from .trace import MAGIC, Damage, TraceError, held, magic, read_records, read_summary, topic_kind
 
+if TYPE_CHECKING:
+    from mcap.summary import Summary
+
 # A rewrite may change or drop (None) a message, (topic, data) -> data | None, or a metadata
 # record, (name, map) -> map | None. Tests use this to tamper with recordings.
 MessageFn = Callable[[str, bytes], bytes | None]
-MetadataFn = Callable[[str, dict], dict | None]
+MetadataFn = Callable[[str, dict[str, str]], dict[str, str] | None]
 
 
 def rewrite(src: Path, dst: Path, message: MessageFn | None = None,
-            metadata: MetadataFn | None = None, force: bool = True) -> dict:
+            metadata: MetadataFn | None = None, force: bool = True) -> dict[str, Any]:
     """Copy every whole record of src into a new MCAP at dst, skipping what does not read;
     returns what was copied, what was skipped and, in one line, what that lost (None: nothing)."""
     finished = magic(src) == MAGIC  # one-line TraceError if src is not an MCAP at all
@@ -59,7 +63,7 @@ def rewrite(src: Path, dst: Path, message: MessageFn | None = None,
     s = summary[0] if summary else None
     known = () if s is None else (
         [c.chunk_start_offset for c in s.chunk_indexes] + [m.offset for m in s.metadata_indexes]
-        + [summary[1]])
+        + [cast("tuple[Summary, int, int]", summary)[1]])  # s is not None: nor is summary
     skipped: list[Damage] = []
     after: dict[int, int] = {}  # messages the index records after a skip name, by skip
     read = orphans = 0  # messages read on a known channel, and on none
@@ -136,7 +140,7 @@ def rewrite(src: Path, dst: Path, message: MessageFn | None = None,
         if not started:
             w.start("qnash", "qnash recover")
         w.finish()
-        gaps = []
+        gaps: list[dict[str, Any]] = []
         for q, d in enumerate(skipped):
             chunks, held_ = held(f, s.chunk_indexes, d.start, d.end) if s else (None, after.get(q))
             meta = sum(d.start <= m.offset < d.end for m in s.metadata_indexes) if s else None
@@ -155,7 +159,7 @@ def rewrite(src: Path, dst: Path, message: MessageFn | None = None,
     return {**res, **describe(src, res)}
 
 
-def describe(src, res: dict) -> dict:
+def describe(src: Path, res: dict[str, Any]) -> dict[str, str | None]:
     """{"lost": one line of what the rewrite lost, "note": one line of what did not read
     though nothing was lost}, each None if there is nothing to say. Lost: messages (or an
     unknown number of them), metadata in a skipped part (or maybe: no summary to say), or a
@@ -190,7 +194,7 @@ def describe(src, res: dict) -> dict:
     return {"lost": f"{src}: {what} ({'; '.join(parts)}), {cost}", "note": None}
 
 
-def recover(src: Path, dst: Path, force: bool = True) -> dict:
+def recover(src: Path, dst: Path, force: bool = True) -> dict[str, Any]:
     """Everything that was flushed, as a valid file; `complete` says whether src had its
     footer. Without force, not over a `dst` that another writer finished meanwhile."""
     if Path(src).resolve() == Path(dst).resolve():

@@ -10,6 +10,7 @@ any Zenoh client) sees the run again.
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import zenoh
 
@@ -36,7 +37,7 @@ def patterns(trace: Trace, topics: list[str] | None) -> list[zenoh.KeyExpr] | No
     return out
 
 
-def serve_config(session: zenoh.Session, trace: Trace):
+def serve_config(session: zenoh.Session, trace: Trace) -> zenoh.Queryable[None] | None:
     """The config queryable, answered from the recording (players and monitors ask it)."""
     try:
         reply = wire.run_info(trace.config_text, trace.rounds, trace.mode, trace.game)
@@ -58,7 +59,8 @@ def on_the_wire(m: Msg) -> bytes:
 
 
 def replay(trace: Trace, session: zenoh.Session, rate: float = 1.0, loop: bool = False,
-           start_offset: float = 0.0, topics: list[zenoh.KeyExpr] | None = None) -> dict:
+           start_offset: float = 0.0, topics: list[zenoh.KeyExpr] | None = None
+           ) -> dict[str, Any]:
     """Publish the recording; returns {"messages", "passes", "wall_s", "rate"}, all passes.
 
     Timing is kept against the pass's start, so a late message does not delay the rest.
@@ -97,6 +99,6 @@ def replay(trace: Trace, session: zenoh.Session, rate: float = 1.0, loop: bool =
             raise
     finally:
         for p in pubs.values():
-            p.undeclare()
+            p.undeclare()  # type: ignore[no-untyped-call]  # unannotated in zenoh's stub
     return {"messages": sent, "passes": passes, "wall_s": time.perf_counter() - t_begin,
             "rate": rate}

@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 from matplotlib.figure import Figure
+from numpy.typing import NDArray
 
 from qnash import wire
 from qnash.coordinator.summary import bits_per_round
@@ -22,6 +23,11 @@ from qnash.output import _fmt
 from qnash.players.unquantized import unquantized
 
 from .trace import Trace, TraceError
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+
+_Colour = tuple[float, float, float, float]  # RGBA, as a colormap gives it
 
 # a state record as wire.state_record writes it: id, k, (t,) x, theta, ...; anything else
 # (hand-made, altered) is read message by message
@@ -57,7 +63,8 @@ class Series:
             self._read_each(trace, x, theta, seen)
         self._cut(trace, x, theta, seen)
 
-    def _read_whole(self, trace: Trace, x, theta, seen) -> bool:
+    def _read_whole(self, trace: Trace, x: NDArray[np.float64], theta: NDArray[np.float64],
+                    seen: NDArray[np.bool_]) -> bool:
         """A finished file's messages channel by channel (Trace.payloads), a player's states
         parsed all at once by the pattern of their records (wire.state_record); False when
         it is not such a file or a state does not match (then _read_each names it)."""
@@ -105,7 +112,8 @@ class Series:
             seen[ks, ids] = True
         return True
 
-    def _read_each(self, trace: Trace, x, theta, seen) -> None:
+    def _read_each(self, trace: Trace, x: NDArray[np.float64], theta: NDArray[np.float64],
+                   seen: NDArray[np.bool_]) -> None:
         """Message by message: any recording, and the first malformed message named."""
         cfg, rounds, n = self.cfg, len(self.decisions), self.cfg.n
         for m in trace.messages(("tx", "state", "round")):
@@ -130,7 +138,8 @@ class Series:
                 raise TraceError(f"{trace.path}: {m.topic} message #{m.sequence} is malformed "
                                  f"({e}); `qnash replay --verify` says more") from None
 
-    def _cut(self, trace: Trace, x, theta, seen) -> None:
+    def _cut(self, trace: Trace, x: NDArray[np.float64], theta: NDArray[np.float64],
+             seen: NDArray[np.bool_]) -> None:
         """The rounds every player reported, and what follows from them."""
         cfg, rounds = self.cfg, len(self.decisions)
         full = seen.all(axis=1) & (self.decisions >= 0)
@@ -170,7 +179,7 @@ class Style(NamedTuple):
     titles: bool = True
 
 
-def report(trace: Trace, out: Path, style: Style | None = None) -> dict:
+def report(trace: Trace, out: Path, style: Style | None = None) -> dict[str, Any]:
     """Write fig1, fig3, fig4 (style.format), fig4.csv and report.md into out."""
     style = style or Style()
     if style.format not in FORMATS:
@@ -206,12 +215,12 @@ def _stride(K: int) -> int:
     return max(1, -(-K // MAX_POINTS))
 
 
-def _figure(rows: int, size: tuple[float, float] = FIGSIZE) -> tuple[Figure, list]:
+def _figure(rows: int, size: tuple[float, float] = FIGSIZE) -> tuple[Figure, list[Axes]]:
     fig = Figure(figsize=size, dpi=DPI, layout="constrained")
     return fig, [fig.add_subplot(rows, 1, r + 1) for r in range(rows)]
 
 
-def _colours(n: int) -> list:
+def _colours(n: int) -> list[_Colour]:
     """n distinguishable colours, none repeated: tab10, tab20, else a sampled colormap."""
     from matplotlib import colormaps
 
@@ -222,14 +231,14 @@ def _colours(n: int) -> list:
     return [colormaps["turbo"](v) for v in np.linspace(0.05, 0.95, n)]
 
 
-def _legend(fig: Figure, ax, n: int) -> None:
+def _legend(fig: Figure, ax: Axes, n: int) -> None:
     """Outside the axes, on the right (inside, it would cover some curve: they fill the
     plot), in columns of at most 12 entries."""
     fig.legend(*ax.get_legend_handles_labels(), loc="outside right center", fontsize=8,
                ncol=-(-n // 12))
 
 
-def _bands(ax, s: Series) -> None:
+def _bands(ax: Axes, s: Series) -> None:
     """Grey bands over the jammed rounds (the DoS intervals), orange over late rounds."""
     for code, colour, label in ((wire.JAMMED, "0.8", "DoS"), (wire.INCOMPLETE, "#f5c9a0", "late")):
         hit = np.concatenate([[0], (s.decisions == code).astype(np.int8), [0]])
@@ -270,8 +279,8 @@ def _runs(k: np.ndarray) -> np.ndarray:
     return np.flatnonzero(np.diff(k) != 1) + 1
 
 
-def _steps(ax, t: np.ndarray, v: np.ndarray, breaks: np.ndarray, Delta: float,
-           lo: np.ndarray | None = None, **kw) -> None:
+def _steps(ax: Axes, t: np.ndarray, v: np.ndarray, breaks: np.ndarray, Delta: float,
+           lo: np.ndarray | None = None, **kw: Any) -> None:
     """A step plot of integers: v held over each delivered round [t, t + Delta) (bold, a dot
     on each, so that an isolated round shows too), the risers between rounds faint (dense
     rounds would make them a solid block, hiding which integers occur), broken where rounds
@@ -279,10 +288,10 @@ def _steps(ax, t: np.ndarray, v: np.ndarray, breaks: np.ndarray, Delta: float,
     tt = np.insert(np.column_stack([t, t + Delta]).ravel(), 2 * breaks, np.nan)
     flat = np.column_stack([t, t + Delta, np.full(len(t), np.nan)]).ravel()
 
-    def held(a):
+    def held(a: np.ndarray) -> np.ndarray:
         return np.insert(np.repeat(a.astype(float), 2), 2 * breaks, np.nan)
 
-    def levels(a):
+    def levels(a: np.ndarray) -> np.ndarray:
         return np.column_stack([a, a, np.full(len(a), np.nan)]).ravel()
     for a in (v,) if lo is None else (v, lo):
         line, = ax.plot(tt, held(a), lw=0.5, alpha=0.35, **kw)
@@ -293,7 +302,7 @@ def _steps(ax, t: np.ndarray, v: np.ndarray, breaks: np.ndarray, Delta: float,
         ax.fill_between(tt, held(lo), held(v), color=kw["color"], alpha=0.2, lw=0)
 
 
-def _integer_axis(ax) -> None:
+def _integer_axis(ax: Axes) -> None:
     """Integer ticks only: every integer when there are a few levels, else integer steps."""
     from matplotlib.ticker import MaxNLocator
 
@@ -381,7 +390,7 @@ def _fig4(s: Series, style: Style) -> Figure:
     return fig
 
 
-def _numbers(trace: Trace, s: Series) -> dict:
+def _numbers(trace: Trace, s: Series) -> dict[str, Any]:
     q_x = np.abs(np.diagonal(s.Q[s.delivered], axis1=1, axis2=2))
     q_y = np.abs(_q_y(s, np.flatnonzero(s.delivered)))
     return {
@@ -396,7 +405,7 @@ def _numbers(trace: Trace, s: Series) -> dict:
     }
 
 
-def _markdown(trace: Trace, s: Series, v: dict, ext: str = "png") -> str:
+def _markdown(trace: Trace, s: Series, v: dict[str, Any], ext: str = "png") -> str:
     cfg, table, summ = s.cfg, trace.config_table, trace.summary
     d = v["decisions"]
     dos = table.get("dos", {})

@@ -22,9 +22,9 @@ import stat
 import struct
 import tomllib
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, BinaryIO, NamedTuple, Protocol, TypeAlias, cast
 
 import numpy as np
 from mcap.data_stream import ReadDataStream
@@ -39,6 +39,7 @@ from mcap.records import (
     DataEnd,
     Footer,
     Header,
+    McapRecord,
     Message,
     MessageIndex,
     Metadata,
@@ -53,8 +54,11 @@ from mcap.summary import Summary
 from qnash import wire
 from qnash.config import MAX_CONFIG, Config, ConfigError, game_origin, parse
 from qnash.errors import BAD_INPUT, QnashError
-from qnash.recording import CONFIG, DOS, REPAIR, SUMMARY  # noqa: F401  (readers import them here)
-from qnash.wire import topic_kind  # noqa: F401  (the one parser of keys; recover's too)
+from qnash.recording import CONFIG as CONFIG  # `as`: re-exported (readers import them here)
+from qnash.recording import DOS as DOS
+from qnash.recording import REPAIR as REPAIR
+from qnash.recording import SUMMARY as SUMMARY
+from qnash.wire import topic_kind as topic_kind  # the one parser of keys; recover's too
 
 MAGIC = b"\x89MCAP0\r\n"
 KINDS = ("tick", "tx", "rx", "round", "state")
@@ -75,12 +79,23 @@ class Msg(NamedTuple):
 
 # -- records, each read whole within the length it declares
 
-RECORDS = {Opcode.ATTACHMENT: Attachment, Opcode.ATTACHMENT_INDEX: AttachmentIndex,
-           Opcode.CHANNEL: Channel, Opcode.CHUNK: Chunk, Opcode.CHUNK_INDEX: ChunkIndex,
-           Opcode.DATA_END: DataEnd, Opcode.FOOTER: Footer, Opcode.HEADER: Header,
-           Opcode.MESSAGE: Message, Opcode.MESSAGE_INDEX: MessageIndex, Opcode.METADATA: Metadata,
-           Opcode.METADATA_INDEX: MetadataIndex, Opcode.SCHEMA: Schema,
-           Opcode.STATISTICS: Statistics, Opcode.SUMMARY_OFFSET: SummaryOffset}
+# what a record is read from: the file mapped (mmap) or read (bytes)
+_Buf: TypeAlias = bytes | mmap.mmap
+
+
+class _RecordClass(Protocol):
+    """A record class of mcap: its static read(stream) (Message's, read(stream, length))."""
+
+    def read(self, *args: Any, **kwargs: Any) -> McapRecord: ...
+
+
+RECORDS: dict[int, _RecordClass] = {
+    Opcode.ATTACHMENT: Attachment, Opcode.ATTACHMENT_INDEX: AttachmentIndex,
+    Opcode.CHANNEL: Channel, Opcode.CHUNK: Chunk, Opcode.CHUNK_INDEX: ChunkIndex,
+    Opcode.DATA_END: DataEnd, Opcode.FOOTER: Footer, Opcode.HEADER: Header,
+    Opcode.MESSAGE: Message, Opcode.MESSAGE_INDEX: MessageIndex, Opcode.METADATA: Metadata,
+    Opcode.METADATA_INDEX: MetadataIndex, Opcode.SCHEMA: Schema,
+    Opcode.STATISTICS: Statistics, Opcode.SUMMARY_OFFSET: SummaryOffset}
 MAX_RECORD = 1 << 32  # the mcap reader's own limit: a longer record is a damaged length
 # Where a record may start when reading resyncs after damage: an opcode and a length < 2^40.
 HEAD = re.compile(rb"[\x01-\x0f].{5}\x00\x00\x00", re.DOTALL)
@@ -116,7 +131,8 @@ class _Exact(ReadDataStream):
         return data
 
 
-def record(buf, pos: int, limit: int, records: bool = True):
+def record(buf: _Buf, pos: int, limit: int, records: bool = True
+           ) -> tuple[McapRecord, list[Message | Channel | Schema] | None, int, int]:
     """(record, the records inside it if it is a chunk, its end, where its fields end) of the
     record at pos, read from buf[pos:limit] only: _Torn if it runs past limit, else _Bad if it
     does not read (a chunk: its compression, its CRC, or, unless not `records`, a record
@@ -135,21 +151,23 @@ def record(buf, pos: int, limit: int, records: bool = True):
         return _message_index(buf, pos, end)
     s = _Exact(io.BytesIO(buf[pos + 9:end]))
     try:
-        r = Message.read(s, length) if opcode == Opcode.MESSAGE else RECORDS[opcode].read(s)
+        r: McapRecord = (Message.read(s, length) if opcode == Opcode.MESSAGE
+                         else RECORDS[opcode].read(s))
         inner = None
         if opcode == Opcode.CHUNK:
-            if r.uncompressed_size > MAX_RECORD:
-                raise ValueError(f"uncompressed size {r.uncompressed_size}")
+            c = cast(Chunk, r)  # RECORDS[Opcode.CHUNK] is Chunk
+            if c.uncompressed_size > MAX_RECORD:
+                raise ValueError(f"uncompressed size {c.uncompressed_size}")
             if records:
-                inner = _breakup(r)
+                inner = _breakup(c)
             else:
-                get_chunk_data_stream(r, validate_crc=True)
+                get_chunk_data_stream(c, validate_crc=True)
     except Exception as e:  # noqa: BLE001 (whatever damaged bytes make a parser raise)
         raise _Bad(f"{kind} record: {type(e).__name__}: {e}".rstrip(": ")) from None
     return r, inner, end, pos + 9 + s.count
 
 
-def _message_index(buf, pos: int, end: int):
+def _message_index(buf: _Buf, pos: int, end: int) -> tuple[MessageIndex, None, int, int]:
     """record()'s answer for the MessageIndex record at pos (ending at end): its entries
     unpacked by one struct call, not two mcap reads each."""
     if end - pos < 9 + 6:
@@ -167,7 +185,7 @@ _MESSAGE = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish tim
 _HEAD_MESSAGE = struct.Struct("<BQHI")  # a message record's opcode, length, channel, sequence
 
 
-def _breakup(chunk: Chunk) -> list:
+def _breakup(chunk: Chunk) -> list[Message | Channel | Schema]:
     """The records of a chunk whose CRC checks: its messages, channels and schemas (others
     skipped), as mcap's breakup_chunk gives them, each read within the length it declares.
     A loop of struct reads: mcap's reader spends ~4 us of Python on each message."""
@@ -175,7 +193,7 @@ def _breakup(chunk: Chunk) -> list:
     data = stream.read(size)
     if len(data) != size:
         raise ValueError(f"the chunk holds {len(data)} bytes, not {size}")
-    out: list = []
+    out: list[Message | Channel | Schema] = []
     add, head, message = out.append, _HEAD.unpack_from, _MESSAGE.unpack_from
     pos = 0
     while pos < size:
@@ -251,7 +269,7 @@ def layout(data: bytes, index: dict[int, np.ndarray]) -> Layout | None:
                   int(times.min()), int(times.max()))
 
 
-def _plausible(buf, pos: int, limit: int) -> bool:
+def _plausible(buf: _Buf, pos: int, limit: int) -> bool:
     """Whether a record header (or the end of the file) is at pos."""
     if pos == limit:
         return True
@@ -261,7 +279,8 @@ def _plausible(buf, pos: int, limit: int) -> bool:
     return opcode in RECORDS and length < MAX_RECORD
 
 
-def _resync(buf, start: int, limit: int, known=(), after: int | None = None) -> int | None:
+def _resync(buf: _Buf, start: int, limit: int, known: Iterable[int] = (),
+            after: int | None = None) -> int | None:
     """The first offset >= start at which reading can go on after damage: a record at an
     offset the summary names (known), or one that reads to exactly its length: a chunk whose
     CRC checks, the DataEnd record, or, from `after` on (past the end the damaged record
@@ -292,7 +311,7 @@ def _resync(buf, start: int, limit: int, known=(), after: int | None = None) -> 
         q = at + 1
 
 
-def _view(f):
+def _view(f: BinaryIO) -> tuple[_Buf, Callable[[], None]]:
     """The whole file as a read-only buffer (mapped, not read), and how to let it go."""
     try:
         size = os.fstat(f.fileno()).st_size
@@ -305,14 +324,15 @@ def _view(f):
     return f.read(), lambda: None
 
 
-def _crc(buf, start: int, end: int, crc: int = 0) -> int:
+def _crc(buf: _Buf, start: int, end: int, crc: int = 0) -> int:
     for a in range(start, end, 1 << 22):
         crc = zlib.crc32(buf[a:min(end, a + (1 << 22))], crc)
     return crc
 
 
-def read_records(f, strict: bool = False, skipped: list | None = None, known=(),
-                 data_end: int | None = None, whole: list | None = None) -> Iterator:
+def read_records(f: BinaryIO, strict: bool = False, skipped: list[Damage] | None = None,
+                 known: Sequence[int] = (), data_end: int | None = None,
+                 whole: list[tuple[int, int]] | None = None) -> Iterator[McapRecord]:
     """Every record of the data section in file order, to its DataEnd (or Footer) record.
 
     Each record is read whole, a chunk's records yielded only once its CRC checks; at the
@@ -383,7 +403,7 @@ def read_records(f, strict: bool = False, skipped: list | None = None, known=(),
         release()
 
 
-def read_summary(f, data_end: bool = True) -> tuple[Summary, int, int] | None:
+def read_summary(f: BinaryIO, data_end: bool = True) -> tuple[Summary, int, int] | None:
     """(the summary section, where the data section ends (its DataEnd record), the data
     section's CRC) of a finished file, checked against the footer's CRC; None if the file has
     no summary. TraceError if it is damaged (or, unless not data_end, its DataEnd record)."""
@@ -436,11 +456,13 @@ def read_summary(f, data_end: bool = True) -> tuple[Summary, int, int] | None:
         release()
 
 
-def held(f, chunk_indexes, start: int, end: int) -> tuple[int, int | None]:
+def held(f: BinaryIO, chunk_indexes: Iterable[ChunkIndex], start: int, end: int
+         ) -> tuple[int, int | None]:
     """(chunks, messages) that a summary's chunk indexes put in bytes [start, end) of f, the
     messages counted in each chunk's message index records (None if one does not read)."""
     buf, release = _view(f)
     try:
+        messages: int | None
         chunks, messages = 0, 0
         for c in chunk_indexes:
             if not start <= c.chunk_start_offset < end:
@@ -448,7 +470,7 @@ def held(f, chunk_indexes, start: int, end: int) -> tuple[int, int | None]:
             chunks += 1
             for at in c.message_index_offsets.values():
                 try:
-                    r = record(buf, at, len(buf))[0]
+                    r: McapRecord | None = record(buf, at, len(buf))[0]
                 except _Bad:
                     r = None
                 if not isinstance(r, MessageIndex) or messages is None:
@@ -479,14 +501,15 @@ def magic(path: Path) -> bytes:
 class Trace:
     """A recording: its metadata, channels and counts on opening, its messages on demand."""
 
-    def __init__(self, path: str | os.PathLike):
+    def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
         tail = magic(self.path)
         self.metadata: dict[str, dict[str, str]] = {}
         self.channels: dict[int, Channel] = {}
         self.schemas: dict[int, Schema] = {}
         self.counts: dict[int, int] = {}  # messages per channel id
-        self.start_ns = self.end_ns = None
+        self.start_ns: int | None = None
+        self.end_ns: int | None = None
         self.damage: list[Damage] = []  # what did not read, found on opening
         self.known: tuple[int, ...] = ()  # where the summary says records start
         self.chunks: tuple[tuple[int, int], ...] = ()  # (offset, length) of each, by the summary
@@ -494,7 +517,8 @@ class Trace:
         # in the file (a finished file: read when wanted); None: read the chunk record by record
         self._index: list[dict[int, np.ndarray] | dict[int, int] | None] = []
         self._layout_used: list[bool] = []  # per chunk, the last reading: off its index?
-        self.data_end = self.data_crc = None
+        self.data_end: int | None = None
+        self.data_crc: int | None = None
         # complete: the writer finished (footer); else it was killed and the tail is torn
         self.complete = tail == MAGIC and self._read_summary()
         if not self.complete:
@@ -526,6 +550,7 @@ class Trace:
         self.known = tuple([c.chunk_start_offset for c in s.chunk_indexes]
                            + [m.offset for m in s.metadata_indexes] + [self.data_end])
         self.channels, self.schemas = dict(s.channels), dict(s.schemas)
+        assert s.statistics is not None  # got[0].statistics, checked above
         self.counts = dict(s.statistics.channel_message_counts)
         if s.statistics.message_count:
             st = s.statistics
@@ -541,7 +566,7 @@ class Trace:
         pending: tuple[Chunk, list[MessageIndex]] | None = None
         loose = False  # a message outside any chunk: payloads() would not see it
 
-        def take(rs) -> None:
+        def take(rs: Iterable[McapRecord]) -> None:
             for r in rs:
                 if isinstance(r, Message):
                     self.counts[r.channel_id] = self.counts.get(r.channel_id, 0) + 1
@@ -555,7 +580,8 @@ class Trace:
             if pending is None:
                 return
             chunk, indexes = pending
-            index = {ix.channel_id: ix.records for ix in indexes}
+            # record() makes each MessageIndex's records an array (_message_index)
+            index = {ix.channel_id: cast(np.ndarray, ix.records) for ix in indexes}
             stream, size = get_chunk_data_stream(chunk, validate_crc=True)
             got = layout(stream.read(size), index) if len(index) == len(indexes) else None
             self._index.append(index if got is not None else None)
@@ -599,6 +625,7 @@ class Trace:
             raise TraceError(f"{self.path}: damaged at byte {d.start} ({d.why})")
         if not self.complete:
             return
+        assert self.data_end is not None  # complete: the summary says where the data ends
         with open(self.path, "rb") as f:
             buf, release = _view(f)
             try:
@@ -658,7 +685,7 @@ class Trace:
         return cfg
 
     @property
-    def config_table(self) -> dict:
+    def config_table(self) -> dict[str, Any]:
         """The TOML as written (kinds of game, graph and DoS are not kept by Config)."""
         try:
             return tomllib.loads(self.config_text)
@@ -692,7 +719,7 @@ class Trace:
                              f"({e})") from None
 
     @property
-    def summary(self) -> dict | None:
+    def summary(self) -> dict[str, Any] | None:
         """The run summary, written last: None when the coordinator did not finish."""
         m = self.metadata.get(SUMMARY)
         if m is None:
@@ -707,10 +734,11 @@ class Trace:
 
     @property
     def duration_s(self) -> float:
-        return 0.0 if self.start_ns is None else (self.end_ns - self.start_ns) / 1e9
+        # end_ns: set with start_ns (_saw, _read_summary)
+        return 0.0 if self.start_ns is None else (cast(int, self.end_ns) - self.start_ns) / 1e9
 
     # -- the messages
-    def messages(self, kinds=None) -> Iterator[Msg]:
+    def messages(self, kinds: Iterable[str] | None = None) -> Iterator[Msg]:
         """Messages of these kinds (None: all) in recorded order (file order)."""
         kinds = None if kinds is None else set(kinds)
         chans: dict[int, tuple[str, str, int | None]] = {}
@@ -728,7 +756,7 @@ class Trace:
                 elif isinstance(r, Footer):
                     return
 
-    def payloads(self, kinds) -> dict[str, tuple[list[bytes], list[int]]]:
+    def payloads(self, kinds: Iterable[str]) -> dict[str, tuple[list[bytes], list[int]]]:
         """A finished file's messages of these kinds by topic: (their data, their sequence
         numbers), each in file order, read chunk by chunk where the summary says the chunks
         are, in one loop of struct reads (no object per message). TraceError if a chunk
@@ -785,7 +813,7 @@ class Trace:
                             d = data_of[ch]
                             if d is not None:
                                 d.append(data[pos + 31:end])
-                                seq_of[ch].append(seq)  # type: ignore[union-attr]
+                                seq_of[ch].append(seq)
                         pos = end
                     if pos != size:
                         raise TraceError(f"{self.path}: damaged at byte {at} (a record runs "
@@ -794,7 +822,7 @@ class Trace:
                 release()
         return {topic: (datas[cid], seqs[cid]) for cid, topic in want.items() if datas[cid]}
 
-    def _layout(self, buf, j: int, data: bytes) -> Layout | None:
+    def _layout(self, buf: _Buf, j: int, data: bytes) -> Layout | None:
         """Chunk j's Layout, off its message index (read from buf if the summary says where)."""
         index = self._index[j] if j < len(self._index) else None
         if index is None:
@@ -835,8 +863,8 @@ class Trace:
                 d[k] = code
         return d
 
-    def channel_list(self) -> list[dict]:
-        out = []
+    def channel_list(self) -> list[dict[str, Any]]:
+        out: list[dict[str, Any]] = []
         for cid, c in sorted(self.channels.items(), key=lambda kv: kv[1].topic):
             s = self.schemas.get(c.schema_id)
             out.append({"topic": c.topic, "encoding": c.message_encoding,
@@ -844,7 +872,7 @@ class Trace:
         return out
 
 
-def info(trace: Trace) -> dict:
+def info(trace: Trace) -> dict[str, Any]:
     """What is inside a recording: config, rounds, DoS share, players, channels, outcome."""
     trace.check()
     cfg, table = trace.config, trace.config_table
@@ -883,13 +911,13 @@ def info(trace: Trace) -> dict:
     }
 
 
-def _counts(d) -> bool:
+def _counts(d: object) -> bool:
     """Whether a summary's decisions are a count of each kind, as the coordinator writes."""
     return (isinstance(d, dict) and d.keys() == set(wire.DECISIONS.values())
             and all(type(v) is int and v >= 0 for v in d.values()))
 
 
-def _numbers(v, n: int | None = None) -> bool:
+def _numbers(v: object, n: int | None = None) -> bool:
     """Whether v is a number (n None) or a list of n numbers, as the coordinator writes."""
     if n is None:
         return type(v) in (int, float)
@@ -917,7 +945,8 @@ def lacking(trace: Trace, n: int) -> str | None:
         kind, i = topic_kind(c.topic)
         if kind in ("round", "rx", "state"):
             per[kind, i] = per.get((kind, i), 0) + trace.counts.get(cid, 0)
-    short = [(kind, None, per.get((kind, None), 0)) for kind in ("round",)]
+    short: list[tuple[str, int | None, int]] = [(kind, None, per.get((kind, None), 0))
+                                                for kind in ("round",)]
     short += [(kind, i, per.get((kind, i), 0)) for kind in ("rx", "state")
               for i in range(1, n + 1)]
     parts = [f"{rounds - c} {kind}{'s' if kind != 'rx' else ''}"
@@ -930,7 +959,7 @@ _STATE_HEAD = re.compile(rb'^\{"id": (\d+), "k": (\d+),', re.MULTILINE)
 _STATE_HEAD_BYTES = 40  # ids and rounds of up to 10 digits each; longer: parsed whole
 
 
-def _final(trace: Trace, cfg: Config):
+def _final(trace: Trace, cfg: Config) -> tuple[list[float] | None, float | None, float | None]:
     """x, theta and ||x - x*|| after the last round every player reported. Only that
     round's states are parsed; the others' ids and rounds are read off their records'
     first bytes (a file of a killed writer: every state is read, once)."""
@@ -954,8 +983,9 @@ def _final(trace: Trace, cfg: Config):
     return _final_each([datas[j] for j in np.flatnonzero(ks == last)], cfg)
 
 
-def _final_each(datas: list[bytes], cfg: Config):
-    last: dict[int, dict[int, dict]] = {}
+def _final_each(datas: list[bytes], cfg: Config
+                ) -> tuple[list[float] | None, float | None, float | None]:
+    last: dict[int, dict[int, dict[str, Any]]] = {}
     for data in datas:
         try:
             st = wire.decode_state_record(data)

@@ -10,10 +10,12 @@ its config, its DoS schedule, the decisions and the summary must agree.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
+from typing import Any, cast
 
 import numpy as np
+from numpy.typing import NDArray
 
 from qnash import wire
 from qnash.config import Config
@@ -52,7 +54,7 @@ class _Round:
     state: dict[int, bytes] = field(default_factory=dict)
 
 
-def verify(trace: Trace, progress: Callable[[int], None] | None = None) -> dict:
+def verify(trace: Trace, progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """{"rounds": verified, "of": the run's rounds, "complete": bool, "messages": {...}}.
 
     Raises NotVerified naming the first difference, or what is missing or altered. A config
@@ -107,7 +109,7 @@ def _ulps(recorded: object, derived: list[float], most: int = 64) -> bool:
     return bool((np.abs(a - b) <= most * np.spacing(np.maximum(np.abs(a), np.abs(b)))).all())
 
 
-def _lapack_only(key: str, recorded: dict, rerun: dict) -> bool:
+def _lapack_only(key: str, recorded: dict[str, Any], rerun: dict[str, Any]) -> bool:
     """x* and what is measured from it (error_final, ||x - x*||) may differ in their last
     bits between machines (_ulps); every message and state is still compared bit for bit."""
     xs = rerun["x_star"]
@@ -154,16 +156,19 @@ def _reproduces(trace: Trace, cfg: Config) -> bool:
     from qnash.coordinator.simulate import simulate
 
     res = simulate(cfg, trace.rounds, jammed=trace.decisions() != wire.DELIVERED)
-    return all(trace.summary.get(key) == res[key] for key in SUMMARY_FIELDS)
+    # the caller checked that there is a summary
+    return all(cast("dict[str, Any]", trace.summary).get(key) == res[key]
+               for key in SUMMARY_FIELDS)
 
 
-def _replay(trace: Trace, cfg: Config, progress: Callable[[int], None] | None = None) -> dict:
+def _replay(trace: Trace, cfg: Config, progress: Callable[[int], None] | None = None
+            ) -> dict[str, Any]:
     fast = _whole(trace, cfg, progress)
     return fast if fast is not None else _by_round(trace, cfg, progress)
 
 
 def _whole(trace: Trace, cfg: Config, progress: Callable[[int], None] | None = None
-           ) -> dict | None:
+           ) -> dict[str, Any] | None:
     """A finished lockstep recording, verified channel by channel: the lockstep recording
     is a function of the config alone (coordinator/simrecord.py plays it), so each
     channel's recorded payloads must be that list of byte strings, and each message may
@@ -210,7 +215,7 @@ def _whole(trace: Trace, cfg: Config, progress: Callable[[int], None] | None = N
 
 
 def _by_round(trace: Trace, cfg: Config, progress: Callable[[int], None] | None = None
-              ) -> dict:
+              ) -> dict[str, Any]:
     """The re-run round by round against the recording grouped by round: any recording
     (real time, killed, repaired), and the first difference named."""
     rounds, n = trace.rounds, cfg.n
@@ -220,7 +225,7 @@ def _by_round(trace: Trace, cfg: Config, progress: Callable[[int], None] | None 
     nbrs = [[l + 1 for l in cfg.graph.neighbours(i)] for i in range(n)]
     counts = {"tx": 0, "rx": 0, "state": 0, "round": 0}
     verified, rounds_in = 0, _rounds(trace, cfg)
-    rows: list = []
+    rows: list[tuple[int, NDArray[np.float64]]] = []
     Delta = _state_delta(trace, cfg)
     for k, r in rounds_in:
         if k >= rounds:
@@ -268,7 +273,8 @@ def _by_round(trace: Trace, cfg: Config, progress: Callable[[int], None] | None 
             raise NotVerified(f"the recording ends after round {verified - 1}; the run had "
                               f"{rounds} rounds", verified)
         _check_summary(trace, cfg, team, rounds, rows)
-    out = {"rounds": verified, "of": rounds, "complete": finished, "messages": counts}
+    out: dict[str, Any] = {"rounds": verified, "of": rounds, "complete": finished,
+                           "messages": counts}
     if not finished:  # info's "rounds recorded": the medium's decisions the file holds
         out["decided"] = sum(wire.tally(trace.decisions()).values())
     return out
@@ -301,8 +307,9 @@ def _config(trace: Trace) -> Config:
                           field="intervals")
     s = trace.summary
     if s is not None:
-        ref = {"rounds": trace.rounds, "x_star": [float(v) for v in cfg.game.x_star],
-               "bits_per_round": bits_per_round(cfg), "seed": cfg.dos.get("seed")}
+        ref: dict[str, Any] = {
+            "rounds": trace.rounds, "x_star": [float(v) for v in cfg.game.x_star],
+            "bits_per_round": bits_per_round(cfg), "seed": cfg.dos.get("seed")}
         for key in ref:
             if s.get(key) != ref[key] and not (key == "x_star" and _ulps(s.get(key), ref[key])):
                 if (why := _not_deterministic(cfg)) is not None:
@@ -331,11 +338,11 @@ def _repaired(trace: Trace, n: int, R: int, w: int) -> tuple[int | None, dict[in
             k, i = _round_of(msg, n, R, w)
             if i in late.setdefault(k, {}):
                 raise NotVerified("state recorded twice", k, i, "state")
-            late[k][i] = msg.data
+            late[k][cast(int, i)] = msg.data  # a state's i is its id (_round_of)
     return first, late
 
 
-def _rounds(trace: Trace, cfg: Config):
+def _rounds(trace: Trace, cfg: Config) -> Iterator[tuple[int, _Round]]:
     """(k, _Round) for k = 0, 1, ...: messages grouped by round, in about round order."""
     n, R, w = cfg.n, cfg.algo.R, cfg.width
     first, late = _repaired(trace, n, R, w)
@@ -369,6 +376,7 @@ def _rounds(trace: Trace, cfg: Config):
 
 
 def _round_of(m: Msg, n: int, R: int, w: int) -> tuple[int, int | None]:
+    i: int | None
     try:
         if m.kind == "tx":
             i, k, _ = wire.decode_tx(m.data, n, R, w)
@@ -410,7 +418,8 @@ def _state_delta(trace: Trace, cfg: Config) -> float | None:
     return cfg.Delta
 
 
-def _compare(k: int, kind: str, got: dict[int, bytes], want: dict[int, bytes], gaps) -> None:
+def _compare(k: int, kind: str, got: dict[int, bytes], want: dict[int, bytes],
+             gaps: list[tuple[str, int | None]] | None) -> None:
     """Raise at the first player whose recorded bytes differ; note missing ones in gaps."""
     if gaps is not None:
         gaps.extend((f"{kind} of player {i}", i) for i in sorted(want) if i not in got)
@@ -442,7 +451,7 @@ def _field(kind: str, got: bytes, want: bytes) -> tuple[str, object, object]:
     return "bytes", got.hex(), want.hex()
 
 
-def _json(data: bytes) -> dict:
+def _json(data: bytes) -> dict[str, Any]:
     try:
         st = json.loads(data)
     except ValueError:
@@ -450,17 +459,17 @@ def _json(data: bytes) -> dict:
     return st if isinstance(st, dict) else {}
 
 
-def _same_shape(a, b) -> bool:
+def _same_shape(a: Any, b: Any) -> bool:
     return (isinstance(a, list) and len(a) == 3 and a[:2] == b[:2] and isinstance(a[2], list)
             and len(a[2]) == len(b[2]))
 
 
-def _q_diff(l: int, qa: list, qb: list) -> tuple[str, object, object]:
+def _q_diff(l: int, qa: list[int], qb: list[int]) -> tuple[str, object, object]:
     j = next(j for j in range(len(qb)) if qa[j] != qb[j]) + 1
     return (f"Q_{l}" if j == l else f"Q_{l},{j}"), qa[j - 1], qb[j - 1]
 
 
-def _bundle(m) -> str:
+def _bundle(m: Any) -> str:
     return "jammed (None)" if m[1] is None else f"round {m[0]}, {len(m[1])} entries"
 
 
@@ -475,7 +484,7 @@ def _bundle(m) -> str:
 TAIL = STRETCH + BATCH
 
 
-def _tail(k: int, rounds_in) -> None:
+def _tail(k: int, rounds_in: Iterable[tuple[int, _Round]]) -> None:
     """A run killed or stopped early ends in partial rounds: up to the medium's last notice
     (a stretch of DoS of up to STRETCH rounds, in lockstep), with the players' states up to
     BATCH rounds behind it; anything later than TAIL rounds past k is a gap."""
@@ -484,8 +493,9 @@ def _tail(k: int, rounds_in) -> None:
             raise NotVerified(f"recorded, but round {k} is incomplete", j)
 
 
-def _check_summary(trace: Trace, cfg: Config, team: Players, rounds: int, rows) -> None:
-    s = trace.summary
+def _check_summary(trace: Trace, cfg: Config, team: Players, rounds: int,
+                   rows: list[tuple[int, NDArray[np.float64]]]) -> None:
+    s = cast("dict[str, Any]", trace.summary)  # the callers checked that there is one
     ref = team_summary(cfg, rounds, team, 1.0, first_below(rows, cfg.game.x_star))
     for key in SUMMARY_FIELDS:
         if s.get(key) != ref[key] and not _lapack_only(key, s, ref):
