@@ -705,7 +705,7 @@ class _Command(typer.core.TyperCommand):
     """typer's command with its usage line as click, argparse and man pages write it:
     `qnash simulate [OPTIONS] CONFIG`, not typer 0.29's `{CONFIG}` for a required one."""
 
-    def collect_usage_pieces(self, ctx: typer.Context) -> list[str]:
+    def collect_usage_pieces(self, ctx: Any) -> list[str]:  # typer's private click's Context
         return [re.sub(r"^\{(.+)\}((?:\.\.\.)?)$", r"\1\2", piece)
                 for piece in super().collect_usage_pieces(ctx)]
 

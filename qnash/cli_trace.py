@@ -185,7 +185,7 @@ def replay(
                 return play(trace, session, rate, loop, start_offset or 0.0, keys)
             finally:
                 if served is not None:
-                    served.undeclare()
+                    served.undeclare()  # type: ignore[no-untyped-call]  # zenoh stub
     res = _find_run("replay", trace.run, connect, zenoh_config,
                     lambda c: _or_fail("replay", lambda: run(c)))
     if json:
