@@ -517,6 +517,9 @@ class Trace:
         # in the file (a finished file: read when wanted); None: read the chunk record by record
         self._index: list[dict[int, np.ndarray] | dict[int, int] | None] = []
         self._layout_used: list[bool] = []  # per chunk, the last reading: off its index?
+        # per chunk, its Layout once checked against its bytes (a chunk's bytes do not change
+        # while the file is open: each later reading skips the check, ~3 ms a chunk)
+        self._layouts: dict[int, Layout] = {}
         self.data_end: int | None = None
         self.data_crc: int | None = None
         # complete: the writer finished (footer); else it was killed and the tail is torn
@@ -586,6 +589,8 @@ class Trace:
             got = layout(stream.read(size), index) if len(index) == len(indexes) else None
             self._index.append(index if got is not None else None)
             self._layout_used.append(got is not None)
+            if got is not None:
+                self._layouts[len(self._index) - 1] = got
             if got is None:
                 take(_breakup(chunk))
                 return
@@ -824,6 +829,8 @@ class Trace:
 
     def _layout(self, buf: _Buf, j: int, data: bytes) -> Layout | None:
         """Chunk j's Layout, off its message index (read from buf if the summary says where)."""
+        if j in self._layouts:
+            return self._layouts[j]
         index = self._index[j] if j < len(self._index) else None
         if index is None:
             return None
@@ -839,28 +846,42 @@ class Trace:
             if not isinstance(r, MessageIndex) or r.channel_id != ch:
                 return None
             rows[ch] = r.records  # type: ignore[assignment]
-        return layout(data, rows)
+        got = layout(data, rows)
+        if got is not None:
+            self._layouts[j] = got
+        return got
 
     def _datas(self, kind: str) -> list[bytes]:
         """The data of every message of this kind, each topic's in file order: by chunk
         where that reads (payloads), else message by message."""
+        return self._datas_of((kind,))[kind]
+
+    def _datas_of(self, kinds: tuple[str, ...]) -> dict[str, list[bytes]]:
+        """_datas of several kinds in one reading of the file (each chunk decompressed and
+        checked once for all of them)."""
+        out: dict[str, list[bytes]] = {kind: [] for kind in kinds}
         if self.chunks:
             try:
-                return [d for datas, _ in self.payloads((kind,)).values() for d in datas]
+                for topic, (datas, _) in self.payloads(kinds).items():
+                    out[topic_kind(topic)[0]] += datas
+                return out
             except TraceError:
-                pass
-        return [m.data for m in self.messages((kind,))]
+                out = {kind: [] for kind in kinds}
+        for m in self.messages(kinds):
+            out[m.kind].append(m.data)
+        return out
 
-    def decisions(self) -> np.ndarray:
-        """The medium's decision per round (wire.DELIVERED, JAMMED, INCOMPLETE), -1 if none."""
+    def decisions(self, datas: list[bytes] | None = None) -> np.ndarray:
+        """The medium's decision per round (wire.DELIVERED, JAMMED, INCOMPLETE), -1 if none
+        (off the round messages' datas when given)."""
         d = np.full(self.rounds, -1, dtype=np.int8)
-        for data in self._datas("round"):
-            try:
-                k, code = wire.decode_round(data)
-            except wire.WireError:
-                continue  # shown as missing here; `replay --verify` names it
-            if 0 <= k < len(d):
-                d[k] = code
+        # a malformed one (k = -1) is shown as missing here; `replay --verify` names it
+        k, code = wire.decode_rounds(self._datas("round") if datas is None else datas)
+        inside = np.flatnonzero((k >= 0) & (k < len(d)))
+        # where a round is there twice, its last message's decision (as one by one)
+        _, last = np.unique(k[inside][::-1], return_index=True)
+        rows = inside[::-1][last]
+        d[k[rows]] = code[rows]
         return d
 
     def channel_list(self) -> list[dict[str, Any]]:
@@ -877,17 +898,22 @@ def info(trace: Trace) -> dict[str, Any]:
     trace.check()
     cfg, table = trace.config, trace.config_table
     s = trace.summary or {}  # a finished run's summary saves reading the messages
-    if _counts(s.get("decisions")):
+    final_known = _numbers(s.get("x_final"), cfg.n) and all(
+        k in s and (s[k] is None or _numbers(s[k])) for k in ("theta_final", "error_final"))
+    # what the summary does not say is read off the messages, in one reading of the file
+    need = (() if _counts(s.get("decisions")) else ("round",)) + (() if final_known
+                                                                  else ("state",))
+    datas = trace._datas_of(need) if need else {}
+    if "round" not in datas:
         decisions = s["decisions"]
     else:
-        decisions = wire.tally(trace.decisions())
+        decisions = wire.tally(trace.decisions(datas["round"]))
     recorded = sum(decisions.values())
     jammed = cfg.jammed(trace.rounds)
-    if _numbers(s.get("x_final"), cfg.n) and all(
-            k in s and (s[k] is None or _numbers(s[k])) for k in ("theta_final", "error_final")):
+    if final_known:
         x_final, theta, error = s["x_final"], s["theta_final"], s["error_final"]
     else:
-        x_final, theta, error = _final(trace, cfg)
+        x_final, theta, error = _final(trace, cfg, datas["state"])
     return {
         "file": str(trace.path), "bytes": trace.path.stat().st_size,
         "complete": trace.complete, "finished": trace.summary is not None,
@@ -959,11 +985,13 @@ _STATE_HEAD = re.compile(rb'^\{"id": (\d+), "k": (\d+),', re.MULTILINE)
 _STATE_HEAD_BYTES = 40  # ids and rounds of up to 10 digits each; longer: parsed whole
 
 
-def _final(trace: Trace, cfg: Config) -> tuple[list[float] | None, float | None, float | None]:
-    """x, theta and ||x - x*|| after the last round every player reported. Only that
-    round's states are parsed; the others' ids and rounds are read off their records'
-    first bytes (a file of a killed writer: every state is read, once)."""
-    datas = trace._datas("state")
+def _final(trace: Trace, cfg: Config, datas: list[bytes] | None = None
+           ) -> tuple[list[float] | None, float | None, float | None]:
+    """x, theta and ||x - x*|| after the last round every player reported (off the state
+    messages' datas when given). Only that round's states are parsed; the others' ids and
+    rounds are read off their records' first bytes (a file of a killed writer: every state
+    is read, once)."""
+    datas = trace._datas("state") if datas is None else datas
     # the first bytes of each record are enough for its id and k (the pattern is anchored
     # at each line, so only that much is searched: 65 MB of records are 17 MB of heads)
     joined = b"\n".join([d[:_STATE_HEAD_BYTES] for d in datas]) if datas else b""
