@@ -22,7 +22,7 @@ from qnash.coordinator.summary import bits_per_round
 from qnash.output import _fmt
 from qnash.players.unquantized import unquantized
 
-from .trace import Trace, TraceError
+from .trace import Trace, TraceError, decided
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -87,10 +87,11 @@ class Series:
             for topic, (datas, _) in got.items():
                 kind, i = wire.topic_kind(topic)
                 if kind == "round":
-                    for d in datas:
-                        k, code = wire.decode_round(d)
-                        if 0 <= k < rounds:
-                            self.decisions[k] = code
+                    ks, codes = wire.decode_rounds(datas)
+                    if (ks < 0).any():
+                        raise ValueError("a malformed round message")  # _read_each names it
+                    got_d = decided(ks, codes, rounds)
+                    self.decisions[got_d >= 0] = got_d[got_d >= 0]
                 elif kind == "tx":
                     for d in datas:
                         i, k, q = wire.decode_tx(d, n, cfg.algo.R, cfg.width)

@@ -50,6 +50,7 @@ from mcap.records import (
 )
 from mcap.stream_reader import get_chunk_data_stream
 from mcap.summary import Summary
+from numpy.typing import NDArray
 
 from qnash import wire
 from qnash.config import MAX_CONFIG, Config, ConfigError, game_origin, parse
@@ -871,18 +872,12 @@ class Trace:
             out[m.kind].append(m.data)
         return out
 
-    def decisions(self, datas: list[bytes] | None = None) -> np.ndarray:
+    def decisions(self, datas: list[bytes] | None = None) -> NDArray[np.int8]:
         """The medium's decision per round (wire.DELIVERED, JAMMED, INCOMPLETE), -1 if none
         (off the round messages' datas when given)."""
-        d = np.full(self.rounds, -1, dtype=np.int8)
         # a malformed one (k = -1) is shown as missing here; `replay --verify` names it
         k, code = wire.decode_rounds(self._datas("round") if datas is None else datas)
-        inside = np.flatnonzero((k >= 0) & (k < len(d)))
-        # where a round is there twice, its last message's decision (as one by one)
-        _, last = np.unique(k[inside][::-1], return_index=True)
-        rows = inside[::-1][last]
-        d[k[rows]] = code[rows]
-        return d
+        return decided(k, code, self.rounds)
 
     def channel_list(self) -> list[dict[str, Any]]:
         out: list[dict[str, Any]] = []
@@ -891,6 +886,17 @@ class Trace:
             out.append({"topic": c.topic, "encoding": c.message_encoding,
                         "schema": s.name if s else "", "messages": self.counts.get(cid, 0)})
         return out
+
+
+def decided(k: NDArray[np.int64], code: NDArray[np.int64], rounds: int) -> NDArray[np.int8]:
+    """The decision per round of 0..rounds-1 (-1 if none) from the round messages' (k,
+    decision), in file order: where a round is there twice, its last message's."""
+    d = np.full(rounds, -1, dtype=np.int8)
+    inside = np.flatnonzero((k >= 0) & (k < rounds))
+    _, last = np.unique(k[inside][::-1], return_index=True)
+    rows = inside[::-1][last]
+    d[k[rows]] = code[rows]
+    return d
 
 
 def info(trace: Trace) -> dict[str, Any]:
