@@ -18,11 +18,12 @@ from qnash.config import Config
 from qnash.jammer.medium import run_jammer
 from qnash.memory import MemoryNet
 from qnash.players.process import run_player
+from qnash.wire import Mode
 
 from .process import run_coordinator
 
 
-def run_in_process(cfg: Config, rounds: int, out: Path, mode: str = "lockstep",
+def run_in_process(cfg: Config, rounds: int, out: Path, mode: str = Mode.lockstep,
                    run: str = "memory", window: int = 256,
                    log: Callable[[str], None] | None = None,
                    wait_s: float = 30.0) -> dict[str, Any]:

@@ -71,7 +71,7 @@ class CoordinatorNode:
                  log: Callable[[str], None], on_missing: str = "wait", window: int = 256,
                  wait_s: float = 60.0, idle_s: float = 30.0, repair_s: float = 15.0):
         self.cfg, self.rounds, self.mode, self.run = cfg, rounds, mode, run
-        self.realtime = mode == "realtime"
+        self.realtime = mode == wire.Mode.realtime
         self.rec, self.log, self.on_missing = rec, log, on_missing
         self.window, self.wait_s, self.idle_s, self.repair_s = window, wait_s, idle_s, repair_s
         n = self.n = cfg.n

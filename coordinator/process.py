@@ -41,7 +41,7 @@ HISTORY_EVERY = 0.02  # s between two history answers, at the least (<= 50/s)
 HEARTBEAT = 0.1  # s: the main loop wakes at least this often (the node's clock events)
 
 
-def run_coordinator(cfg: Config, rounds: int, mode: str = "lockstep", run: str = "default",
+def run_coordinator(cfg: Config, rounds: int, mode: str = wire.Mode.lockstep, run: str = "default",
                     listen: list[str] | None = None, connect: list[str] | None = None,
                     zenoh_config: Path | None = None, out: Path | None = None,
                     wait_s: float = 60.0, idle_s: float = 30.0, window: int = 256,

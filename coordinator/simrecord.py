@@ -96,7 +96,7 @@ def record(cfg: Config, rounds: int, out: Path, run: str = "default",
            progress: Callable[[int], None] | None = None,
            every: int = 2000) -> dict[str, Any]:
     """Simulate `rounds` rounds into the MCAP `out`; the summary (with "mcap")."""
-    rec = Recorder(out, cfg, rounds, "lockstep", run)
+    rec = Recorder(out, cfg, rounds, wire.Mode.lockstep.value, run)
 
     def emit(topic: str, kind: str, k: int, datas: list[bytes]) -> None:
         if len(datas) == 1:
@@ -109,7 +109,7 @@ def record(cfg: Config, rounds: int, out: Path, run: str = "default",
         team, decisions, rows = play(cfg, rounds, run, emit, progress, every)
         res = team_summary(cfg, rounds, team, time.perf_counter() - t0,
                            first_below(rows, cfg.game.x_star))
-        res.update(mode="lockstep", simulated=True, decisions=wire.tally(decisions),
+        res.update(mode=wire.Mode.lockstep.value, simulated=True, decisions=wire.tally(decisions),
                    messages=dict(rec.counts), dropped={}, mcap=str(out))
         rec.metadata(SUMMARY, {"json": json.dumps(clean(res))})
     finally:

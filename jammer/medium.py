@@ -170,7 +170,7 @@ def run_jammer(run: str = "default", connect: list[str] | None = None,
     with bus or open_bus(connect=connect, user_config=zenoh_config, wait_s=wait_s) as b:
         info = fetch(b, run, wait_s, who="jammer")
         check_absent(b, run, "jammer", "the jammer")
-        medium = Medium(info.cfg, info.rounds, run, info.mode == "realtime")
+        medium = Medium(info.cfg, info.rounds, run, info.mode == wire.Mode.realtime)
         n = medium.n
         rx = [b.publisher(wire.rx_key(run, i + 1)) for i in range(n)]
         # the recording path loses nothing (BLOCK: a full queue makes the put wait). The

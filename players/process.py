@@ -207,7 +207,7 @@ def run_player(i: int, run: str = "default", connect: list[str] | None = None,
         if not 1 <= i <= info.cfg.n:
             raise PlayerError(f"--id {i}: run {run!r} has players 1..{info.cfg.n}")
         check_absent(b, run, f"player/{i}", f"player {i}")
-        node = PlayerNode(info.cfg, info.rounds, i, run, realtime=info.mode == "realtime")
+        node = PlayerNode(info.cfg, info.rounds, i, run, realtime=info.mode == wire.Mode.realtime)
         # the recording path loses nothing: a full queue makes the put wait (BLOCK) instead of
         # dropping, on its own priority so that a wait never holds up the round's integers
         pubs = {"tx": b.publisher(wire.tx_key(run, i)),

@@ -186,7 +186,7 @@ def export(trace: Trace, out: Path, progress: Callable[[int], None] | None = Non
     trace.check()
     cfg, rounds, run = trace.config, trace.rounds, trace.run
     n, R, Delta, width = cfg.n, cfg.algo.R, cfg.Delta, cfg.width
-    lockstep = trace.mode == "lockstep"
+    lockstep = trace.mode == wire.Mode.lockstep
 
     def at(k: int) -> int:  # ns of the paper's t_k = k Delta
         return round(k * Delta * 1e9)

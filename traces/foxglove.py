@@ -132,7 +132,7 @@ class Live:
             self._early.append((handler, topic, data))
             return False
         if self._conv is None:
-            lockstep = self.view.mode == "lockstep"
+            lockstep = self.view.mode == wire.Mode.lockstep
             self.log_time = "k*Delta" if lockstep else "wall clock"
             self._conv = Convergence(cfg, keep=4 * BATCH)
             self.say(f"run {self.view.run!r} is {self.view.mode}: time stamps are "

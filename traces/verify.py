@@ -182,7 +182,7 @@ def _whole(trace: Trace, cfg: Config, progress: Callable[[int], None] | None = N
     from qnash.coordinator.simrecord import play
 
     s = trace.summary
-    if (not trace.complete or s is None or s.get("lost") or trace.mode != "lockstep"
+    if (not trace.complete or s is None or s.get("lost") or trace.mode != wire.Mode.lockstep
             or REPAIR in trace.metadata or _state_delta(trace, cfg) != cfg.Delta):
         return None
     try:
@@ -296,7 +296,7 @@ def _config(trace: Trace) -> Config:
         if meta.get(key) != value:
             raise NotVerified(f"config altered: {CONFIG} says {key} = {meta.get(key)}, its TOML "
                               f"says {value}", field=key)
-    if meta.get("mode") not in ("lockstep", "realtime"):
+    if meta.get("mode") not in wire.MODES:
         raise NotVerified(f"config altered: mode {meta.get('mode')!r}", field="mode")
     recorded, derived = trace.intervals, cfg.schedule_for(trace.rounds).intervals()
     if recorded != derived:
