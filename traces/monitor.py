@@ -13,12 +13,12 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any, Self, cast
 
-import numpy as np
 import zenoh
 from rich.table import Table
 
 from qnash import wire
 from qnash.config import Config, ConfigError, parse
+from qnash.coordinator import summary as run_summary
 from qnash.wire import BATCH
 
 
@@ -91,7 +91,7 @@ class View:
                 error_k = max(full)
                 x = [self._x[error_k][i] for i in range(1, n + 1)]
                 if self.cfg is not None:
-                    error = float(np.linalg.norm(np.array(x) - self.cfg.game.x_star))
+                    error = run_summary.error(x, self.cfg.game.x_star)
             pace = None
             if len(self._pace) >= 2 and self._pace[-1][0] > self._pace[0][0]:
                 (t0, k0), (t1, k1) = self._pace[0], self._pace[-1]

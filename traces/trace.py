@@ -54,6 +54,7 @@ from numpy.typing import NDArray
 
 from qnash import wire
 from qnash.config import MAX_CONFIG, Config, ConfigError, game_origin, parse
+from qnash.coordinator import summary as run_summary
 from qnash.errors import BAD_INPUT, QnashError
 from qnash.recording import CONFIG as CONFIG  # `as`: re-exported (readers import them here)
 from qnash.recording import DOS as DOS
@@ -1032,5 +1033,5 @@ def _final_each(datas: list[bytes], cfg: Config
         return None, None, None
     by = last[max(full)]
     x = [by[i]["x"] for i in range(1, cfg.n + 1)]
-    err = float(np.linalg.norm(np.array(x) - cfg.game.x_star))
+    err = run_summary.error(x, cfg.game.x_star)  # the bits the coordinator's summary has
     return x, by[1]["theta"], err if math.isfinite(err) else None
