@@ -744,17 +744,24 @@ class Trace:
         return 0.0 if self.start_ns is None else (cast(int, self.end_ns) - self.start_ns) / 1e9
 
     # -- the messages
-    def messages(self, kinds: Iterable[str] | None = None) -> Iterator[Msg]:
-        """Messages of these kinds (None: all) in recorded order (file order)."""
+    def messages(self, kinds: Iterable[str] | None = None,
+                 skipped: list[Damage] | None = None) -> Iterator[Msg]:
+        """Messages of these kinds (None: all) in recorded order (file order). TraceError at
+        the first record that does not read; given a list `skipped`, a Damage noted there
+        instead and reading goes on at the next record that reads (read_records), a message
+        whose channel record was lost with it named by the summary's (a finished file)."""
         kinds = None if kinds is None else set(kinds)
         chans: dict[int, tuple[str, str, int | None]] = {}
         with open(self.path, "rb") as f:
-            for r in read_records(f, strict=self.complete, known=self.known,
+            for r in read_records(f, strict=self.complete, skipped=skipped, known=self.known,
                                   data_end=self.data_end):
                 if isinstance(r, Message):
                     c = chans.get(r.channel_id)
                     if c is None:
-                        continue
+                        known = self.channels.get(r.channel_id) if skipped else None
+                        if known is None:
+                            continue
+                        c = chans[r.channel_id] = (known.topic, *topic_kind(known.topic))
                     if kinds is None or c[1] in kinds:
                         yield Msg(c[0], c[1], c[2], r.log_time, r.sequence, r.data)
                 elif isinstance(r, Channel) and r.id not in chans:
