@@ -695,7 +695,7 @@ def _main(argv: list[str] | None) -> None:
     sys.exit(rc if isinstance(rc, int) else 0)
 
 
-# Commands on recorded traces (info, replay, report, recover, monitor) live in their own
+# Commands on recorded traces (info, cat, replay, report, recover, monitor) live in their own
 # module; registered last, so that --help lists them after the run commands, as always.
 for _command in cli_trace.COMMANDS:
     app.command()(_command)

@@ -1,14 +1,16 @@
 """CLI commands that work on recorded MCAP traces. qnash.cli registers them (COMMANDS) on
 its app; this module imports qnash.cli_common, never qnash.cli.
 
-info, replay (--verify, or republish on Zenoh), report, export (for Foxglove), recover, and
-monitor (a live view
-of a running or replayed run). A bad file or flag is one line and exit code 2.
+info, cat (every message, one line each), replay (--verify, or republish on Zenoh), report,
+export (for Foxglove), recover, and monitor (a live view of a running or replayed run). A bad
+file or flag is one line and exit code 2.
 """
 
 from __future__ import annotations
 
+import os
 import signal
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, NoReturn, Optional, TypeVar
@@ -127,6 +129,53 @@ def info(file: McapArg, json: JsonOpt = False) -> None:
     print(f"  channels ({len(d['channels'])})")
     for ch in d["channels"]:
         print(f"    {ch['topic']:<{width}}  {ch['encoding']:<7}  {ch['messages']}")
+
+
+def cat(
+    file: McapArg,
+    topic: Annotated[Optional[list[str]], typer.Option(
+        "--topic", help="Only the topics this Zenoh key expression matches: * is one chunk "
+        "between slashes, ** any number of them; a topic as it is matches itself "
+        "(repeatable: the topics any of them matches). One that matches no topic is an "
+        "error naming the topics there are.", show_default=False,
+        metavar="KEYEXPR")] = None,
+    json: Annotated[bool, typer.Option(
+        "--json", help='One JSON object a line instead: {"log_time_ns", "topic", '
+        '"sequence", "data"}, bytes inside a message as hex, an infinite or NaN float as '
+        'null; stdout holds only those lines.')] = False,
+) -> None:
+    """Every message of FILE in the order recorded, one line each, decoded (like `mcap cat`
+    and `ros2 topic echo`): the seconds since the first message, the topic, and the message
+    (msgpack or JSON) as one line of JSON text. Bytes inside a message show as "<N bytes>";
+    a message that does not decode shows as !undecoded (why) and its bytes in hex.
+
+    A file cut short (no footer: its writer was killed) prints what it holds, and one line
+    on stderr says so (exit 0); a damaged part is skipped and reading goes on after it, and
+    one line says what was skipped (exit code 1).
+
+    Examples, every player's state; what each player received, as JSON:
+
+    \b
+      qnash cat run.mcap --topic 'qnash/*/coordinator/state/*'
+      qnash cat run.mcap --topic '**/rx' --json | jq -c .data"""
+    from qnash.traces.cat import CatError, note
+    from qnash.traces.cat import cat as show
+
+    trace = _trace("cat", file)
+    out = sys.stdout
+    try:
+        done = _or_fail("cat", lambda: show(trace, out.write, topic, json), file)
+        out.flush()
+    except CatError as e:
+        fail(f"qnash cat: {e}")
+    except BrokenPipeError:  # `qnash cat F | head`: the reader has what it wanted
+        os.dup2(os.open(os.devnull, os.O_WRONLY), out.fileno())  # (the exit's flush: quiet)
+        sys.exit(0)
+    said = note(trace, done)
+    if said is not None:
+        say(f"qnash cat: {said}")
+    if done.damage:
+        sys.exit(1)
 
 
 def replay(
@@ -430,4 +479,4 @@ def _serve_foxglove(connect: list[str] | None, run: str, zenoh_config: Path | No
     _find_run("monitor", run, connect, zenoh_config, serve)
 
 
-COMMANDS = (info, replay, report, export, recover, monitor)  # in this order in `qnash --help`
+COMMANDS = (info, cat, replay, report, export, recover, monitor)  # in this order in `qnash --help`

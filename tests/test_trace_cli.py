@@ -13,6 +13,8 @@ def realtime(tmp_path_factory):
 
 @pytest.mark.parametrize("cmd, words", [
     ("info", ["channels", "--json"]),
+    ("cat", ["--topic", "KEYEXPR", "--json", "mcap cat", "ros2 topic echo", "**/rx",
+             "<N bytes>", "!undecoded", "log_time_ns", "cut short", "exit code 1"]),
     ("replay", ["--verify", "--rate", "--loop", "--start-offset", "--topics", "--connect",
                 "bit for bit", "ros2 bag play"]),
     ("report", ["--out", "fig1", "fig4.csv", "report.md", "unquantized", "--format",
