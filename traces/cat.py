@@ -126,27 +126,10 @@ def _key(k: object, by: Callable[[object], object]) -> object:
 
 
 def _encoder(default: Callable[[object], object], allow_nan: bool) -> Callable[[Any], str]:
-    """json.dumps(v, default=default, allow_nan=allow_nan) made once: the C encoder that
-    json.dumps builds on each call (~3 times the cost of encoding a round's message), built
-    here once; where that private call is not as in CPython 3.11-3.13, json's own."""
-    import json.encoder as je
-
-    plain = json.JSONEncoder(default=default, allow_nan=allow_nan, check_circular=False).encode
-    make = getattr(je, "c_make_encoder", None)
-    if make is None:
-        return plain
-    try:
-        enc = make(None, default, je.encode_basestring_ascii, None, ": ", ", ", False, False,
-                   allow_nan)
-        sample = {"a": [1, -2.5, None, True, "\u00e9"], "b": b"\x01"}
-        if "".join(enc(sample, 0)) != plain(sample):
-            return plain
-    except Exception:  # noqa: BLE001 (another Python's private signature)
-        return plain
-
-    def encode(v: Any) -> str:
-        return "".join(enc(v, 0))
-    return encode
+    """json.dumps(v, default=default, allow_nan=allow_nan), its encoder made once (dumps
+    makes one on each call with these arguments: ~3 times the cost of encoding a round's
+    message)."""
+    return json.JSONEncoder(default=default, allow_nan=allow_nan, check_circular=False).encode
 
 
 _ENCODE = {False: _encoder(_short, True), True: _encoder(_hex, False)}
