@@ -320,9 +320,13 @@ def test_only_owners_declare_tokens_and_queryables(acl_router):
                                         lambda q: q.reply(str(q.key_expr), b"coord"))]
         wait_for(lambda: len(alive) == 2, 10, "the coordinator's token")
         time.sleep(0.3)
-        for asker in (obs, p2, p3):
-            assert [r.ok.payload.to_bytes() for r in asker.get(wire.key(RUN, "config"), timeout=2)
-                    if r.ok] == [b"cfg"]
+        # every reply, not one per key (the default keeps one: for player 2, its own or the
+        # coordinator's, whichever came first: CI saw its own once)
+        for asker, want in ((obs, [b"cfg"]), (p3, [b"cfg"]),
+                            (p2, [b"cfg", b"forged"])):  # its own answers it in its session
+            got = asker.get(wire.key(RUN, "config"), timeout=2,
+                            consolidation=zenoh.ConsolidationMode.NONE)
+            assert sorted(r.ok.payload.to_bytes() for r in got if r.ok) == want
         # a player's history is its own: player 3 gets it, player 2 and the observer do not
         assert [r.ok.payload.to_bytes() for r in p3.get(wire.history_key(RUN, 3), timeout=2)
                 if r.ok] == [b"coord"]
