@@ -16,6 +16,7 @@ from .graph import Graph
 from .player import Algorithm
 
 Floats = npt.NDArray[np.float64]
+STEP = 1 << 12  # rounds run between two reports of progress
 
 
 def stepper(game: Game | PythonGame, graph: Graph, algo: Algorithm) -> Callable[[Floats], Floats]:
@@ -48,8 +49,10 @@ def stepper(game: Game | PythonGame, graph: Graph, algo: Algorithm) -> Callable[
     return step
 
 
-def unquantized(game: Game | PythonGame, graph: Graph, algo: Algorithm, delivered: np.ndarray) -> np.ndarray:
-    """x(k) for k = 0 .. len(delivered): row k is the actions before round k.
+def unquantized(game: Game | PythonGame, graph: Graph, algo: Algorithm, delivered: np.ndarray,
+                progress: Callable[[int], None] | None = None) -> np.ndarray:
+    """x(k) for k = 0 .. len(delivered): row k is the actions before round k; progress(k):
+    the rounds run so far, every STEP rounds.
 
     Y[i] is player i's vector: Y[i, i] = x_i, Y[i, j] = y_ij (Y[i, N] = y_ii, separate), the
     layout of players.Players.
@@ -61,8 +64,11 @@ def unquantized(game: Game | PythonGame, graph: Graph, algo: Algorithm, delivere
     Y[:, :n][own] = game.x0
     xs = np.empty((len(delivered) + 1, n))
     xs[0] = game.x0
-    for k, ok in enumerate(delivered):
-        if ok:  # k not in H_q; under DoS u = 0 and sigma = 0: everything holds
-            Y = step(Y)
-        xs[k + 1] = Y[:, :n][own]
+    for a in range(0, len(delivered), STEP):
+        for k, ok in enumerate(delivered[a:a + STEP], a):
+            if ok:  # k not in H_q; under DoS u = 0 and sigma = 0: everything holds
+                Y = step(Y)
+            xs[k + 1] = Y[:, :n][own]
+        if progress is not None:
+            progress(min(a + STEP, len(delivered)))
     return xs

@@ -40,6 +40,11 @@ McapArg = Annotated[Path, typer.Argument(
     exists=True, dir_okay=False, show_default=False)]
 
 
+# Bars, of bytes of FILE, from where a command takes a second or so (they read ~7 MB/s,
+# ~2 MB/s and ~2 MB/s here: info of a killed writer's file, recover and report)
+INFO_BAR, RECOVER_BAR, REPORT_BAR = 5 * 10**6, 2 * 10**6, 2 * 10**6
+
+
 def _wait(wait: float | None) -> float:
     return 5.0 if wait is None else wait
 
@@ -63,11 +68,11 @@ def _find_run(cmd: str, run: str, connect: list[str] | None, zenoh_config: Path 
              "--connect ENDPOINT", 1)
 
 
-def _trace(cmd: str, path: Path) -> Trace:
+def _trace(cmd: str, path: Path, progress: Callable[[int], None] | None = None) -> Trace:
     from qnash.traces.trace import Trace, TraceError
 
     try:
-        return Trace(path)
+        return Trace(path, progress)
     except TraceError as e:
         fail(f"qnash {cmd}: {e}")
     except MemoryError:
@@ -97,9 +102,18 @@ def _or_fail(cmd: str, fn: Callable[[], T], file: Path | None = None) -> T:
 def info(file: McapArg, json: JsonOpt = False) -> None:
     """What a recording holds: config, rounds, DoS share, players, channels and message
     counts, the final error and the duration."""
+    from qnash.progress import MB, Progress
+    from qnash.traces.trace import MAGIC, magic
     from qnash.traces.trace import info as read
 
-    d = _or_fail("info", lambda: read(_trace("info", file)), file)
+    # a finished file indexes itself (no bar); a killed writer's is scanned, then read
+    torn = _or_fail("info", lambda: magic(file) != MAGIC, file)
+    size = file.stat().st_size
+    with Progress("info: scanning", size if torn else 0, min_total=INFO_BAR, unit="MB",
+                  scale=MB) as bar:
+        trace = _trace("info", file, bar.update)
+        bar.phase("info: reading", size, "MB", MB)
+        d = _or_fail("info", lambda: read(trace, bar.update), file)
     if json:
         return output.emit_json(d)
     c, dec = d["config"], d["decisions"]
@@ -252,8 +266,10 @@ def report(
     row per player, up to 8 players; else their range over the players). fig4: ||x(k) - x*||
     quantized versus unquantized (the same config and deliveries re-run with exact values),
     its data in fig4.csv."""
+    from qnash.progress import MB, Progress
     from qnash.traces.report import FORMATS, Style, report_files
     from qnash.traces.report import report as write
+    from qnash.traces.trace import MAGIC, magic
 
     if format not in FORMATS:
         fail(f"qnash report: --format {format!r}: one of {', '.join(FORMATS)}")
@@ -266,11 +282,16 @@ def report(
              "write over it, or another folder")
     created = not out.exists()
     style = Style(format, dpi, not no_title)
-    trace = _trace("report", file)
-    try:
-        res = _or_fail("report", lambda: write(trace, out, style), file)
-    except OSError as e:
-        fail(f"qnash report: --out {out}: {e.strerror}")
+    # part by part: a killed writer's file scanned, the file read (MB), its messages
+    # decoded, the unquantized run (rounds), the figures drawn
+    torn = _or_fail("report", lambda: magic(file) != MAGIC, file)
+    with Progress("report: scanning" if torn else "report: reading", file.stat().st_size,
+                  min_total=REPORT_BAR, unit="MB", scale=MB) as bar:
+        trace = _trace("report", file, bar.update)
+        try:
+            res = _or_fail("report", lambda: write(trace, out, style, bar), file)
+        except OSError as e:
+            fail(f"qnash report: --out {out}: {e.strerror}")
     if json:
         output.emit_json(res)
     else:
@@ -328,21 +349,24 @@ def recover(
     chunk it flushed: all rounds up to the last flush. A damaged chunk (a flipped byte, a
     bad length) is skipped and the rest kept; what was skipped and how many messages that
     cost is one line, and the exit code is then 1."""
+    from qnash.progress import MB, Progress
     from qnash.traces.recover import recover as rewrite
 
     if o.resolve() != file.resolve():  # (that one is recover's own to say)
         check_out("recover", o, file, force, "-o", "FILE", "the recovered copy",
                   "recovered.mcap")
-    try:
-        res = rewrite(file, o, force)
-    except OutFileError as e:  # another recover of OUT runs, or finished meanwhile
-        fail(f"qnash recover: -o {e}")
-    except ValueError as e:  # TraceError included
-        fail(f"qnash recover: {e}")
-    except OSError as e:
-        fail(f"qnash recover: -o {o}: {e.strerror}")
-    except MemoryError:
-        _too_large("recover", file)
+    with Progress("recover", file.stat().st_size, min_total=RECOVER_BAR, unit="MB",
+                  scale=MB) as bar:  # the bytes of FILE copied so far
+        try:
+            res = rewrite(file, o, force, bar.update)
+        except OutFileError as e:  # another recover of OUT runs, or finished meanwhile
+            fail(f"qnash recover: -o {e}")
+        except ValueError as e:  # TraceError included
+            fail(f"qnash recover: {e}")
+        except OSError as e:
+            fail(f"qnash recover: -o {o}: {e.strerror}")
+        except MemoryError:
+            _too_large("recover", file)
     if json:
         output.emit_json(res)
     else:

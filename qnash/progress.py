@@ -1,4 +1,5 @@
-"""Progress of long runs on stderr (rich), quiet for short ones."""
+"""Progress of long runs on stderr (rich), quiet for short ones and when stderr is no
+terminal (under `2>file`, or captured: not even the empty line rich ends a bar with there)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ import rich.progress
 from rich import filesize
 from rich.console import Console
 from rich.text import Text
+
+MB = 10**6  # scale: bytes counted, megabytes shown
 
 
 class _Rate(rich.progress.ProgressColumn):
@@ -21,20 +24,35 @@ class _Rate(rich.progress.ProgressColumn):
         return Text(f"· {speed / unit:.1f}{suffix}/s ·")
 
 
-class Progress:
-    """A bar that names its unit and rate: `33017/150000 rounds · 2.1 k/s · 0:01:00 left`."""
+class _Count(rich.progress.ProgressColumn):
+    """'3/7': done of total, rounded (MofNCompleteColumn cuts 6.99 MB down to 6)."""
 
-    def __init__(self, what: str, total: int, min_total: int = 20000, unit: str = "rounds") -> None:
-        self.enabled = total >= min_total
+    def render(self, task: rich.progress.Task) -> Text:
+        total = "?" if task.total is None else str(round(task.total))
+        return Text(f"{round(task.completed):{len(total)}d}/{total}", style="progress.download")
+
+
+class Progress:
+    """A bar that names its unit and rate: `33017/150000 rounds · 2.1 k/s · 0:01:00 left`.
+
+    Counts are given in units of 1/scale of the unit shown (scale=MB: bytes given, `12/35 MB`
+    shown). A command of several parts shows one at a time (phase), each in its own unit."""
+
+    def __init__(self, what: str, total: int, min_total: int = 20000, unit: str = "rounds",
+                 scale: int = 1) -> None:
+        console = Console(stderr=True)
+        # rich draws nothing where stderr is no (or a dumb) terminal, but ends with a newline
+        self.enabled = total >= min_total and console.is_interactive
         self._p = rich.progress.Progress(
-            rich.progress.TextColumn(f"{what}"), rich.progress.BarColumn(),
-            rich.progress.MofNCompleteColumn(), rich.progress.TextColumn(unit), _Rate(),
-            rich.progress.TimeRemainingColumn(), rich.progress.TextColumn("left"),
-            console=Console(stderr=True), transient=True, disable=not self.enabled,
+            rich.progress.TextColumn("{task.description}"), rich.progress.BarColumn(),
+            _Count(), rich.progress.TextColumn("{task.fields[unit]}"),
+            _Rate(), rich.progress.TimeRemainingColumn(), rich.progress.TextColumn("left"),
+            console=console, transient=True, disable=not self.enabled,
             # stdout is not ours to wrap: it carries --json's one object, and a process that
             # swaps it while the bar is up (qnash.bus) would get it swapped back at the end
             redirect_stdout=False)
-        self._task = self._p.add_task(what, total=total)
+        self._scale = scale
+        self._task = self._p.add_task(what, total=total / scale, unit=unit)
 
     def __enter__(self) -> Progress:
         self._p.__enter__()
@@ -44,4 +62,10 @@ class Progress:
         return self._p.__exit__(*exc)
 
     def update(self, done: int) -> None:
-        self._p.update(self._task, completed=done)
+        self._p.update(self._task, completed=done / self._scale)
+
+    def phase(self, what: str, total: int, unit: str, scale: int = 1) -> None:
+        """The bar starts again, for the next part of the work: `what`, of total (in units
+        of 1/scale of `unit`), its rate and time left measured afresh."""
+        self._scale = scale
+        self._p.reset(self._task, total=total / scale, description=what, unit=unit)

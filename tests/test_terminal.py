@@ -410,6 +410,86 @@ def test_replay_verify_shows_its_progress_at_a_terminal(tmp_path):
         assert len(text.lines) == 1 and text.lines[0].startswith("verified "), text.lines
 
 
+@pytest.fixture(scope="module")
+def long_recording(tmp_path_factory) -> tuple[Path, Path]:
+    """30,000 rounds of configs/paper.toml, simulated (7 MB: long enough for the bars of
+    report, recover and info), and a copy of its first 90 % (6 MB), as a killed writer
+    leaves it: no footer, a torn last chunk."""
+    d = tmp_path_factory.mktemp("long")
+    out, cut = d / "long.mcap", d / "cut.mcap"
+    p = run_cli("simulate", CONFIGS / "paper.toml", "--rounds", 30000, "--out", out, timeout=300)
+    assert p.returncode == 0, p.stderr
+    cut.write_bytes(out.read_bytes()[: out.stat().st_size * 9 // 10])
+    return out, cut
+
+
+# a bar's count, unit, rate (once measured) and time left: `3/7 MB · 21.4/s · 0:00:01 left`
+def _bar(unit: str, total: int | str = r"\d+") -> str:
+    return rf"\b\d+/{total} {unit} · [\d.]+( k| M)?/s · \d+:\d\d:\d\d left"
+
+
+def _erased(text: Screen) -> None:
+    left = [ln for ln in text.lines if re.search(r"\d+/\d+ (MB|messages|rounds|figures)\b", ln)]
+    assert not left, text.lines
+
+
+@pytest.mark.slow
+def test_report_shows_its_progress_at_a_terminal(long_recording, tmp_path):
+    """Part by part, each in its unit: the file read (MB), its messages decoded, the
+    unquantized re-run (rounds), the figures drawn; erased at the end, then the report's
+    lines. Where stderr is no terminal, nothing of it."""
+    src, _ = long_recording
+    rc, text = at_terminal(qnash("report", src, "--out", tmp_path / "a"), 300)
+    assert_clean(rc, text)
+    assert re.search(r"report: reading .*\b\d+/7 MB\b", text), text
+    assert re.search(r"report: decoding .*" + _bar("messages"), text), text
+    assert re.search(r"report: unquantized .*\b\d+/30000 rounds\b", text), text
+    assert re.search(r"report: drawing .*\b[0-3]/3 figures\b", text), text
+    _erased(text)
+    assert text.lines[0].startswith(f"report of {src}: 30000 rounds, "), text.lines
+    p = run_cli("report", src, "--out", tmp_path / "b")
+    assert p.returncode == 0, p.stderr
+    assert p.stderr == f"qnash report: created the folder {tmp_path / 'b'}\n", p.stderr
+
+
+@pytest.mark.slow
+def test_recover_shows_its_progress_at_a_terminal(long_recording, tmp_path):
+    """A bar of the MB of FILE copied, erased at the end, then the one line; where stderr is
+    no terminal, nothing of it (not even an empty line)."""
+    _, cut = long_recording
+    rc, text = at_terminal(qnash("recover", cut, "-o", tmp_path / "a.mcap"), 300)
+    assert_clean(rc, text)
+    assert re.search(r"recover .*" + _bar("MB", 6), text), text
+    _erased(text)
+    assert len(text.lines) == 1 and text.lines[0].startswith("recovered "), text.lines
+    p = run_cli("recover", cut, "-o", tmp_path / "b.mcap")
+    assert p.returncode == 0 and p.stderr == "", p.stderr
+    assert p.stdout.startswith("recovered "), p.stdout
+
+
+@pytest.mark.slow
+def test_info_of_a_cut_short_file_shows_its_progress_at_a_terminal(long_recording):
+    """A killed writer's file is scanned record by record, then its messages read: a bar of
+    the MB of each, erased at the end. A finished file (its summary indexes it) has none;
+    nor has a stderr that is no terminal."""
+    src, cut = long_recording
+    rc, text = at_terminal(qnash("info", cut), 120)
+    assert_clean(rc, text)
+    assert re.search(r"info: scanning .*\b\d+/6 MB\b", text), text
+    assert re.search(r"info: reading .*\b\d+/6 MB\b", text), text
+    assert re.search(_bar("MB", 6), text), text  # at a rate, in one part or the other
+    _erased(text)
+    assert text.lines[0] == f"{cut} (cut short: no summary, no footer (run `qnash recover`))", \
+        text.lines
+    rc, text = at_terminal(qnash("info", src), 120)
+    assert_clean(rc, text)
+    assert " MB" not in text and "━" not in text, text
+    assert text.lines[0] == f"{src} (complete)", text.lines
+    p = run_cli("info", cut)
+    assert p.returncode == 0 and p.stderr == "", p.stderr
+    assert p.stdout.startswith(f"{cut} (cut short"), p.stdout
+
+
 @pytest.mark.slow
 def test_report_at_a_terminal(recording, tmp_path):
     rc, text = at_terminal(qnash("report", recording, "--out", tmp_path / "rep"), 300)

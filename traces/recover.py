@@ -33,7 +33,17 @@ from qnash import wire
 from qnash.coordinator.mcapwriter import McapWriter
 from qnash.outfile import whole_file
 
-from .trace import MAGIC, Damage, TraceError, held, magic, read_records, read_summary, topic_kind
+from .trace import (
+    MAGIC,
+    Damage,
+    Tell,
+    TraceError,
+    held,
+    magic,
+    read_records,
+    read_summary,
+    topic_kind,
+)
 
 if TYPE_CHECKING:
     from mcap.summary import Summary
@@ -45,9 +55,11 @@ MetadataFn = Callable[[str, dict[str, str]], dict[str, str] | None]
 
 
 def rewrite(src: Path, dst: Path, message: MessageFn | None = None,
-            metadata: MetadataFn | None = None, force: bool = True) -> dict[str, Any]:
+            metadata: MetadataFn | None = None, force: bool = True,
+            progress: Tell | None = None) -> dict[str, Any]:
     """Copy every whole record of src into a new MCAP at dst, skipping what does not read;
-    returns what was copied, what was skipped and, in one line, what that lost (None: nothing)."""
+    returns what was copied, what was skipped and, in one line, what that lost (None: nothing).
+    progress(offset): how far into src the copy has come (read_records)."""
     finished = magic(src) == MAGIC  # one-line TraceError if src is not an MCAP at all
     out = {"messages": 0, "channels": 0, "metadata": 0, "attachments": 0, "complete": False}
     last = -1  # the last round the medium decided
@@ -88,7 +100,7 @@ def rewrite(src: Path, dst: Path, message: MessageFn | None = None,
             out["channels"] += 1
 
         for r in read_records(f, skipped=skipped, known=known,
-                              data_end=summary[1] if summary else None):
+                              data_end=summary[1] if summary else None, progress=progress):
             if len(skipped) > seen:  # what follows a skip may be its chunk's message indexes
                 seen, pending = len(skipped), len(skipped) - 1
             if isinstance(r, MessageIndex):
@@ -194,9 +206,11 @@ def describe(src: Path, res: dict[str, Any]) -> dict[str, str | None]:
     return {"lost": f"{src}: {what} ({'; '.join(parts)}), {cost}", "note": None}
 
 
-def recover(src: Path, dst: Path, force: bool = True) -> dict[str, Any]:
+def recover(src: Path, dst: Path, force: bool = True, progress: Tell | None = None
+            ) -> dict[str, Any]:
     """Everything that was flushed, as a valid file; `complete` says whether src had its
-    footer. Without force, not over a `dst` that another writer finished meanwhile."""
+    footer. Without force, not over a `dst` that another writer finished meanwhile.
+    progress(offset): how far into src the copy has come."""
     if Path(src).resolve() == Path(dst).resolve():
         raise ValueError(f"-o {dst}: would overwrite the recording being read")
-    return rewrite(src, dst, force=force)
+    return rewrite(src, dst, force=force, progress=progress)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -35,6 +35,27 @@ _STATE = re.compile(rb'^\{"id": (\d+), "k": (\d+), (?:"t": [^,]+, )?"x": ([^,]+)
                     rb'"theta": ([^,]+), "successes": [^\n]*$', re.MULTILINE)
 FIGSIZE, DPI = (8.0, 6.0), 100  # every PNG is 800 x 600 pixels
 MAX_POINTS = 20000  # per plotted line; the CSV keeps every round
+MB = 10**6
+STEP = 1 << 14  # messages decoded between two reports of progress
+
+
+class Parts(Protocol):
+    """How a report tells its progress, part by part (qnash.progress.Progress is one):
+    phase(what, total, unit, scale) as a part begins, update(done) as it goes (in units of
+    1/scale of `unit`)."""
+
+    def phase(self, what: str, total: int, unit: str, scale: int = 1) -> None: ...
+    def update(self, done: int) -> None: ...
+
+
+class _Quiet:
+    """Parts that tell no one."""
+
+    def phase(self, what: str, total: int, unit: str, scale: int = 1) -> None:
+        pass
+
+    def update(self, done: int) -> None:
+        pass
 
 
 class Series:
@@ -42,11 +63,13 @@ class Series:
 
     x[k] and theta[k] are the values before round k (x[0] = x0); held rounds are those
     with every player's state, a prefix of the run when the coordinator was killed.
+    progress: the file read (MB), its messages decoded, the unquantized run (rounds).
     """
 
-    def __init__(self, trace: Trace):
+    def __init__(self, trace: Trace, progress: Parts | None = None):
         from .export import not_an_export
 
+        self._parts = progress or _Quiet()
         not_an_export(trace)
         cfg = trace.config
         n, rounds = cfg.n, trace.rounds
@@ -59,7 +82,10 @@ class Series:
         # Q_ii, for y_ii: only in the separate reading (the N + 1-th integer of a tx)
         self.Q_self = np.zeros((rounds, n), dtype=np.int64) if cfg.width > n else None
         seen = np.zeros((rounds, n), dtype=bool)
+        size = trace.path.stat().st_size
+        self._parts.phase("report: reading", size, "MB", MB)
         if not self._read_whole(trace, x, theta, seen):
+            self._parts.phase("report: reading", size, "MB", MB)
             self._read_each(trace, x, theta, seen)
         self._cut(trace, x, theta, seen)
 
@@ -71,18 +97,29 @@ class Series:
         cfg, rounds, n = self.cfg, len(self.decisions), self.cfg.n
         if not trace.complete:
             return False
+        parts = self._parts
         try:
-            got = trace.payloads(("tx", "state", "round"))
+            got = trace.payloads(("tx", "state", "round"), parts.update)
         except TraceError:
             return False
-        parsed = []
+        parts.phase("report: decoding", sum(len(d) for d, _ in got.values()), "messages")
+        done = 0
+
+        def decoded(count: int) -> None:
+            nonlocal done
+            done += count
+            parts.update(done)
+        # each player's states: (ids, ks, xs, thetas), kept until all else has decoded
+        parsed: list[tuple[NDArray[Any], ...]] = []
         for topic, (datas, _) in got.items():
             kind, i = wire.topic_kind(topic)
             if kind == "state":
                 rows = _STATE.findall(b"\n".join(datas))
                 if len(rows) != len(datas):
                     return False
-                parsed.append(rows)
+                parsed.append(tuple(np.array(c) for c in zip(*rows)) if rows
+                              else (np.array([]),) * 4)
+                decoded(len(datas))
         try:
             for topic, (datas, _) in got.items():
                 kind, i = wire.topic_kind(topic)
@@ -92,18 +129,20 @@ class Series:
                         raise ValueError("a malformed round message")  # _read_each names it
                     got_d = decided(ks, codes, rounds)
                     self.decisions[got_d >= 0] = got_d[got_d >= 0]
+                    decoded(len(datas))
                 elif kind == "tx":
-                    for d in datas:
-                        i, k, q = wire.decode_tx(d, n, cfg.algo.R, cfg.width)
-                        if k < rounds:
-                            self.Q[k, i - 1] = q[:n]
-                            if self.Q_self is not None:
-                                self.Q_self[k, i - 1] = q[n]
+                    for a in range(0, len(datas), STEP):
+                        for d in datas[a:a + STEP]:
+                            i, k, q = wire.decode_tx(d, n, cfg.algo.R, cfg.width)
+                            if k < rounds:
+                                self.Q[k, i - 1] = q[:n]
+                                if self.Q_self is not None:
+                                    self.Q_self[k, i - 1] = q[n]
+                        decoded(min(STEP, len(datas) - a))
         except (wire.WireError, ValueError, KeyError, TypeError):
             self.decisions[:] = -1
             return False
-        for rows in parsed:
-            ids, ks, xs, thetas = (np.array(c) for c in zip(*rows)) if rows else [np.array([])] * 4
+        for ids, ks, xs, thetas in parsed:
             ids, ks = ids.astype(np.int64), ks.astype(np.int64)
             xs, thetas = xs.astype(np.float64), thetas.astype(np.float64)
             ok = (ks >= 0) & (ks < rounds) & (ids >= 1) & (ids <= n)
@@ -117,7 +156,7 @@ class Series:
                    seen: NDArray[np.bool_]) -> None:
         """Message by message: any recording, and the first malformed message named."""
         cfg, rounds, n = self.cfg, len(self.decisions), self.cfg.n
-        for m in trace.messages(("tx", "state", "round")):
+        for m in trace.messages(("tx", "state", "round"), self._parts.update):
             try:
                 if m.kind == "round":
                     k, code = wire.decode_round(m.data)
@@ -163,7 +202,8 @@ class Series:
         self.delivered = self.decisions == wire.DELIVERED
         x_star = cfg.game.x_star
         self.error = np.linalg.norm(self.x - x_star, axis=1)
-        xu = unquantized(cfg.game, cfg.graph, cfg.algo, self.delivered)
+        self._parts.phase("report: unquantized", K, "rounds")
+        xu = unquantized(cfg.game, cfg.graph, cfg.algo, self.delivered, self._parts.update)
         self.error_unquantized = np.linalg.norm(xu - x_star, axis=1)
 
 
@@ -180,19 +220,23 @@ class Style(NamedTuple):
     titles: bool = True
 
 
-def report(trace: Trace, out: Path, style: Style | None = None) -> dict[str, Any]:
-    """Write fig1, fig3, fig4 (style.format), fig4.csv and report.md into out."""
+def report(trace: Trace, out: Path, style: Style | None = None,
+           progress: Parts | None = None) -> dict[str, Any]:
+    """Write fig1, fig3, fig4 (style.format), fig4.csv and report.md into out; progress:
+    part by part (Series's, then the figures drawn)."""
     style = style or Style()
     if style.format not in FORMATS:
         raise ValueError(f"format {style.format!r}: one of {', '.join(FORMATS)}")
     out.mkdir(parents=True, exist_ok=True)
-    s = Series(trace)
+    s = Series(trace, progress)
     ext = style.format
     paths = {name: out / f for name, f in zip(("fig1", "fig3", "fig4", "fig4_csv", "report"),
                                               report_files(ext))}
-    _save(_fig1(s, style), paths["fig1"], style)
-    _save(_fig3(s, style), paths["fig3"], style)
-    _save(_fig4(s, style), paths["fig4"], style)
+    parts = progress or _Quiet()
+    parts.phase("report: drawing", 3, "figures")
+    for j, (name, draw) in enumerate((("fig1", _fig1), ("fig3", _fig3), ("fig4", _fig4))):
+        _save(draw(s, style), paths[name], style)
+        parts.update(j + 1)
     np.savetxt(paths["fig4_csv"], np.column_stack([np.arange(s.K + 1), s.t, s.error,
                                                    s.error_unquantized]),
                delimiter=",", header="k,t_s,quantized,unquantized", comments="", fmt="%.17g")

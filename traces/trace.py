@@ -101,6 +101,10 @@ MAX_RECORD = 1 << 32  # the mcap reader's own limit: a longer record is a damage
 # Where a record may start when reading resyncs after damage: an opcode and a length < 2^40.
 HEAD = re.compile(rb"[\x01-\x0f].{5}\x00\x00\x00", re.DOTALL)
 FOOTER_SIZE = 9 + 20
+# A reading tells its progress (bytes of the file read) when it has read this much more: a
+# bounded number of calls (~4 a MB), never one a message
+TELL = 1 << 18
+Tell: TypeAlias = Callable[[int], None]  # progress(the bytes of the file read so far)
 
 
 class Damage(NamedTuple):
@@ -333,7 +337,8 @@ def _crc(buf: _Buf, start: int, end: int, crc: int = 0) -> int:
 
 def read_records(f: BinaryIO, strict: bool = False, skipped: list[Damage] | None = None,
                  known: Sequence[int] = (), data_end: int | None = None,
-                 whole: list[tuple[int, int]] | None = None) -> Iterator[McapRecord]:
+                 whole: list[tuple[int, int]] | None = None, progress: Tell | None = None
+                 ) -> Iterator[McapRecord]:
     """Every record of the data section in file order, to its DataEnd (or Footer) record.
 
     Each record is read whole, a chunk's records yielded only once its CRC checks; at the
@@ -345,15 +350,18 @@ def read_records(f: BinaryIO, strict: bool = False, skipped: list[Damage] | None
     record that reads (a chunk whose CRC checks, or an offset in `known`). data_end: where
     the summary says the DataEnd record is (nothing after it is read). Given a list `whole`,
     a chunk is yielded itself (its CRC checked), not its records, and (offset, length)
-    appended there."""
+    appended there. progress(offset): how far reading has come, every TELL bytes or so."""
     name = getattr(f, "name", "the file")
     buf, release = _view(f)
     try:
         limit = len(buf) if data_end is None else min(len(buf), data_end + 13)
         if buf[:len(MAGIC)] != MAGIC:
             raise TraceError(f"{name}: not an MCAP file")
-        prev = pos = natural = len(MAGIC)  # natural: where the last record's fields ended
+        prev = pos = natural = told = len(MAGIC)  # natural: where the last record's fields ended
         while pos < limit:
+            if progress is not None and pos - told >= TELL:
+                progress(pos)
+                told = pos
             try:
                 r, inner, end, used = record(buf, pos, limit, records=whole is None)
             except _Bad as e:
@@ -502,7 +510,8 @@ def magic(path: Path) -> bytes:
 class Trace:
     """A recording: its metadata, channels and counts on opening, its messages on demand."""
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], progress: Tell | None = None) -> None:
+        """progress: of the scan of a file without a footer (bytes read), if it is one."""
         self.path = Path(path)
         tail = magic(self.path)
         self.metadata: dict[str, dict[str, str]] = {}
@@ -526,7 +535,7 @@ class Trace:
         # complete: the writer finished (footer); else it was killed and the tail is torn
         self.complete = tail == MAGIC and self._read_summary()
         if not self.complete:
-            self._scan()
+            self._scan(progress)
 
     def _read_summary(self) -> bool:
         """A finished file indexes itself: its summary section, without reading the chunks.
@@ -561,7 +570,7 @@ class Trace:
             self.start_ns, self.end_ns = st.message_start_time, st.message_end_time
         return True
 
-    def _scan(self) -> None:
+    def _scan(self, progress: Tell | None = None) -> None:
         """Everything a killed writer left, record by record (and what did not read). A chunk
         is counted off the message index records after it where they account for every byte
         of it (no object per message: 0.6 s for a 20 MB copy of the paper's recording, 9 s
@@ -600,7 +609,7 @@ class Trace:
             self._saw(got.first, got.last)
 
         with open(self.path, "rb") as f:
-            for r in read_records(f, skipped=self.damage, whole=whole):
+            for r in read_records(f, skipped=self.damage, whole=whole, progress=progress):
                 if isinstance(r, MessageIndex) and pending is not None:
                     pending[1].append(r)
                     continue
@@ -744,13 +753,15 @@ class Trace:
         return 0.0 if self.start_ns is None else (cast(int, self.end_ns) - self.start_ns) / 1e9
 
     # -- the messages
-    def messages(self, kinds: Iterable[str] | None = None) -> Iterator[Msg]:
-        """Messages of these kinds (None: all) in recorded order (file order)."""
+    def messages(self, kinds: Iterable[str] | None = None, progress: Tell | None = None
+                 ) -> Iterator[Msg]:
+        """Messages of these kinds (None: all) in recorded order (file order); progress:
+        the bytes read (read_records)."""
         kinds = None if kinds is None else set(kinds)
         chans: dict[int, tuple[str, str, int | None]] = {}
         with open(self.path, "rb") as f:
             for r in read_records(f, strict=self.complete, known=self.known,
-                                  data_end=self.data_end):
+                                  data_end=self.data_end, progress=progress):
                 if isinstance(r, Message):
                     c = chans.get(r.channel_id)
                     if c is None:
@@ -762,11 +773,13 @@ class Trace:
                 elif isinstance(r, Footer):
                     return
 
-    def payloads(self, kinds: Iterable[str]) -> dict[str, tuple[list[bytes], list[int]]]:
+    def payloads(self, kinds: Iterable[str], progress: Tell | None = None
+                 ) -> dict[str, tuple[list[bytes], list[int]]]:
         """A finished file's messages of these kinds by topic: (their data, their sequence
         numbers), each in file order, read chunk by chunk where the summary says the chunks
         are, in one loop of struct reads (no object per message). TraceError if a chunk
-        does not read (messages() then says where); for a killed writer's file, messages()."""
+        does not read (messages() then says where); for a killed writer's file, messages().
+        progress(offset): the end of the chunks read so far, every TELL bytes or so."""
         if not self.complete and not self.chunks:
             raise TraceError(f"{self.path}: damaged or not in chunks; read it message by "
                              "message")
@@ -783,10 +796,14 @@ class Trace:
         seq_of: list[list[int] | None] = [seqs.get(cid) for cid in range(top)]
         head, full = _HEAD.unpack_from, _HEAD_MESSAGE.unpack_from
         used = self._layout_used = [False] * len(self.chunks)
+        told = 0
         with open(self.path, "rb") as f:
             buf, release = _view(f)
             try:
                 for j, (at, length) in enumerate(self.chunks):
+                    if progress is not None and at - told >= TELL:
+                        progress(at)
+                        told = at
                     try:  # the chunk record read, then decompressed and checked once
                         opcode, n = _HEAD.unpack_from(buf, at)
                         if opcode != Opcode.CHUNK or 9 + n != length or at + length > len(buf):
@@ -857,18 +874,19 @@ class Trace:
         where that reads (payloads), else message by message."""
         return self._datas_of((kind,))[kind]
 
-    def _datas_of(self, kinds: tuple[str, ...]) -> dict[str, list[bytes]]:
+    def _datas_of(self, kinds: tuple[str, ...], progress: Tell | None = None
+                  ) -> dict[str, list[bytes]]:
         """_datas of several kinds in one reading of the file (each chunk decompressed and
-        checked once for all of them)."""
+        checked once for all of them); progress: the bytes read."""
         out: dict[str, list[bytes]] = {kind: [] for kind in kinds}
         if self.chunks:
             try:
-                for topic, (datas, _) in self.payloads(kinds).items():
+                for topic, (datas, _) in self.payloads(kinds, progress).items():
                     out[topic_kind(topic)[0]] += datas
                 return out
             except TraceError:
                 out = {kind: [] for kind in kinds}
-        for m in self.messages(kinds):
+        for m in self.messages(kinds, progress):
             out[m.kind].append(m.data)
         return out
 
@@ -899,8 +917,9 @@ def decided(k: NDArray[np.int64], code: NDArray[np.int64], rounds: int) -> NDArr
     return d
 
 
-def info(trace: Trace) -> dict[str, Any]:
-    """What is inside a recording: config, rounds, DoS share, players, channels, outcome."""
+def info(trace: Trace, progress: Tell | None = None) -> dict[str, Any]:
+    """What is inside a recording: config, rounds, DoS share, players, channels, outcome;
+    progress: the bytes read of the messages, when the summary does not say enough."""
     trace.check()
     cfg, table = trace.config, trace.config_table
     s = trace.summary or {}  # a finished run's summary saves reading the messages
@@ -909,7 +928,7 @@ def info(trace: Trace) -> dict[str, Any]:
     # what the summary does not say is read off the messages, in one reading of the file
     need = (() if _counts(s.get("decisions")) else ("round",)) + (() if final_known
                                                                   else ("state",))
-    datas = trace._datas_of(need) if need else {}
+    datas = trace._datas_of(need, progress) if need else {}
     if "round" not in datas:
         decisions = s["decisions"]
     else:
