@@ -54,6 +54,18 @@ def game(bad: dict, v, batch: bool) -> PythonGame:
                       "path g.py: gradient", {"base": ".", "digest": "0"})
 
 
+def gradients_once_returning(v, batch: bool) -> np.ndarray | GameError:
+    """The pseudo-gradient at Z (round K) once the game returns v (x* found before), or the
+    GameError it raised."""
+    bad = {"on": False}
+    g = game(bad, v, batch)
+    bad["on"] = True
+    try:
+        return g.gradients(IDS, Z, k=K)
+    except GameError as e:
+        return e
+
+
 def one_line(e: GameError) -> str:
     line = str(e)
     assert "\n" not in line and line.startswith(f"round {K}: "), line
@@ -63,12 +75,9 @@ def one_line(e: GameError) -> str:
 @settings(max_examples=400, deadline=None)
 @given(v=VALUES)
 def test_a_gradient_returns_a_float_or_one_line_naming_player_and_round(v):
-    bad = {"on": False}
-    g = game(bad, v, batch=False)
-    bad["on"] = True
-    try:
-        out = g.gradients(IDS, Z, k=K)
-    except GameError as e:
+    out = gradients_once_returning(v, batch=False)
+    if isinstance(out, GameError):
+        e = out
         assert not real(v), (v, str(e))
         assert "the gradient of player 3 (path g.py: gradient)" in one_line(e)
     else:
@@ -82,13 +91,9 @@ def test_a_gradient_returns_a_float_or_one_line_naming_player_and_round(v):
                    st.builds(np.array, st.lists(st.integers(-2**40, 2**40), min_size=N,
                                                 max_size=N))))
 def test_a_batch_returns_floats_or_one_line_naming_player_and_round(v):
-    bad = {"on": False}
-    g = game(bad, v, batch=True)
-    bad["on"] = True
-    try:
-        out = g.gradients(IDS, Z, k=K)
-    except GameError as e:
-        line = one_line(e)
+    out = gradients_once_returning(v, batch=True)
+    if isinstance(out, GameError):
+        line = one_line(out)
         assert "gradient_batch (path g.py: gradient)" in line or "of player " in line, line
         ok = (isinstance(v, np.ndarray) and v.shape == (N,) and v.dtype.kind in "fiu"
               and np.isfinite(v.astype(float)).all())
