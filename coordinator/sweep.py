@@ -84,19 +84,25 @@ def _split(text: str) -> list[str]:
     return [*out, cur]
 
 
+def _shown(given: str) -> str:
+    """--grid's text as a message shows it: as typed, or quoted with escapes where it holds
+    what is not printable (a newline would split the message's one line)."""
+    return given if given.isprintable() else repr(given)
+
+
 def _range(spec: str, given: str) -> list[str]:
     """START:STOP:STEP, STOP included when the steps land on it (decimal arithmetic: 0.1
     steps give 0.3, not 0.30000000000000004)."""
     try:
         start, stop, step = (Decimal(p.strip()) for p in spec.split(":"))
     except (ValueError, InvalidOperation):
-        raise SweepError(f"--grid {given}: START:STOP:STEP must be three numbers") from None
+        raise SweepError(f"--grid {_shown(given)}: START:STOP:STEP must be three numbers") from None
     if not all(d.is_finite() for d in (start, stop, step)):  # inf, nan: no count of steps
-        raise SweepError(f"--grid {given}: START:STOP:STEP must be three finite numbers")
+        raise SweepError(f"--grid {_shown(given)}: START:STOP:STEP must be three finite numbers")
     if step == 0 or (stop - start) / step < 0:
-        raise SweepError(f"--grid {given}: STEP must go from START towards STOP")
+        raise SweepError(f"--grid {_shown(given)}: STEP must go from START towards STOP")
     if (stop - start) / step >= 100_000:  # before int(): 1e-300 steps would be 301 digits
-        raise SweepError(f"--grid {given}: more than 100000 values; at most 100000")
+        raise SweepError(f"--grid {_shown(given)}: more than 100000 values; at most 100000")
     count = int((stop - start) / step) + 1
     return [str(start + i * step) for i in range(count)]
 
@@ -112,7 +118,7 @@ def parse_grid(given: str) -> Grid:
     try:
         values = tuple(parse_set(f"{key.strip()}={v.strip()}").value for v in raw)
     except ConfigError as e:  # parse_set's line names --set KEY=V: this one was --grid's
-        raise SweepError(f"--grid {given}: {str(e).removeprefix('--set ')}") from None
+        raise SweepError(f"--grid {_shown(given)}: {str(e).removeprefix('--set ')}") from None
     return Grid(key.strip(), values, given)
 
 

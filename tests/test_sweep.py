@@ -21,7 +21,7 @@ from decimal import Decimal
 from pathlib import Path
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from qnash.config import ConfigError, load, parse
@@ -220,6 +220,8 @@ GRID_TEXT = st.one_of(
 
 @settings(max_examples=500, deadline=None)
 @given(text=GRID_TEXT)
+@example(text="0=\n0")  # hypothesis found it: the text echoed with its newline, two lines
+@example(text="x=1:a\n:3")
 def test_any_grid_is_a_grid_or_one_line(text):
     """Whatever follows --grid: its values, or one line saying what is wrong (exit code 2
     at the CLI), never another exception."""
