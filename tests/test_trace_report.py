@@ -4,12 +4,15 @@ import struct
 
 import numpy as np
 import pytest
+from hypothesis import example, given
+from hypothesis import strategies as st
 
+from qnash import wire
 from qnash.config import load, parse
 from qnash.coordinator.simrecord import record
 from qnash.coordinator.simulate import simulate
 from qnash.players.unquantized import unquantized
-from qnash.traces.report import Series, Style, _fig1, _fig3, _numbers, report
+from qnash.traces.report import Series, Style, _fig1, _fig3, _numbers, report, states_of
 from qnash.traces.trace import Trace
 from tests.conftest import CONFIGS, cli_json, run_cli
 from tests.trace_recordings import recording
@@ -245,3 +248,49 @@ def test_report_pdf_png_dpi_and_the_same_files_again(simulated, tmp_path):
     report(trace, tmp_path / "png", Style("png", dpi=50))
     assert png_size(tmp_path / "png" / "fig1.png") == (400, 300)
     assert "Fig. 1" in (tmp_path / "png" / "report.md").read_text()
+
+
+# -- the states read whole (one pattern over a channel, numpy's parse) = one by one
+
+@given(st.lists(st.tuples(st.integers(1, 50), st.integers(0, 2**40),
+                          st.floats(allow_nan=True, allow_infinity=True),
+                          st.floats(allow_nan=True, allow_infinity=True),
+                          st.one_of(st.none(), st.floats(1e-9, 1e3))), max_size=20))
+@example([(1, 0, 5e-324, -0.0, 1e-3), (2, 7, float("nan"), float("inf"), None)])
+def test_states_read_whole_are_each_record_as_json_reads_it(records):
+    datas = [wire.state_json(i, k, x, theta, *[3] * 9, Delta=Delta)
+             for i, k, x, theta, Delta in records]
+    got = states_of(datas)
+    assert got is not None
+    want = [[st_["id"], st_["k"], st_["x"], st_["theta"]]
+            for st_ in map(wire.decode_state_record, datas)]
+    want_a = np.array(want, dtype=np.float64).reshape(-1, 4).T
+    for g, w in zip(got, want_a):  # bit for bit, NaN included
+        assert g.tobytes() == w.tobytes()
+
+
+@pytest.mark.parametrize("bad", [b'{"id": 1, "k": 2, "x": oops, "theta": 1.0, "successes": 0}',
+                                 b'{"id": 1, "k": 2, "theta": 1.0, "x": 1.0, "successes": 0}',
+                                 b'{"id": 1, "k": -2, "x": 1.0, "theta": 1.0, "successes": 0}',
+                                 b'not json'])
+def test_a_state_not_of_the_pattern_sends_the_reading_one_by_one(bad):
+    good = wire.state_json(1, 0, 1.5, 2.5, *[0] * 9, Delta=None)
+    assert states_of([good]) is not None
+    assert states_of([good, bad]) is None
+
+
+def test_a_finished_file_read_whole_gives_what_reading_each_message_gives(simulated):
+    whole = Series(Trace(simulated[0]))
+    each = Series(Trace(simulated[0]))
+    trace = Trace(simulated[0])
+    n, rounds = trace.config.n, trace.rounds
+    x = np.full((rounds + 1, n), np.nan)
+    theta = np.full(rounds + 1, np.nan)
+    seen = np.zeros((rounds, n), dtype=bool)
+    assert whole._read_whole(trace, x.copy(), theta.copy(), seen.copy())  # the fast path ran
+    each.decisions[:], each.Q[:] = -1, 0
+    x[0], theta[0] = trace.config.game.x0, trace.config.algo.theta0
+    each._read_each(trace, x, theta, seen)
+    assert seen.all()
+    assert np.array_equal(x, whole.x) and np.array_equal(theta, whole.theta)
+    assert np.array_equal(each.decisions, whole.decisions) and np.array_equal(each.Q, whole.Q)

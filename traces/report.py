@@ -10,6 +10,7 @@ fig4.csv holds the data of Fig. 4, one row per k.
 from __future__ import annotations
 
 import re
+import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
@@ -38,6 +39,23 @@ MAX_POINTS = 20000  # per plotted line; the CSV keeps every round
 MB = 10**6
 STEP = 1 << 14  # messages decoded between two reports of progress
 
+
+
+def states_of(datas: list[bytes]) -> tuple[NDArray[np.float64], ...] | None:
+    """Recorded states' (id, k, x, theta) columns, each value as decode_state_record reads
+    it; None when one record is not of that pattern (then read them one by one). Each
+    record's four values are made a line of text by the pattern and parsed by numpy in C
+    (correctly rounded, as float()): ~2x faster than the pattern's tuples made arrays."""
+    text, count = _STATE.subn(rb"\1 \2 \3 \4", b"\n".join(datas))
+    try:  # a value it cannot parse: ValueError, or (numpy 1) a short array
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            values = np.fromstring(text, sep=" ") if count else np.zeros(0)
+    except ValueError:
+        return None
+    if count != len(datas) or values.size != 4 * count:
+        return None
+    return tuple(values.reshape(-1, 4).T)
 
 class Parts(Protocol):
     """How a report tells its progress, part by part (qnash.progress.Progress is one):
@@ -114,11 +132,10 @@ class Series:
         for topic, (datas, _) in got.items():
             kind, i = wire.topic_kind(topic)
             if kind == "state":
-                rows = _STATE.findall(b"\n".join(datas))
-                if len(rows) != len(datas):
+                got_states = states_of(datas)
+                if got_states is None:
                     return False
-                parsed.append(tuple(np.array(c) for c in zip(*rows)) if rows
-                              else (np.array([]),) * 4)
+                parsed.append(got_states)
                 decoded(len(datas))
         try:
             for topic, (datas, _) in got.items():
