@@ -6,7 +6,10 @@ L: iterating the same file's messages with the `mcap` package's reader alone (ab
 times on a shared machine are noise; ratios measured back to back are not). The goals
 (issue 21) are printed beside each ratio.
 
-    python bench/record.py [--config configs/paper.toml] [--rounds K] [--skip-up]
+    python bench/record.py [--config configs/paper.toml] [--rounds K] [--skip-up] [--linearity]
+
+--linearity runs it all twice, at K/10 rounds and at K, and prints each command's ratio
+(goal: a run 10x longer costs at most 11x; fixed costs such as startup make it less).
 """
 
 from __future__ import annotations
@@ -54,15 +57,36 @@ def main() -> None:
     ap.add_argument("--config", default="configs/paper.toml")
     ap.add_argument("--rounds", type=int, default=None, help="default: the config's")
     ap.add_argument("--skip-up", action="store_true", help="leave out `qnash up` (the slowest)")
+    ap.add_argument("--linearity", action="store_true",
+                    help="also at a tenth of the rounds, and each command's ratio")
     a = ap.parse_args()
-    rounds = ["--rounds", str(a.rounds)] if a.rounds else []
     print(f"# {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
-          f"load average {os.getloadavg()[0]:.1f}; {a.config} {' '.join(rounds)}")
+          f"load average {os.getloadavg()[0]:.1f}; {a.config} "
+          f"{f'--rounds {a.rounds}' if a.rounds else ''}")
+    if not a.linearity:
+        table(a.config, a.rounds, a.skip_up)
+        return
+    sys.path.insert(0, str(ROOT))
+    from qnash.config import load
+    rounds = a.rounds or load(Path(a.config)).rounds
+    short = table(a.config, rounds // 10, a.skip_up)
+    full = table(a.config, rounds, a.skip_up)
+    print(f"\nlinearity: {rounds:,} rounds against {rounds // 10:,} (goal <= 11)")
+    for name, t in full.items():
+        if name in short and short[name] > 0:
+            r = t / short[name]
+            print(f"{name:28} {short[name]:8.2f} {t:8.2f} {r:7.2f}  {'met' if r <= 11 else 'NOT met'}")
+
+
+def table(config: str, rounds_k: int | None, skip_up: bool) -> dict[str, float]:
+    """Every command's wall time on one recording of `rounds_k` rounds, printed against L;
+    returned by name."""
+    rounds = ["--rounds", str(rounds_k)] if rounds_k else []
     d = Path(tempfile.mkdtemp(prefix="qnash-bench-"))
     try:
         rec = d / "sim.mcap"
-        t_sim, _ = timed([*QNASH, "simulate", a.config, *rounds, "--json"])
-        t_out, out = timed([*QNASH, "simulate", a.config, *rounds, "--out", str(rec), "--json"])
+        t_sim, _ = timed([*QNASH, "simulate", config, *rounds, "--json"])
+        t_out, out = timed([*QNASH, "simulate", config, *rounds, "--out", str(rec), "--json"])
         messages = sum(json.loads(out)["messages"].values())
         size = rec.stat().st_size
         t_L, n = timed([sys.executable, "-c", READ_ALL, str(rec)])
@@ -72,9 +96,9 @@ def main() -> None:
               f"messages/s)")
         rows: list[tuple[str, float]] = [("simulate", t_sim), ("simulate --out", t_out),
                                          ("simulate --out - simulate", t_out - t_sim)]
-        if not a.skip_up:
+        if not skip_up:
             up = d / "up.mcap"
-            t_up, out = timed([*QNASH, "up", a.config, *rounds, "--lockstep", "--out", str(up),
+            t_up, out = timed([*QNASH, "up", config, *rounds, "--lockstep", "--out", str(up),
                                "--json"])
             s = json.loads(out)
             coord = s.get("cpu_s", {}).get("coordinator")
@@ -101,8 +125,10 @@ def main() -> None:
             if name.startswith("info"):
                 mark = f"<= 1 s  {'met' if t <= 1 else 'NOT met'}"
             print(f"{name:28} {t:8.2f} {t / t_L:7.3f}  {mark}")
+        return dict(rows)
     finally:
         shutil.rmtree(d, ignore_errors=True)
+
 
 
 if __name__ == "__main__":
