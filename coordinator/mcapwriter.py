@@ -205,6 +205,57 @@ class McapWriter:
         if c.size > self._chunk_size:
             self.flush()
 
+    def add_many(self, channel_ids: Sequence[int] | NDArray[np.int64],
+                 log_times: Sequence[int] | NDArray[np.int64], datas: Sequence[bytes],
+                 sequences: Sequence[int] | NDArray[np.int64]) -> None:
+        """add_message(channel_ids[j], log_times[j], datas[j], sequences[j]) for each j in
+        order, to the same bytes (each chunk ends at the same message), a chunk's headers
+        and index packed by numpy at once: ~0.3 us a message against ~2.5."""
+        n = len(datas)
+        if not n == len(channel_ids) == len(log_times) == len(sequences):
+            raise ValueError("add_many: channel ids, log times, datas and sequences differ in count")
+        if n == 0:
+            return
+        ch = np.asarray(channel_ids, dtype=np.int64)
+        t = np.asarray(log_times, dtype=np.uint64)
+        seq = np.asarray(sequences, dtype=np.int64)
+        if seq.min() < 0 or seq.max() >= 1 << 32 or ch.min() < 0 or ch.max() >= 1 << 16:
+            raise ValueError("add_many: a sequence number past 32 bits or a channel id past 16")
+        lengths = np.fromiter(map(len, datas), dtype=np.int64, count=n)
+        ends = np.cumsum(lengths + 31)  # of each record, from the first one's start
+        a = 0
+        while a < n:
+            c = self._chunk
+            before = int(ends[a - 1]) if a else 0
+            # the message that takes the chunk past its size ends it (add_message's flush)
+            # (at once when schema or channel records took it past already)
+            b = int(np.searchsorted(ends, self._chunk_size - c.size + before, side="right"))
+            b = min(max(b, a) + 1, n)
+            rows = slice(a, b)
+            head = np.empty(b - a, dtype=_HEAD_DTYPE)
+            head["opcode"], head["length"] = Opcode.MESSAGE, lengths[rows] + _MESSAGE_FIELDS
+            head["channel"], head["sequence"] = ch[rows], seq[rows]
+            head["log_time"] = head["publish_time"] = t[rows]
+            heads = head.tobytes()
+            records: list[bytes] = [b""] * (2 * (b - a))
+            records[0::2] = [heads[j:j + 31] for j in range(0, 31 * (b - a), 31)]
+            records[1::2] = datas[a:b]
+            offsets = (ends[rows] - (lengths[rows] + 31) - before + c.size).astype(np.uint64)
+            chans, first = np.unique(ch[rows], return_index=True)
+            for cid in chans[np.argsort(first)].tolist():
+                mine = ch[rows] == cid
+                pair = np.column_stack((t[rows][mine], offsets[mine])).ravel()
+                c.index.setdefault(cid, []).append(pair)
+                self.counts[cid] = self.counts.get(cid, 0) + int(mine.sum())
+            c.records += b"".join(records)
+            c.size += int(ends[b - 1]) - before
+            lo, hi = int(t[rows].min()), int(t[rows].max())
+            c.start, c.end = (min(c.start, lo), max(c.end, hi)) if c.messages else (lo, hi)
+            c.messages += b - a
+            if c.size > self._chunk_size:
+                self.flush()
+            a = b
+
     # -- the chunk, written
     def flush(self) -> None:
         """Writes the open chunk (if it holds a message) and its message indexes, and flushes

@@ -335,21 +335,20 @@ def round_span(data: bytes) -> tuple[int, int, int]:
 _ROUND_FORMS = ((None, 1, 1, 3), (0xCC, 1, 2, 4), (0xCD, 2, 2, 5), (0xCE, 4, 2, 7))
 
 
-def decode_rounds(datas: Sequence[bytes]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """(k, decision) of each round message, as decode_round gives them, -1 in both where
-    it raises (or k is past int64, no round of any run): the recorder's canonical [k, decision] read in a few array operations (0.1 s
-    for 150,000 messages, 0.9 s one by one), anything else one by one."""
+def _pairs(datas: Sequence[bytes]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """(k, b) of each message that is msgpack's canonical [k, one byte b] (k a positive
+    fixint or uint8/16/32, b a positive fixint or nil, 0xC0), -1 in both for any other: a
+    few array operations for all (0.1 s for 150,000 messages, 0.9 s one by one)."""
     m = len(datas)
     k = np.full(m, -1, dtype=np.int64)
-    decision = np.full(m, -1, dtype=np.int64)
+    last = np.full(m, -1, dtype=np.int64)
     if not m:
-        return k, decision
+        return k, last
     lengths = np.fromiter(map(len, datas), dtype=np.int64, count=m)
     start = np.concatenate(([0], np.cumsum(lengths)[:-1]))
     u8 = np.frombuffer(b"".join(datas) + bytes(8), dtype=np.uint8)  # padded: reads stay in
     first = np.where(lengths >= 3, u8[start], 0)
     second = u8[start + 1].astype(np.int64)
-    done = np.zeros(m, dtype=bool)
     for marker, width, at, size in _ROUND_FORMS:
         form = (first == 0x92) & (lengths == size)
         form &= second <= 0x7F if marker is None else second == marker
@@ -360,10 +359,19 @@ def decode_rounds(datas: Sequence[bytes]) -> tuple[NDArray[np.int64], NDArray[np
             ks = np.zeros(len(rows), dtype=np.int64)
             for b in range(width):  # big-endian
                 ks = ks * 256 + u8[start[rows] + at + b]
-        ds = u8[start[rows] + at + width].astype(np.int64)
-        fine = np.isin(ds, list(DECISIONS))
-        k[rows[fine]], decision[rows[fine]] = ks[fine], ds[fine]
-        done[rows[fine]] = True
+        bs = u8[start[rows] + at + width].astype(np.int64)
+        fine = (bs <= 0x7F) | (bs == 0xC0)
+        k[rows[fine]], last[rows[fine]] = ks[fine], bs[fine]
+    return k, last
+
+
+def decode_rounds(datas: Sequence[bytes]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """(k, decision) of each round message, as decode_round gives them, -1 in both where
+    it raises (or k is past int64, no round of any run): the recorder's canonical [k,
+    decision] read in array operations (_pairs), anything else one by one."""
+    k, decision = _pairs(datas)
+    done = np.isin(decision, list(DECISIONS))
+    k[~done], decision[~done] = -1, -1
     for j in np.flatnonzero(~done).tolist():
         try:
             kj, dj = decode_round(datas[j])
@@ -372,6 +380,13 @@ def decode_rounds(datas: Sequence[bytes]) -> tuple[NDArray[np.int64], NDArray[np
         if kj < 2**63:  # past int64: no round of any run (left -1)
             k[j], decision[j] = kj, dj
     return k, decision
+
+
+def empty_rx_rounds(datas: Sequence[bytes]) -> NDArray[np.int64]:
+    """k of each rx message that is the canonical [k, nil] (round k delivered nothing: as
+    decode_rx reads it, (k, None)), -1 for any other (decode_rx it)."""
+    k, last = _pairs(datas)
+    return np.where(last == 0xC0, k, -1)
 
 
 def decode_bundle(data: bytes, n: int) -> tuple[int, int, list[bytes | None], list[bytes], int]:

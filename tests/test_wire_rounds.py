@@ -45,3 +45,28 @@ def test_decode_rounds_of_a_recording_is_decode_round_on_each():
     k, d = wire.decode_rounds(datas)
     assert k.tolist() == list(range(70_000)) and d.tolist() == [k % 3 for k in range(70_000)]
     assert np.array_equal(k[:5], [0, 1, 2, 3, 4])
+
+
+RX = st.one_of(
+    st.builds(lambda k: wire.rx(k, None), st.integers(0, 2**32 - 1)),  # as recorded: jammed
+    st.builds(lambda k, c: wire.rx(k, None, c), st.integers(0, 300), st.integers(2, 5)),
+    st.builds(lambda k, q: wire.rx(k, [[2, q]]), st.integers(0, 300),
+              st.lists(st.integers(-3, 3), min_size=2, max_size=2)),
+    ROUND,
+)
+
+
+@settings(max_examples=400, deadline=None)
+@given(datas=st.lists(RX, max_size=30))
+def test_empty_rx_rounds_are_what_decode_rx_reads_as_nothing_delivered(datas):
+    ks = wire.empty_rx_rounds(datas).tolist()
+    for data, k in zip(datas, ks):
+        try:
+            got = wire.decode_rx(data, 2, 3)
+        except wire.WireError:
+            got = None
+        if k >= 0:  # read in arrays: exactly decode_rx's (k, None)
+            assert got == (k, None)
+        elif got is not None and got[1] is None and len(msgpack.unpackb(data)) == 2:
+            # left to decode_rx: not the canonical form, or k past 32 bits
+            assert data != wire.rx(got[0], None) or got[0] >= 2**32

@@ -20,9 +20,14 @@ from __future__ import annotations
 import heapq
 import json
 import math
+import re
 from collections.abc import Callable
+from itertools import chain
 from pathlib import Path
 from typing import Any, BinaryIO, cast
+
+import numpy as np
+from numpy.typing import NDArray
 
 from qnash import wire
 from qnash.config import Config
@@ -146,13 +151,7 @@ class _Out:
         self.reach, self.top, self.seq, self.written = reach_ns, 0, 0, 0
 
     def add(self, topic: str, kind: str, t_ns: int, obj: dict[str, Any] | bytes) -> None:
-        ch = self.channels.get(topic)
-        if ch is None:
-            sid = self.schema.get(kind)
-            if sid is None:
-                sid = self.schema[kind] = self.w.register_schema(
-                    f"qnash.{kind}", "jsonschema", json.dumps(SCHEMAS[kind]).encode())
-            ch = self.channels[topic] = self.w.register_channel(topic, "json", sid)
+        ch = self.channel(topic, kind)
         data = obj if isinstance(obj, bytes) else json.dumps(obj, allow_nan=False).encode()
         self.seq += 1
         heapq.heappush(self.heap, (t_ns, self.seq, ch, data))
@@ -163,6 +162,17 @@ class _Out:
     def _write(self, t: int, seq: int, ch: int, data: bytes) -> None:
         self.w.add_message(ch, t, data, seq)
         self.written += 1
+
+    def channel(self, topic: str, kind: str) -> int:
+        """The channel of topic, made (and its kind's schema) on first use."""
+        ch = self.channels.get(topic)
+        if ch is None:
+            sid = self.schema.get(kind)
+            if sid is None:
+                sid = self.schema[kind] = self.w.register_schema(
+                    f"qnash.{kind}", "jsonschema", json.dumps(SCHEMAS[kind]).encode())
+            ch = self.channels[topic] = self.w.register_channel(topic, "json", sid)
+        return ch
 
     def finish(self) -> None:
         while self.heap:
@@ -179,11 +189,47 @@ def not_an_export(trace: Trace) -> None:
 
 
 def export(trace: Trace, out: Path, progress: Callable[[int], None] | None = None,
-           force: bool = True) -> dict[str, Any]:
+           force: bool = True, whole: bool = True) -> dict[str, Any]:
     """Write the Foxglove view of `trace` into `out`: {"messages", "channels", "time", ...};
-    without force, not over an `out` that another writer finished meanwhile."""
+    without force, not over an `out` that another writer finished meanwhile. whole: a
+    finished lockstep recording made a part at a time in arrays (_Whole), the same messages
+    as message by message (False: message by message always, what the tests compare)."""
     not_an_export(trace)
     trace.check()
+    Delta = trace.config.Delta
+    lockstep = trace.mode == wire.Mode.lockstep
+    reach = round(WINDOW * Delta * 1e9) if lockstep else WINDOW * 10**9
+    skipped = 0
+    with whole_file(out, force) as f:  # an error or Ctrl-C midway leaves no half export
+        o = _start(f, trace, reach)
+        done = whole and lockstep and _Whole(trace, o).run(progress)
+        if whole and lockstep and not done:  # made again message by message, from the start
+            f.seek(0)
+            f.truncate()
+            o = _start(f, trace, reach)
+        if not done:
+            skipped = _each(trace, o, progress)
+        o.finish()
+    return {"file": str(out), "source": str(trace.path), "messages": o.written,
+            "channels": len(o.channels), "mode": trace.mode, "skipped": skipped,
+            "log_time": "k*Delta" if lockstep else "recorded wall clock"}
+
+
+def _start(f: BinaryIO, trace: Trace, reach: int) -> _Out:
+    """The export's writer, the recording's metadata and the export's own written."""
+    o = _Out(f, reach)
+    lockstep = trace.mode == wire.Mode.lockstep
+    for name, meta in sorted(trace.metadata.items()):
+        o.w.add_metadata(name, meta)
+    o.w.add_metadata(FOXGLOVE, {
+        "source": trace.path.name, "mode": trace.mode, "Delta": repr(trace.config.Delta),
+        "log_time": "k*Delta" if lockstep else "recorded wall clock",
+        "state_t": "(k+1)*Delta", "convergence_t": "k*Delta"})
+    return o
+
+
+def _each(trace: Trace, o: _Out, progress: Callable[[int], None] | None) -> int:
+    """The export message by message (any recording): the messages skipped (not qnash's)."""
     cfg, rounds, run = trace.config, trace.rounds, trace.run
     n, R, Delta, width = cfg.n, cfg.algo.R, cfg.Delta, cfg.width
     lockstep = trace.mode == wire.Mode.lockstep
@@ -193,56 +239,333 @@ def export(trace: Trace, out: Path, progress: Callable[[int], None] | None = Non
 
     conv = Convergence(cfg)
     conv_key, dos_key = wire.key(run, "convergence"), wire.key(run, "dos")
-
     last_ns = 0  # the time of the latest message before this one (for drops and the stop)
     done = told = skipped = 0
-    with whole_file(out, force) as f:  # an error or Ctrl-C midway leaves no half export
-        o = _Out(f, at(WINDOW) if lockstep else WINDOW * 10**9)
-        for name, meta in sorted(trace.metadata.items()):
-            o.w.add_metadata(name, meta)
-        o.w.add_metadata(FOXGLOVE, {
-            "source": trace.path.name, "mode": trace.mode, "Delta": repr(Delta),
-            "log_time": "k*Delta" if lockstep else "recorded wall clock",
-            "state_t": "(k+1)*Delta", "convergence_t": "k*Delta"})
-        first = True
-        for m in trace.messages():
+    first = True
+    for m in trace.messages():
+        try:
+            k, obj, st = _convert(m, n, R, Delta, width)
+        except _Foreign:
+            skipped += 1
+            continue
+        except (wire.WireError, ValueError, KeyError, TypeError) as e:
+            raise TraceError(f"{trace.path}: {m.topic} message #{m.sequence} is malformed "
+                             f"({e}); `qnash replay --verify` says more") from None
+        if not lockstep:
+            t_ns = m.log_time
+        elif k is None or k < 0:
+            t_ns = last_ns if k is None else at(rounds)  # drops, or the stop tick
+        else:
+            t_ns = at(k + 1) if m.kind == "state" else at(k)
+        last_ns = max(last_ns, t_ns)
+        o.add(m.topic, m.kind, t_ns, obj)
+        if first:
+            first = False
+            o.add(conv_key, "convergence", 0 if lockstep else m.log_time, conv.initial())
+        if m.kind == "round":
+            row_of = cast("dict[str, Any]", obj)  # a round's is round_row's dict (_convert)
+            o.add(dos_key, "dos", t_ns, dos_row(row_of["k"], row_of["decision"], Delta))
+            done = max(done, row_of["k"] + 1)
+            if progress is not None and done - told >= 2000:
+                progress(done)
+                told = done
+        elif m.kind == "state":
             try:
-                k, obj, st = _convert(m, n, R, Delta, width)
-            except _Foreign:
-                skipped += 1
-                continue
-            except (wire.WireError, ValueError, KeyError, TypeError) as e:
-                raise TraceError(f"{trace.path}: {m.topic} message #{m.sequence} is malformed "
-                                 f"({e}); `qnash replay --verify` says more") from None
-            if not lockstep:
-                t_ns = m.log_time
-            elif k is None or k < 0:
-                t_ns = last_ns if k is None else at(rounds)  # drops, or the stop tick
-            else:
-                t_ns = at(k + 1) if m.kind == "state" else at(k)
-            last_ns = max(last_ns, t_ns)
-            o.add(m.topic, m.kind, t_ns, obj)
-            if first:
-                first = False
-                o.add(conv_key, "convergence", 0 if lockstep else m.log_time, conv.initial())
-            if m.kind == "round":
-                row_of = cast("dict[str, Any]", obj)  # a round's is round_row's dict (_convert)
-                o.add(dos_key, "dos", t_ns, dos_row(row_of["k"], row_of["decision"], Delta))
-                done = max(done, row_of["k"] + 1)
-                if progress is not None and done - told >= 2000:
-                    progress(done)
-                    told = done
-            elif m.kind == "state":
-                try:
-                    row = conv.add(cast("dict[str, Any]", st))  # a state's, parsed (_convert)
-                except ValueError as e:
-                    raise TraceError(f"{trace.path}: {e}") from None
-                if row is not None:
-                    o.add(conv_key, "convergence", t_ns, row)
-        o.finish()
-    return {"file": str(out), "source": str(trace.path), "messages": o.written,
-            "channels": len(o.channels), "mode": trace.mode, "skipped": skipped,
-            "log_time": "k*Delta" if lockstep else "recorded wall clock"}
+                row = conv.add(cast("dict[str, Any]", st))  # a state's, parsed (_convert)
+            except ValueError as e:
+                raise TraceError(f"{trace.path}: {e}") from None
+            if row is not None:
+                o.add(conv_key, "convergence", t_ns, row)
+    return skipped
+
+
+# -- a finished lockstep recording, in arrays: the same messages as _each's (the same
+# topics, log times, sequence numbers and bytes, in the same order), ~4x faster, a part of
+# the file at a time; anything else (real time, a damaged file, a message not as the
+# recorder writes it) goes message by message
+
+PART = 1 << 20  # bytes of (compressed) chunks read at a time: what the arrays hold
+_F = rb"-?\d+(?:\.\d+(?:[eE][-+]?\d+)?|[eE][-+]?\d+)"  # a JSON number json.loads makes a float
+_I = rb"(-?\d{1,19})"  # an integer (int64's, e.g. the empty range's [max, min])
+_STATE_ROW = re.compile(
+    rb'^\{"id": (\d{1,9}), "k": (\d{1,15}), "t": (?:' + _F + rb'|NaN|-?Infinity), "x": (' + _F
+    + rb'), "theta": (' + _F + rb'), "successes": -?\d+, "max_abs_q_x": -?\d+, '
+    rb'"max_abs_q_y": -?\d+, "saturations": -?\d+, "q_x_min": ' + _I + rb', "q_x_max": ' + _I
+    + rb', "q_y_min": ' + _I + rb', "q_y_max": ' + _I + rb', "saturations_delivered": -?\d+\}$',
+    re.MULTILINE)
+_NAME = {c: json.dumps(name) for c, name in wire.DECISIONS.items()}
+_I64 = NDArray[np.int64]
+
+
+class _Items:
+    """A part's messages as _each adds them: the place of the message each comes from, then
+    0 for that message, 1 for the first one's row of x(0), 2 for a row made of it; topic,
+    log time, bytes."""
+
+    def __init__(self) -> None:
+        self.place: list[_I64] = []
+        self.sub: list[_I64] = []
+        self.topic: list[_I64] = []
+        self.t: list[_I64] = []
+        self.datas: list[bytes] = []
+        self.topics: list[tuple[str, str]] = []
+
+    def add(self, topic: str, kind: str, place: _I64, sub: int, t: _I64,
+            datas: list[bytes]) -> None:
+        if (topic, kind) not in self.topics:
+            self.topics.append((topic, kind))
+        n = len(datas)
+        self.place.append(place)
+        self.sub.append(np.full(n, sub, dtype=np.int64))
+        self.topic.append(np.full(n, self.topics.index((topic, kind)), dtype=np.int64))
+        self.t.append(t)
+        self.datas += datas
+
+
+class _Whole:
+    """export's messages of a finished lockstep recording made channel by channel, a part
+    of the file (PART bytes of chunks) at a time; what crosses parts is carried: the states
+    of rounds not yet complete, the ranges of Q so far, the latest log time, the messages
+    not yet final (within `reach` of the latest)."""
+
+    def __init__(self, trace: Trace, o: _Out) -> None:
+        self.trace, self.o, self.cfg = trace, o, trace.config
+        self.rounds = trace.rounds
+        self.conv_key = wire.key(trace.run, "convergence")
+        self.dos_key = wire.key(trace.run, "dos")
+        n = self.cfg.n
+        self.pending = (np.zeros(0, dtype=np.int64), np.zeros((0, 8)))  # (places, state rows)
+        self.complete = np.zeros(self.rounds, dtype=bool)  # rounds whose row is made
+        self.qr = [0, 0, 0, 0]  # q_x_min, q_x_max, q_y_min, q_y_max so far
+        self.added = 0  # messages added so far (the next one's sequence number - 1)
+        self.top = 0  # the latest log time added
+        self.latest = 0  # the latest log time of a recorded message (a drops message's)
+        self.first = True
+        self.rounds_done = 0
+        self.x_star = [float(v) for v in self.cfg.game.x_star]
+        self.stars = ", ".join(map(repr, self.x_star))
+        # not yet written: log time, sequence, channel id, bytes
+        self.wait: tuple[_I64, _I64, _I64, list[bytes]] = (
+            np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64),
+            np.zeros(0, dtype=np.int64), [])
+        assert n >= 1
+
+    def at(self, ks: _I64) -> _I64:  # round(k Delta 1e9), halves to even as round()
+        return np.rint(ks.astype(np.float64) * self.cfg.Delta * 1e9).astype(np.int64)
+
+    def run(self, progress: Callable[[int], None] | None) -> bool:
+        """Every part written; False where _each must make the export (nothing of this one
+        is to be kept then)."""
+        t = self.trace
+        if not t.complete or any(wire.topic_kind(c.topic)[0] == "" for c in t.channels.values()):
+            return False  # _each counts a foreign channel's messages as skipped
+        starts = [at for at, _ in t.chunks]
+        if not starts or starts != sorted(starts):
+            return False  # parts in file order: places ascend part after part
+        a = 0
+        while a < len(t.chunks):
+            b, size = a, 0
+            while b < len(t.chunks) and size < PART:
+                size += t.chunks[b][1]
+                b += 1
+            places: dict[str, list[_I64]] = {}
+            try:
+                got = t.payloads(wire.KINDS, places=places, chunks=range(a, b))
+            except TraceError:
+                return False
+            if not self._part(got, places):
+                return False
+            if progress is not None:
+                progress(min(self.rounds_done, self.rounds))
+            a = b
+        self._write(final=True)
+        return True
+
+    def _part(self, got: dict[str, tuple[list[bytes], list[int]]],
+              places: dict[str, list[_I64]]) -> bool:
+        cfg = self.cfg
+        n, R, Delta, width = cfg.n, cfg.algo.R, cfg.Delta, cfg.width
+        items = _Items()
+        states: list[tuple[_I64, NDArray[np.float64]]] = [self.pending]
+        try:
+            for topic, (datas, _) in got.items():
+                kind = wire.topic_kind(topic)[0]
+                place = np.concatenate(places[topic])
+                if kind == "round":
+                    ks_a, codes_a = wire.decode_rounds(datas)
+                    if (ks_a < 0).any():
+                        return False
+                    ks, codes, ts = ks_a.tolist(), codes_a.tolist(), (ks_a * Delta).tolist()
+                    self.rounds_done = max(self.rounds_done, int(ks_a.max()) + 1)
+                    items.add(topic, kind, place, 0, self.at(ks_a), [
+                        f'{{"k": {k}, "t": {t!r}, "decision": {c}, "name": {_NAME[c]}}}'.encode()
+                        for k, t, c in zip(ks, ts, codes)])
+                    items.add(self.dos_key, "dos", place, 2, self.at(ks_a), [
+                        f'{{"k": {k}, "t": {t!r}, "dos": {int(c == wire.JAMMED)}, '
+                        f'"decision": {c}}}'.encode() for k, t, c in zip(ks, ts, codes)])
+                elif kind == "state":
+                    found = _STATE_ROW.findall(b"\n".join(datas))  # tuples made in C
+                    if len(found) != len(datas):
+                        return False
+                    rows = np.fromstring(b" ".join(chain.from_iterable(found)),
+                                         sep=" ").reshape(-1, 8)
+                    states.append((place, rows))
+                    items.add(topic, kind, place, 0, self.at(rows[:, 1].astype(np.int64) + 1),
+                              datas)
+                elif kind in ("tx", "rx", "tick"):
+                    out, kl = [], []
+                    # the rounds that delivered nothing (DoS) in arrays; any other one by one
+                    empty = wire.empty_rx_rounds(datas).tolist() if kind == "rx" else []
+                    for j, d in enumerate(datas):
+                        if empty and empty[j] >= 0:
+                            k = empty[j]
+                            out.append(f'{{"k": {k}, "t": {k * Delta!r}, "delivered": false, '
+                                       f'"from": []}}'.encode())
+                        elif kind == "tx":
+                            i, k, q = wire.decode_tx(d, n, R, width)
+                            out.append(f'{{"id": {i}, "k": {k}, "t": {k * Delta!r}, "Q": '
+                                       f'[{", ".join(map(str, q))}], "Q_x": {q[i - 1]}}}'.encode())
+                        elif kind == "rx":
+                            k, b = wire.decode_rx(d, n, R, width)
+                            froms = ", ".join(f'{{"id": {int(l)}, "Q": [{", ".join(map(str, q))}]}}'
+                                              for l, q in (b or []))
+                            out.append(f'{{"k": {k}, "t": {k * Delta!r}, "delivered": '
+                                       f'{"false" if b is None else "true"}, "from": [{froms}]}}'
+                                       .encode())
+                        else:
+                            k = wire.decode_tick(d)
+                            out.append(f'{{"k": {k}}}'.encode())
+                        kl.append(self.rounds if k < 0 else k)  # the stop tick: the run's end
+                    items.add(topic, kind, place, 0, self.at(np.array(kl, dtype=np.int64)), out)
+                else:  # drops: the log time of the latest message before it (_ordered)
+                    out = [json.dumps({"drops": [{"key": a, "reason": b, "count": c}
+                                                 for a, b, c in wire.decode_drops(d)]},
+                                      allow_nan=False).encode() for d in datas]
+                    items.add(topic, kind, place, 0, np.full(len(out), -1, dtype=np.int64), out)
+        except (wire.WireError, ValueError, KeyError, TypeError):
+            return False
+        if not self._convergence(items, states):
+            return False
+        if self.first and items.place:
+            self.first = False  # the first message's row of x(0), at t = 0
+            first = min(int(p[0]) for p in items.place if len(p))
+            items.add(self.conv_key, "convergence", np.array([first]), 1,
+                      np.zeros(1, dtype=np.int64),
+                      [json.dumps(Convergence(cfg).initial(), allow_nan=False).encode()])
+        return self._ordered(items)
+
+    def _convergence(self, items: _Items, states: list[tuple[_I64, NDArray[np.float64]]]
+                     ) -> bool:
+        """The convergence rows, as Convergence makes them: x(k + 1) once the last of the N
+        states after round k is in (those of rounds not complete kept for the next part);
+        False where _each must make them (a state twice, an id outside 1..N, a round past
+        the run's, a value not finite)."""
+        n, Delta = self.cfg.n, self.cfg.Delta
+        place = np.concatenate([p for p, _ in states])
+        rows = np.concatenate([r for _, r in states])
+        if not len(place):
+            return True
+        ids, ks = rows[:, 0].astype(np.int64), rows[:, 1].astype(np.int64)
+        if ((ids < 1) | (ids > n) | (ks >= self.rounds)).any() or self.complete[ks].any():
+            return False
+        order = np.lexsort((ids, ks))
+        ids, ks, place, rows = ids[order], ks[order], place[order], rows[order]
+        if len(ks) > 1 and ((np.diff(ks) == 0) & (np.diff(ids) == 0)).any():
+            return False  # a state twice: _each's pending rounds
+        uniq, start, count = np.unique(ks, return_index=True, return_counts=True)
+        full = count == n
+        left = ~np.isin(ks, uniq[full])
+        self.pending = (place[left], rows[left])
+        k_done, start = uniq[full], start[full]
+        if not len(k_done):
+            return True
+        self.complete[k_done] = True
+        at_row = start[:, None] + np.arange(n)  # players 1..N of each complete round, by id
+        x, theta = rows[at_row, 2], rows[start, 3]
+        completes = place[at_row].max(axis=1)
+        by = np.argsort(completes, kind="stable")  # the order the rows complete in
+        k_done, x, theta, completes = k_done[by], x[by], theta[by], completes[by]
+        # the ranges, as floats (rounding keeps min <= max; an empty range is int64's [max,
+        # min]); one not empty and past 2**53 would not be exact: _each's
+        q = rows[at_row[by]][:, :, 4:8]
+        xv, yv = q[:, :, 0] <= q[:, :, 1], q[:, :, 2] <= q[:, :, 3]  # min > max: none yet
+        if (np.abs(q[:, :, 0:2])[xv] >= 2**53).any() or (np.abs(q[:, :, 2:4])[yv] >= 2**53).any():
+            return False
+        inf, qr0 = np.inf, self.qr
+        qr = [np.minimum(np.minimum.accumulate(np.where(xv, q[:, :, 0], inf).min(axis=1)), qr0[0]),
+              np.maximum(np.maximum.accumulate(np.where(xv, q[:, :, 1], -inf).max(axis=1)), qr0[1]),
+              np.minimum(np.minimum.accumulate(np.where(yv, q[:, :, 2], inf).min(axis=1)), qr0[2]),
+              np.maximum(np.maximum.accumulate(np.where(yv, q[:, :, 3], -inf).max(axis=1)), qr0[3])]
+        qi = [r.astype(np.int64) for r in qr]
+        self.qr = [int(r[-1]) for r in qi]
+        out = []
+        last: tuple[Any, ...] = ()
+        body = b""
+        for k, xs, th, a, b, c, d in zip((k_done + 1).tolist(), x.tolist(), theta.tolist(),
+                                          *(r.tolist() for r in qi)):
+            if (xs, th, a, b, c, d) != last:  # through a stretch of DoS only k and t move
+                last = (xs, th, a, b, c, d)
+                e = error(xs, self.x_star)
+                if not (math.isfinite(e) and math.isfinite(th)):
+                    return False  # _each says which round
+                body = (f'"x": [{", ".join(map(repr, xs))}], "x_star": [{self.stars}], '
+                        f'"error": {e!r}, "log10_error": {_log10(e)!r}, "theta": {th!r}, '
+                        f'"log10_theta": {_log10(th)!r}, "q_x_min": {a}, "q_x_max": {b}, '
+                        f'"q_y_min": {c}, "q_y_max": {d}}}').encode()
+            out.append(f'{{"k": {k}, "t": {k * Delta!r}, '.encode() + body)
+        items.add(self.conv_key, "convergence", completes, 2, self.at(k_done + 1), out)
+        return True
+
+    def _ordered(self, items: _Items) -> bool:
+        """The part's messages numbered in _each's order of adding, then those that are
+        final written in _Out's order: by log time, then sequence number. That order holds
+        where no message comes more than `reach` before the latest one added (False: _Out's
+        window would write another order)."""
+        if not items.place:
+            return True
+        place, sub = np.concatenate(items.place), np.concatenate(items.sub)
+        added = np.lexsort((sub, place))
+        t = np.concatenate(items.t)[added]
+        src = sub[added] == 0
+        if (t < 0).any():  # a drops message: the latest recorded message's time before it
+            source = np.where(src, t, -1)
+            before = np.maximum.accumulate(np.concatenate(([self.latest], source[:-1])))
+            t = np.where(t < 0, before, t)
+        if src.any():
+            self.latest = max(self.latest, int(t[src].max()))
+        top = np.maximum.accumulate(np.concatenate(([self.top], t)))
+        if (t < top[:-1] - self.o.reach).any():
+            return False
+        self.top = int(top[-1])
+        seq = self.added + 1 + np.arange(len(t))
+        self.added += len(t)
+        topic = np.concatenate(items.topic)[added]
+        ids = np.zeros(len(items.topics), dtype=np.int64)
+        # channels made in the order of first adding (their ids: _Out.add's)
+        first = np.unique(topic, return_index=True)
+        for c in first[0][np.argsort(first[1])].tolist():
+            ids[c] = self.o.channel(*items.topics[c])
+        wt, ws, wc, wd = self.wait
+        self.wait = (np.concatenate((wt, t)), np.concatenate((ws, seq)),
+                     np.concatenate((wc, ids[topic])), wd + [items.datas[j] for j in added.tolist()])
+        self._write(final=False)
+        return True
+
+    def _write(self, final: bool) -> None:
+        """What waits and can no longer be passed (all of it at the end), in log-time order."""
+        t, seq, ch, datas = self.wait
+        order = np.lexsort((seq, t))
+        if not final:
+            order = order[t[order] < self.top - self.o.reach]
+        if not len(order):
+            return
+        keep = np.ones(len(t), dtype=bool)
+        keep[order] = False
+        rows = order.tolist()
+        self.o.w.add_many(ch[order], t[order], [datas[j] for j in rows], seq[order])
+        self.o.written += len(order)
+        left = np.flatnonzero(keep)
+        self.wait = (t[left], seq[left], ch[left], [datas[j] for j in left.tolist()])
 
 
 def _convert(m: Msg, n: int, R: int, Delta: float, width: int

@@ -781,13 +781,18 @@ class Trace:
                 elif isinstance(r, Footer):
                     return
 
-    def payloads(self, kinds: Iterable[str], progress: Tell | None = None
-                 ) -> dict[str, tuple[list[bytes], list[int]]]:
+    def payloads(self, kinds: Iterable[str], progress: Tell | None = None,
+                 places: dict[str, list[NDArray[np.int64]]] | None = None,
+                 chunks: range | None = None) -> dict[str, tuple[list[bytes], list[int]]]:
         """A finished file's messages of these kinds by topic: (their data, their sequence
         numbers), each in file order, read chunk by chunk where the summary says the chunks
         are, in one loop of struct reads (no object per message). TraceError if a chunk
         does not read (messages() then says where); for a killed writer's file, messages().
-        progress(offset): the end of the chunks read so far, every TELL bytes or so."""
+        progress(offset): the end of the chunks read so far, every TELL bytes or so.
+        places: given, filled with each topic's messages' places in the file, ascending in
+        file order across topics (the r-th chunk in the file, its message at offset o:
+        r * 2**32 + o), as arrays. chunks: only these of self.chunks (a part of the file
+        at a time: memory bounded by the part)."""
         if not self.complete and not self.chunks:
             raise TraceError(f"{self.path}: damaged or not in chunks; read it message by "
                              "message")
@@ -804,11 +809,15 @@ class Trace:
         seq_of: list[list[int] | None] = [seqs.get(cid) for cid in range(top)]
         head, full = _HEAD.unpack_from, _HEAD_MESSAGE.unpack_from
         used = self._layout_used = [False] * len(self.chunks)
+        where: dict[int, list[NDArray[np.int64]]] = {cid: [] for cid in want}
+        at_of: list[list[int]] = [[] for _ in range(top)]  # a chunk's offsets, record by record
+        order = np.argsort(np.argsort([at for at, _ in self.chunks], kind="stable")).tolist()
         told = 0
         with open(self.path, "rb") as f:
             buf, release = _view(f)
             try:
-                for j, (at, length) in enumerate(self.chunks):
+                for j in range(len(self.chunks)) if chunks is None else chunks:
+                    at, length = self.chunks[j]
                     if progress is not None and at - told >= TELL:
                         progress(at)
                         told = at
@@ -829,7 +838,10 @@ class Trace:
                             ds, ss = got.datas(data, cid)
                             datas[cid] += ds
                             seqs[cid] += ss
+                            if places is not None and ds:
+                                where[cid].append(got.at[cid].astype(np.int64) + (order[j] << 32))
                         continue
+                    mark = {cid: len(datas[cid]) for cid in want}
                     pos = 0
                     while pos < size:
                         if size - pos >= 15:  # a message's head and ids in one read
@@ -845,12 +857,21 @@ class Trace:
                             if d is not None:
                                 d.append(data[pos + 31:end])
                                 seq_of[ch].append(seq)
+                                if places is not None:
+                                    at_of[ch].append(pos)
                         pos = end
                     if pos != size:
                         raise TraceError(f"{self.path}: damaged at byte {at} (a record runs "
                                          f"past its chunk)")
+                    if places is not None:
+                        for cid in want:
+                            if len(datas[cid]) > mark[cid]:
+                                where[cid].append(np.array(at_of[cid], dtype=np.int64) + (order[j] << 32))
+                                at_of[cid].clear()
             finally:
                 release()
+        if places is not None:
+            places.update({topic: where[cid] for cid, topic in want.items() if datas[cid]})
         return {topic: (datas[cid], seqs[cid]) for cid, topic in want.items() if datas[cid]}
 
     def _layout(self, buf: _Buf, j: int, data: bytes) -> Layout | None:
