@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Annotated, Any, Optional
 
 import typer
+import typer.core  # a submodule: imported by name, or an editor does not know typer.core
 
 from . import cli_trace, interrupts, outfile, output
 from .cli_common import (

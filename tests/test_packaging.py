@@ -56,9 +56,15 @@ def test_each_role_is_a_symlink_in_qnash():
 @pytest.mark.slow
 def test_the_wheel_holds_only_qnash(tmp_path):
     """A wheel built from the tree has one top-level package; installed in a venv, `qnash`
-    runs from anywhere and `import players` is not a thing it brought."""
+    runs from anywhere and `import players` is not a thing it brought. Built from a copy
+    of the tree: setuptools leaves build/ and *.egg-info where it builds, which the checkout
+    must not gain (pyright, at an editor and in the test below, would read build/ too)."""
+    tree = tmp_path / "tree"
+    shutil.copytree(ROOT, tree, symlinks=True, ignore=shutil.ignore_patterns(
+        ".git", "node_modules", "build", "*.egg-info", "__pycache__", ".hypothesis",
+        ".pytest_cache", ".mypy_cache", ".ruff_cache"))
     p = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w",
-                        str(tmp_path / "whl"), str(ROOT)], capture_output=True, text=True,
+                        str(tmp_path / "whl"), str(tree)], capture_output=True, text=True,
                        timeout=600)
     assert p.returncode == 0, p.stderr
     (wheel,) = (tmp_path / "whl").glob("qnash-*.whl")
@@ -68,7 +74,7 @@ def test_the_wheel_holds_only_qnash(tmp_path):
     # the sdist carries them too (as files: a symlink does not survive every unpacker)
     sdist = tmp_path / "sdist"
     p = subprocess.run([sys.executable, "-c", "import sys; from setuptools import build_meta; "
-                        f"build_meta.build_sdist({str(sdist)!r})"], cwd=ROOT,
+                        f"build_meta.build_sdist({str(sdist)!r})"], cwd=tree,
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     (tgz,) = sdist.glob("qnash-*.tar.gz")
