@@ -76,6 +76,7 @@ class CoordinatorNode:
         self.window, self.wait_s, self.idle_s, self.repair_s = window, wait_s, idle_s, repair_s
         n = self.n = cfg.n
         self.R = cfg.algo.R
+        self.x_star = cfg.game.x_star  # once: a game's x* is solved at each ask (~10 us)
         self.phase = Phase.WAITING
         # keys
         self.prefix = wire.key(run, "")
@@ -277,6 +278,8 @@ class CoordinatorNode:
 
     def _take_states(self, i: int, topic: str, data: bytes, now: float,
                      records: list[bytes]) -> None:
+        if self._take_batch(i, data, now, records):
+            return
         for st in wire.decode_states(data):
             k = st["k"]
             if st["id"] != i:
@@ -297,6 +300,36 @@ class CoordinatorNode:
                 if k == self.rounds - 1:
                     self.finals[i] = st
 
+    def _take_batch(self, i: int, data: bytes, now: float, records: list[bytes]) -> bool:
+        """A batch [i, entries] of player i whose every state is well made and taken (new,
+        of a round started, in range), taken at once: the records made without a dict per
+        state (~2x the coordinator's intake). False, nothing taken: state by state, which
+        drops and names what is not."""
+        m = wire.unpack(data)
+        if not (isinstance(m, list) and len(m) == 2 and type(m[0]) is int and m[0] == i
+                and isinstance(m[1], list) and m[1] and wire.well_made_entries(m[1])):
+            return False
+        entries: list[list[Any]] = m[1]
+        ks = [e[0] for e in entries]
+        top = max(self.last_tick, self.closed)
+        if not (0 <= min(ks) and max(ks) < self.rounds and max(ks) <= top):
+            return False
+        k_a = np.array(ks, dtype=np.int64)
+        seen = self.state_seen[i - 1]
+        if seen[k_a].any() or len(set(ks)) != len(ks):
+            return False
+        seen[k_a] = True
+        for e in entries:
+            self._error_at(i, e[0], e[1])
+        self.state_t = now
+        if self.repairing:
+            self.repaired[i] = self.repaired.get(i, 0) + len(entries)
+        records += wire.state_records(i, entries, self.cfg.Delta)
+        if self.rounds - 1 in ks:
+            e = entries[ks.index(self.rounds - 1)]
+            self.finals[i] = cast(wire.State, dict(zip(wire.STATE_FIELDS, [i, *e])))
+        return True
+
     def _error_at(self, i: int, k: int, x: float) -> None:
         """Round k's x, player by player; once whole, ||x - x*|| against the thresholds of
         first_round_below (whatever order the states come in: a minimum)."""
@@ -306,7 +339,7 @@ class CoordinatorNode:
         if self._missing_x[k]:
             return
         del self._partial[k], self._missing_x[k]
-        e = error(row, self.cfg.game.x_star)
+        e = error(row, self.x_star)
         for eps in EPSILONS:
             first = self.first_round_below[eps]
             if e <= float(eps) and (first is None or k < first):

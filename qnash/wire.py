@@ -458,6 +458,29 @@ def _is_state(m: object) -> TypeGuard[list[Any]]:
             and all(isinstance(m[j], float) for j in _FLOATS))
 
 
+# a batch entry [k, x, theta, successes, ...] as msgpack decodes a well-made one: the types
+# exactly (bool is not int), checked in C by one comparison (_is_state's checks ran ~8 us)
+_ENTRY_TYPES = [int if j in _INTS else float for j in range(1, len(STATE_FIELDS))]
+
+
+def well_made_entries(entries: list[Any]) -> bool:
+    """Whether every entry of a batch [I, entries] is [k, x, theta, ...] of exactly those
+    types: what _is_state accepts, for msgpack's values (no subclass of int or float)."""
+    types = _ENTRY_TYPES
+    return all(isinstance(e, list) and [*map(type, e)] == types for e in entries)
+
+
+def state_records(i: int, entries: Sequence[Sequence[Any]], Delta: float | None) -> list[bytes]:
+    """state_record(st, Delta) of each state [i, *entry] of a well-made batch
+    (well_made_entries), without a dict per state."""
+    out = []
+    for e in entries:
+        k = e[0]
+        t = "" if Delta is None else f'"t": {_jfloat(state_time(k, Delta))}, '
+        out.append((f'{{"id": {i}, "k": {k}, {t}' + _state_rest(e[1], e[2], e[3:])).encode())
+    return out
+
+
 def decode_state(data: bytes) -> State:
     m = unpack(data)
     if not _is_state(m):

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import math
 
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from qnash import wire
@@ -48,3 +48,33 @@ def test_a_stretchs_states_are_each_rounds_state(i, k, x, theta, rest, sats, Del
     want = [_json(_state(i, k + j, x, theta, [*rest[:s], sat, *rest[s + 1:]]), Delta)
             for j, sat in enumerate(sats)]
     assert out == want
+
+
+# a batch entry [k, x, theta, 9 ints] as a player sends it, or anything near it
+ENTRY = st.one_of(
+    st.builds(lambda k, x, th, rest: [k, x, th, *rest], st.integers(0, 10**9), FLOATS, FLOATS,
+              st.lists(INTS, min_size=9, max_size=9)),
+    st.lists(st.one_of(INTS, FLOATS, st.booleans(), st.none(), st.text(max_size=2)),
+             max_size=13),
+    st.builds(lambda k, rest: [k, 1, 2.0, *rest], st.integers(0, 9),  # x an int
+              st.lists(INTS, min_size=9, max_size=9)),
+)
+
+
+@settings(max_examples=500)
+@given(st.integers(1, 50), st.lists(ENTRY, max_size=8), DELTA)
+def test_a_well_made_batch_is_recorded_as_state_by_state(i, entries, Delta):
+    """The coordinator's batch path (well_made_entries, state_records) takes exactly what
+    decode_states accepts of msgpack's bytes, and records the bytes state_record writes."""
+    import msgpack
+
+    data = msgpack.packb([i, entries])
+    m = msgpack.unpackb(data)
+    try:
+        one_by_one = [wire.state_record(s, Delta) for s in wire.decode_states(data)]
+    except wire.WireError:
+        one_by_one = None
+    if wire.well_made_entries(m[1]):
+        assert wire.state_records(i, m[1], Delta) == one_by_one
+    else:  # one that is not well made, the state-by-state path refuses too
+        assert one_by_one is None
