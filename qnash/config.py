@@ -232,6 +232,10 @@ def parse_set(given: str) -> Override:
     (1, 0.4, "half", [[0, 5]], true); a bare word that is not TOML (periodic) is that string.
     Only the syntax is checked here: whether the key exists and the value fits, parse says."""
     shown = _quoted(given)
+    try:  # an argument's byte that is no UTF-8 (Python keeps it as a lone surrogate)
+        given.encode()
+    except UnicodeEncodeError:
+        raise ConfigError(f"--set {shown}: not UTF-8 text (a config is UTF-8)") from None
     key, eq, value = given.partition("=")
     if not eq:
         raise ConfigError(f"--set {shown}: expected SECTION.KEY=VALUE (no '='), "

@@ -82,6 +82,23 @@ def test_a_config_that_is_no_text_names_what_it_is(tmp_path, kind):
         one_line_exit_2(r, f"{cfg}: not a text file", why)
 
 
+@pytest.mark.parametrize("args", [
+    ["simulate", "--set", 'algorithm.quantizer="\xff"'],
+    ["schedule", "--set", "algorithm.\xff=1"],
+    ["sweep", "--grid", 'algorithm.quantizer="\xff",half', "--out", "{tmp}/r.csv"],
+    ["sweep", "--grid", "algorithm.quantizer=\xff", "--plot", "{tmp}/p", "--out", "{tmp}/r.csv"]])
+def test_an_argument_that_is_no_utf8_is_one_line(tmp_path, args):
+    """A byte of no UTF-8 in --set or --grid (the shell passes it as is; Python keeps it as a
+    lone surrogate): one line naming it, exit 2, before any run (was a 43-line
+    UnicodeEncodeError where the effective config was encoded)."""
+    import os
+
+    argv = [os.fsdecode(a.replace("{tmp}", str(tmp_path)).encode("latin-1")) for a in args]
+    r = run_cli(argv[0], CONFIGS / "paper.toml", "--rounds", 10, *argv[1:], timeout=60)
+    one_line_exit_2(r, "not UTF-8 text")
+    assert not (tmp_path / "r.csv").exists()
+
+
 @pytest.mark.parametrize("set_, key, hint", [
     ("dos.eta=1e6", "[dos].eta", "eta < 1,000,000"),  # before: blamed tau_D
     ("dos.tau_D=0.0015", "[dos].tau_D", "tau_D >= 0.00151"),  # before: ">= 0.0015", met
