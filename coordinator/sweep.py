@@ -15,6 +15,7 @@ import csv
 import io
 import itertools
 import json
+import logging
 import math
 import signal
 from collections.abc import Callable, Iterator, Sequence
@@ -278,8 +279,10 @@ def cell(v: Any) -> Any:
     return v
 
 
-def _quiet() -> None:
+def _quiet(started: Any = None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    if started is not None:  # a worker that gets here has started: it can take points
+        started.set()
 
 
 def local(ts: Sequence[Task], workers: int) -> Iterator[dict[str, Any]]:
@@ -290,7 +293,13 @@ def local(ts: Sequence[Task], workers: int) -> Iterator[dict[str, Any]]:
     if workers <= 1:
         yield from map(run, ts)
         return
-    pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_quiet)
+    ctx = multiprocessing.get_context("spawn")
+    try:  # a machine that cannot make the pool (no processes left, no semaphores)
+        started = ctx.Event()
+        pool = ctx.Pool(workers, initializer=_quiet, initargs=(started,))
+    except OSError as e:
+        raise WorkerDied(f"could not start {workers} worker processes ({e.strerror or e}); "
+                         "--workers 1 runs the points in this process") from None
     # its workers, to watch (the pool's own list; typeshed leaves out the private _pool)
     procs = list(pool._pool)  # type: ignore[attr-defined]
     try:
@@ -304,6 +313,10 @@ def local(ts: Sequence[Task], workers: int) -> Iterator[dict[str, Any]]:
                 # a worker that died (killed; a game's code that ended it some way trapping
                 # cannot see) leaves its point undone: the pool would wait for it forever
                 dead = next((p for p in procs if p.exitcode is not None), None)
+                if dead is not None and not started.is_set():
+                    raise WorkerDied(f"the worker processes could not start (one exited with "
+                                     f"code {dead.exitcode} before it took a point); --workers "
+                                     "1 runs the points in this process") from None
                 if dead is not None:
                     raise WorkerDied(f"a worker process ended (exit code {dead.exitcode}) "
                                      "while it ran a point; stopped the sweep (a python "
@@ -330,7 +343,7 @@ def on_dask(ts: Sequence[Task], address: str) -> Iterator[dict[str, Any]]:
         raise SweepError(f"--dask {address}: no scheduler there ({e})") from None
     except ValueError as e:  # tcp://HOST without a port, a port that is no number
         raise SweepError(f"--dask {address}: not a scheduler address ({e})") from None
-    return _dask_rows(client, ts)
+    return _dask_rows(client, ts, address)
 
 
 # a scheduler's handshake, the first thing it sends: a frame of a few hundred bytes
@@ -377,18 +390,40 @@ def _probe(address: str) -> None:
         raise SweepError(f"--dask {address}: not a Dask scheduler (it said {head!r}...)")
 
 
-def _dask_rows(client: Any, ts: Sequence[Task]) -> Iterator[dict[str, Any]]:
+def _dask_rows(client: Any, ts: Sequence[Task], address: str) -> Iterator[dict[str, Any]]:
+    from concurrent.futures import CancelledError
+
     from distributed import as_completed
 
+    # distributed logs a lost scheduler as tracebacks on stderr, some at exit from its own
+    # thread; what it means is said below, in one line. Its loggers each have their level.
+    for name in ["distributed", *logging.root.manager.loggerDict]:
+        if name.split(".")[0] == "distributed":
+            logging.getLogger(name).setLevel(logging.CRITICAL)
     futures = client.map(run, ts, pure=False)
+    lost: BaseException | None = None
     try:
         for fut in as_completed(futures):  # type: ignore[no-untyped-call]  # unannotated
-            yield fut.result()
+            try:
+                row = fut.result()
+            except (CancelledError, OSError) as e:  # distributed's, when the scheduler goes
+                if isinstance(e, OSError) and client.status == "running":
+                    raise  # a point's own error
+                lost = e
+                break
+            yield row
     except BaseException:
         client.cancel(futures)
         raise
     finally:
-        client.close()
+        if lost is None:
+            client.close()
+        else:  # nobody to say goodbye to: do not wait for the scheduler
+            client.close(timeout=1)
+    if lost is not None:
+        why = (str(lost).strip().splitlines() or [type(lost).__name__])[0]
+        raise WorkerDied(f"--dask {address}: the scheduler was lost mid-sweep ({why}); the "
+                         "rows done so far are in the file") from None
 
 
 class Rows:

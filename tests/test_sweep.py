@@ -445,6 +445,59 @@ def test_dask_rows_are_the_local_rows(tmp_path):
     assert [r["point"] for r in by_point(dask_rows)] == [str(i) for i in range(12)]
 
 
+@pytest.mark.slow  # a scheduler and a worker as processes
+def test_a_scheduler_killed_mid_sweep_is_one_line_and_the_rows_done_stay(tmp_path):
+    """SIGKILL to the Dask scheduler once the first row is in: one line naming the scheduler
+    and what was kept, exit 1, within seconds (before: a 78-line traceback, and 125 s once);
+    the rows file holds the rows done, whole."""
+    pytest.importorskip("distributed")
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    address = f"tcp://127.0.0.1:{port}"
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    scheduler = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler",
+                                  "--host", "127.0.0.1", "--port", str(port),
+                                  "--dashboard-address", ":0"], **quiet)
+    worker = None
+    out = tmp_path / "rows.csv"
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            with socket.socket() as c:
+                if c.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.2)
+        worker = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address,
+                                   "--nworkers", "1", "--nthreads", "1"], **quiet)
+        sweep = subprocess.Popen([sys.executable, "-m", "qnash", "sweep", NODOS, "--rounds",
+                                  "20000", "--grid", "algorithm.h=0.1,0.15,0.2,0.3,0.4,0.44",
+                                  "--dask", address, "--out", out], cwd=ROOT, text=True,
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        while time.monotonic() < deadline and (
+                not out.exists() or len(out.read_text().splitlines()) < 2):
+            assert sweep.poll() is None, sweep.communicate()
+            time.sleep(0.1)
+        scheduler.kill()
+        t0 = time.monotonic()
+        _, err = sweep.communicate(timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        for p in (scheduler, worker):
+            if p is not None:
+                p.kill()
+                p.wait()
+    assert sweep.returncode == 1 and "Traceback" not in err, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(
+        f"qnash sweep: --dask {address}: the scheduler was lost mid-sweep"), err
+    assert took < 20, f"{took:.0f} s after the scheduler went"
+    header, rows = read_csv(out)
+    assert 1 <= len(rows) < 6 and all(r["error_final"] for r in rows)
+
+
 @pytest.mark.slow  # the client tries for its 10 s timeout
 def test_dask_nobody_there(tmp_path):
     out = tmp_path / "rows.csv"
@@ -733,6 +786,32 @@ def test_plot_string_keys_as_categories(tmp_path, grid):
     _, rows = read_csv(out)
     assert len(drawn) == len(rows) == (2 if len(grid) == 2 else 4)
     assert all(r["error"] == "" for r in rows)
+
+
+@pytest.mark.slow  # CLI processes
+def test_a_worker_pool_that_cannot_start_says_so_in_one_line(tmp_path):
+    """Worker processes that exit as they start (here a sitecustomize that ends every
+    spawned child; in the field: no processes or semaphores left): one line saying the pool
+    could not start and what to do, exit 1, at once (before: exit 1 and no message; then a
+    line blaming a python game). --workers 1, which needs no pool, runs."""
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(
+        "import os, sys\nif '--multiprocessing-fork' in sys.argv:\n    os._exit(3)\n")
+    env = {**os.environ, "PYTHONPATH": str(site)}
+    out = tmp_path / "rows.csv"
+    t0 = time.monotonic()
+    r = run_cli("sweep", CONFIGS / "paper.toml", "--rounds", 50, "--grid", "algorithm.h=0.3,0.2",
+                "--workers", 2, "--out", out, env=env, timeout=60)
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.strip().splitlines() == [
+        "qnash sweep: the worker processes could not start (one exited with code 3 before it "
+        "took a point); --workers 1 runs the points in this process"], r.stderr
+    assert time.monotonic() - t0 < 30
+    r = run_cli("sweep", CONFIGS / "paper.toml", "--rounds", 50, "--grid", "algorithm.h=0.3,0.2",
+                "--workers", 1, "--out", out, "--force", env=env, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert len(out.read_text().splitlines()) == 3
 
 
 @pytest.mark.slow  # a CLI process
