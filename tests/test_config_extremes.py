@@ -418,11 +418,13 @@ def test_a_config_over_1_mib_is_one_line_in_every_command(tmp_path):
     big = padded(tmp_path, MIB + 1, "big.toml")
     out = tmp_path / "big.mcap"
     for cmd in (["simulate", big], ["simulate", big, "--out", out], ["design", big],
-                ["schedule", big], ["up", big, "--out", out]):
+                ["schedule", big], ["up", big, "--out", out],
+                ["coordinator", big, "--connect", "tcp/127.0.0.1:9", "--out", out],
+                ["sweep", big, "--grid", "algorithm.h=0.3,0.2", "--out", tmp_path / "r.csv"]):
         line = one_line_exit_2(run_cli(*cmd, timeout=120), str(big), "1,048,577 bytes",
                                "at most 1 MiB")
         assert line.startswith("qnash: config error: "), line
-        assert not out.exists()
+        assert not out.exists() and not (tmp_path / "r.csv").exists()
     one_line_exit_2(run_cli("simulate", big, "--set", "run.rounds=10"), "1,048,577 bytes")
 
 
