@@ -36,9 +36,9 @@ from mcap.records import (
     Statistics,
     SummaryOffset,
 )
+from mcap.writer import MCAP0_MAGIC as MAGIC  # the format's own
 from numpy.typing import NDArray
 
-MAGIC = b"\x89MCAP0\r\n"
 # a Message record's header: opcode, length, channel id, sequence, log time, publish time
 _MESSAGE = struct.Struct("<BQHIQQ")
 _MESSAGE_FIELDS = 2 + 4 + 8 + 8

@@ -104,9 +104,11 @@ def _or_fail(cmd: str, fn: Callable[[], T], file: Path | None = None) -> T:
 def info(file: McapArg, json: JsonOpt = False) -> None:
     """What a recording holds: config, rounds, DoS share, players, channels and message
     counts, the final error and the duration."""
+    from mcap.writer import MCAP0_MAGIC as MAGIC
+
     from qnash.progress import MB, Progress
-    from qnash.traces.trace import MAGIC, magic
     from qnash.traces.trace import info as read
+    from qnash.traces.trace import magic
 
     # a finished file indexes itself (no bar); a killed writer's is scanned, then read
     torn = _or_fail("info", lambda: magic(file) != MAGIC, file)
@@ -315,10 +317,12 @@ def report(
     row per player, up to 8 players; else their range over the players). fig4: ||x(k) - x*||
     quantized versus unquantized (the same config and deliveries re-run with exact values),
     its data in fig4.csv."""
+    from mcap.writer import MCAP0_MAGIC as MAGIC
+
     from qnash.progress import MB, Progress
     from qnash.traces.report import FORMATS, Style, report_files
     from qnash.traces.report import report as write
-    from qnash.traces.trace import MAGIC, magic
+    from qnash.traces.trace import magic
 
     if format not in FORMATS:
         fail(f"qnash report: --format {format!r}: one of {', '.join(FORMATS)}")

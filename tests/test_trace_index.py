@@ -8,6 +8,7 @@ from __future__ import annotations
 import struct
 
 import pytest
+from mcap.writer import MCAP0_MAGIC
 
 from qnash.traces import trace as T
 from tests.conftest import CONFIGS, run_cli
@@ -50,7 +51,7 @@ def torn(src, dst, share: float):
 def message_index_at(path) -> int:
     """The offset of the first message index record (after the first chunk)."""
     buf = path.read_bytes()
-    pos = len(T.MAGIC)
+    pos = len(MCAP0_MAGIC)
     while True:
         opcode, length = struct.unpack_from("<BQ", buf, pos)
         if opcode == 0x07:

@@ -7,7 +7,7 @@ import pytest
 
 from qnash import wire
 from qnash.traces.recover import rewrite
-from qnash.traces.trace import topic_kind
+from qnash.wire import topic_kind
 from tests.conftest import CONFIGS, cli_json, run_cli
 from tests.emulation import decisions
 from tests.trace_recordings import messages, official_reader_check, recording

@@ -16,7 +16,7 @@ import msgpack
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 
-from qnash.traces.trace import topic_kind
+from qnash.wire import topic_kind
 from tests.conftest import CONFIGS, cli_json
 
 RUNS = {  # name: config, rounds, mode.  Kept short: lockstep runs some 200-400 rounds/s here.

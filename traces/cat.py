@@ -24,7 +24,9 @@ from typing import Any, NamedTuple
 
 import msgpack
 
-from .trace import CONFIG, SUMMARY, Damage, Trace
+from qnash.recording import CONFIG, SUMMARY
+
+from .trace import Damage, Trace
 
 BATCH = 1000  # lines a write
 SHAPES = 8  # topic shapes named when --topic matches nothing

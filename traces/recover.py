@@ -28,22 +28,14 @@ from mcap.records import (
     Metadata,
     Schema,
 )
+from mcap.writer import MCAP0_MAGIC as MAGIC
 
 from qnash import wire
 from qnash.coordinator.mcapwriter import McapWriter
 from qnash.outfile import whole_file
+from qnash.wire import topic_kind
 
-from .trace import (
-    MAGIC,
-    Damage,
-    Tell,
-    TraceError,
-    held,
-    magic,
-    read_records,
-    read_summary,
-    topic_kind,
-)
+from .trace import Damage, Tell, TraceError, held, magic, read_records, read_summary
 
 if TYPE_CHECKING:
     from mcap.summary import Summary

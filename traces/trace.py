@@ -50,20 +50,15 @@ from mcap.records import (
 )
 from mcap.stream_reader import get_chunk_data_stream
 from mcap.summary import Summary
+from mcap.writer import MCAP0_MAGIC as MAGIC  # the format's own
 from numpy.typing import NDArray
 
 from qnash import wire
 from qnash.config import MAX_CONFIG, Config, ConfigError, game_origin, parse
 from qnash.coordinator import summary as run_summary
 from qnash.errors import BAD_INPUT, QnashError
-from qnash.recording import CONFIG as CONFIG  # `as`: re-exported (readers import them here)
-from qnash.recording import DOS as DOS
-from qnash.recording import REPAIR as REPAIR
-from qnash.recording import SUMMARY as SUMMARY
-from qnash.wire import topic_kind as topic_kind  # the one parser of keys; recover's too
-
-MAGIC = b"\x89MCAP0\r\n"
-KINDS = ("tick", "tx", "rx", "round", "state")
+from qnash.recording import CONFIG, DOS, SUMMARY
+from qnash.wire import topic_kind
 
 
 class TraceError(QnashError, ValueError, exit_code=BAD_INPUT):

@@ -24,9 +24,10 @@ from qnash.coordinator.summary import bits_per_round, describe_lost, first_below
 from qnash.errors import QnashError
 from qnash.jammer.delivery import decision, deliveries
 from qnash.players import Players
+from qnash.recording import CONFIG, DOS, REPAIR
 from qnash.wire import BATCH, STRETCH
 
-from .trace import CONFIG, DOS, REPAIR, Msg, Trace, TraceError
+from .trace import Msg, Trace, TraceError
 
 # How many rounds a message may trail its round in the file (lockstep grants 256 ahead).
 LAG = 4096
