@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from qnash import wire
 from qnash.config import Config
-from qnash.jammer.delivery import decision, deliveries
+from qnash.jammer.delivery import decision, deliveries, stretch, stretch_ends
 from qnash.output import clean
 from qnash.players import Players
 from qnash.recording import SUMMARY
@@ -47,8 +47,8 @@ def play(cfg: Config, rounds: int, run: str, emit: Emit,
     One owner for `simulate --out` (record) and `replay --verify`'s expectation."""
     n = cfg.n
     jammed = cfg.jammed(rounds)
-    free = np.append(np.flatnonzero(~jammed), rounds)  # the next round not jammed, from k
-    nbrs = [[l + 1 for l in cfg.graph.neighbours(i)] for i in range(n)]
+    ends = stretch_ends(jammed)
+    nbrs = [cfg.graph.neighbour_ids(i) for i in range(1, n + 1)]
     tx_keys = [wire.tx_key(run, i) for i in range(1, n + 1)]
     rx_keys = [wire.rx_key(run, i) for i in range(1, n + 1)]
     state_keys = [wire.state_key(run, i) for i in range(1, n + 1)]
@@ -62,8 +62,7 @@ def play(cfg: Config, rounds: int, run: str, emit: Emit,
         k = 0
         while k < rounds:
             # a lockstep medium closes a jammed stretch at once: one notice, one round's tx
-            count = min(wire.STRETCH, int(free[np.searchsorted(free, k)]) - k) \
-                if jammed[k] else 1
+            count = stretch(ends, k) if jammed[k] else 1
             code = decision(bool(jammed[k]), True)
             q = team.encode(k)
             for i in range(1, n + 1):

@@ -11,7 +11,23 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 
+import numpy as np
+from numpy.typing import NDArray
+
 from qnash import wire
+
+
+def stretch_ends(jammed: NDArray[np.bool_]) -> NDArray[np.intp]:
+    """The rounds not jammed, then len(jammed): where each stretch of DoS ends (for
+    stretch)."""
+    return np.append(np.flatnonzero(~jammed), len(jammed))
+
+
+def stretch(ends: NDArray[np.intp], k: int) -> int:
+    """The rounds a lockstep medium closes at once from jammed round k (ends from
+    stretch_ends): up to the next round not jammed, at most wire.STRETCH; nothing flows in
+    them, so one notice closes them all."""
+    return min(wire.STRETCH, int(ends[np.searchsorted(ends, k)]) - k)
 
 
 def decision(jammed: bool, complete: bool) -> int:

@@ -16,9 +16,6 @@ from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-import numpy as np
-from numpy.typing import NDArray
-
 from qnash import wire
 from qnash.bus import open_bus
 from qnash.config import Config
@@ -26,9 +23,8 @@ from qnash.errors import QnashError
 from qnash.output import Lines
 from qnash.stderr import say
 from qnash.transport import Bus, check_absent, fetch, query, watch_coordinator
-from qnash.wire import STRETCH
 
-from .delivery import decision, deliveries
+from .delivery import decision, deliveries, stretch, stretch_ends
 
 # the last rounds kept for the recorder, which may ask for them again (its link lapsed): in
 # lockstep the clock grants at most a window past what it recorded, so the medium is never
@@ -65,11 +61,10 @@ class Medium:
         n = self.n = self.cfg.n
         self.R = self.cfg.algo.R
         self.jammed = self.cfg.jammed(self.rounds)
-        # the first round >= k that is not jammed: a lockstep medium closes a stretch of DoS
-        # in one notice, once every player has sent its first round (nothing flows in it)
-        free = np.flatnonzero(~self.jammed)
-        self._free: NDArray[np.intp] = np.append(free, self.rounds)
-        self.neighbours = [[l + 1 for l in self.cfg.graph.neighbours(i)] for i in range(n)]
+        # a lockstep medium closes a stretch of DoS in one notice, once every player has sent
+        # its first round (nothing flows in it)
+        self._ends = stretch_ends(self.jammed)
+        self.neighbours = [self.cfg.graph.neighbour_ids(i) for i in range(1, n + 1)]
         self.tx_keys = [wire.tx_key(self.run, i) for i in range(1, n + 1)]
         self.tick_key = wire.key(self.run, "medium", "tick")
         self.drops = wire.Drops(self.run)
@@ -149,7 +144,7 @@ class Medium:
                 break
             count = 1
             if self.jammed[k] and not self.realtime:
-                count = min(STRETCH, int(self._free[np.searchsorted(self._free, k)]) - k)
+                count = stretch(self._ends, k)
             code = decision(bool(self.jammed[k]), complete)
             rx = deliveries(k, {i: q for i, (q, _) in got.items()} if code == wire.DELIVERED
                             else None, self.neighbours, count)

@@ -21,6 +21,11 @@ class Graph:
         """N_i in increasing order (0-based)."""
         return [int(j) for j in np.flatnonzero(self.A[i])]
 
+    def neighbour_ids(self, i: int) -> list[int]:
+        """The ids of player i's neighbours as the bus names players (1..N; i 1-based too),
+        in increasing order: whom the medium delivers to, whose integers i decodes."""
+        return [j + 1 for j in self.neighbours(i - 1)]
+
     @property
     def max_degree(self) -> int:
         return int((self.A > 0).sum(axis=1).max())

@@ -43,7 +43,7 @@ class PlayerNode:
         self.behind = False  # real time: the medium has closed rounds we have not seen
         self.i, self.n, self.R, self.rounds = i, cfg.n, cfg.algo.R, rounds
         self.me = Players(cfg.game, cfg.graph, cfg.algo, [i - 1])
-        self.neighbours = sorted(l + 1 for l in cfg.graph.neighbours(i - 1))
+        self.neighbours = cfg.graph.neighbour_ids(i)
         self.tick_key, self.rx_key = wire.key(run, "player", i, "tick"), wire.rx_key(run, i)
         self.drops = wire.Drops(run)
         self.granted = -1

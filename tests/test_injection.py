@@ -139,7 +139,7 @@ def inject(inj: Injector) -> None:
     # -- the players: deliveries and the clock
     for i in range(1, N + 1):
         who, rx, t = f"player{i}", k_("player", i, "rx"), k_("player", i, "tick")
-        nbrs = [l + 1 for l in CFG.graph.neighbours(i - 1)]
+        nbrs = CFG.graph.neighbour_ids(i)
         good = [[l, ZEROS] for l in nbrs]  # a bundle that would do, for the right round
         for g in GARBAGE:
             inj.put(who, rx, g, wire.MALFORMED)

@@ -223,7 +223,7 @@ def _by_round(trace: Trace, cfg: Config, progress: Callable[[int], None] | None 
     jammed = cfg.jammed(rounds)
     finished = trace.summary is not None
     team = Players(cfg.game, cfg.graph, cfg.algo, range(n))
-    nbrs = [[l + 1 for l in cfg.graph.neighbours(i)] for i in range(n)]
+    nbrs = [cfg.graph.neighbour_ids(i) for i in range(1, n + 1)]
     counts = {"tx": 0, "rx": 0, "state": 0, "round": 0}
     verified, rounds_in = 0, _rounds(trace, cfg)
     rows: list[tuple[int, NDArray[np.float64]]] = []
