@@ -35,6 +35,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # run as a script from anywhere, as bench/simulate.py
 from qnash.config import Config, load  # noqa: E402
 from qnash.coordinator.simulate import simulate  # noqa: E402
+from qnash.players.reference import q_R  # noqa: E402
 
 PAPER = ROOT / "configs" / "paper.toml"
 
@@ -63,11 +64,8 @@ class Batch:
         self.qx, self.qy = np.array([[big, small]] * B), np.array([[big, small]] * B)
         self.saturated = np.zeros(B, dtype=bool)
 
-    def q_R(self, b: np.ndarray) -> np.ndarray:
-        a = np.abs(b)
-        f = np.floor(a)
-        z = (a >= 0.5).astype(float) if self.half else np.minimum(f + (a - f >= 0.5), float(self.R))
-        return np.copysign(z, b).astype(np.int64)
+    def q_R(self, b: np.ndarray) -> np.ndarray:  # the reference's eq. (4), elementwise
+        return q_R(b, self.R, self.half)
 
     def step(self, k: int) -> None:
         """A delivered round k (reference.Reference.step with delivered=True)."""
