@@ -294,3 +294,18 @@ def test_a_finished_file_read_whole_gives_what_reading_each_message_gives(simula
     assert seen.all()
     assert np.array_equal(x, whole.x) and np.array_equal(theta, whole.theta)
     assert np.array_equal(each.decisions, whole.decisions) and np.array_equal(each.Q, whole.Q)
+
+
+def test_fig4_csv_holds_each_float_as_its_shortest_text_bit_for_bit(simulated, tmp_path):
+    """The same bits as the figure's series, each float the shortest text that reads back to
+    them (0.03, not 0.029999999999999999)."""
+    report(Trace(simulated[0]), tmp_path / "rep")
+    text = (tmp_path / "rep" / "fig4.csv").read_text()
+    s = Series(Trace(simulated[0]))
+    rows = [line.split(",") for line in text.splitlines()[1:]]
+    assert [int(r[0]) for r in rows] == list(range(s.K + 1))
+    for j, col in enumerate((s.t, s.error, s.error_unquantized), start=1):
+        got = np.array([float(r[j]) for r in rows])
+        assert got.tobytes() == col.tobytes()
+        assert all(r[j] == repr(float(r[j])) for r in rows)
+    assert "0.03," in text and "0.029999999999999999" not in text

@@ -237,6 +237,14 @@ class Style(NamedTuple):
     titles: bool = True
 
 
+def _fig4_csv(path: Path, s: Series) -> None:
+    """Fig. 4's numbers, a row per round: each float as its shortest text that reads back
+    to the same bits (repr; savetxt's %.17g wrote 0.029999999999999999 for 0.03)."""
+    rows = zip(range(s.K + 1), s.t.tolist(), s.error.tolist(), s.error_unquantized.tolist())
+    path.write_text("k,t_s,quantized,unquantized\n"
+                    + "".join(f"{k},{t!r},{a!r},{b!r}\n" for k, t, a, b in rows))
+
+
 def report(trace: Trace, out: Path, style: Style | None = None,
            progress: Parts | None = None) -> dict[str, Any]:
     """Write fig1, fig3, fig4 (style.format), fig4.csv and report.md into out; progress:
@@ -254,9 +262,7 @@ def report(trace: Trace, out: Path, style: Style | None = None,
     for j, (name, draw) in enumerate((("fig1", _fig1), ("fig3", _fig3), ("fig4", _fig4))):
         _save(draw(s, style), paths[name], style)
         parts.update(j + 1)
-    np.savetxt(paths["fig4_csv"], np.column_stack([np.arange(s.K + 1), s.t, s.error,
-                                                   s.error_unquantized]),
-               delimiter=",", header="k,t_s,quantized,unquantized", comments="", fmt="%.17g")
+    _fig4_csv(paths["fig4_csv"], s)
     numbers = _numbers(trace, s)
     paths["report"].write_text(_markdown(trace, s, numbers, ext))
     return {"rounds": s.K, "of": trace.rounds, "stops": s.stops, **numbers,
