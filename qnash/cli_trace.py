@@ -140,11 +140,35 @@ def info(file: McapArg, json: JsonOpt = False) -> None:
         ("theta_final", d["theta_final"] if d["theta_final"] is not None else "-"),
         ("duration (s)", d["duration_s"]),
         ("messages", d["messages"]),
+        ("file", _file_line(d)),
+        ("made by", {"export": "qnash export (a Foxglove view of a recording)",
+                     "simulate": "qnash simulate --out (one process, in-memory medium)",
+                     "emulation": "an emulation (players, jammer, coordinator over Zenoh)",
+                     None: "- (no summary: the writer did not finish)"}[d["made_by"]]),
+        ("start, end", _times(d["start_ns"], d["end_ns"])),
     ])
     width = max(len(ch["topic"]) for ch in d["channels"]) if d["channels"] else 0
     print(f"  channels ({len(d['channels'])})")
     for ch in d["channels"]:
         print(f"    {ch['topic']:<{width}}  {ch['encoding']:<7}  {ch['messages']}")
+
+
+def _file_line(d: dict[str, Any]) -> str:
+    """`34.9 MB, 218 chunks (zstd)`: what `mcap info` shows of a file's make-up."""
+    chunks = "" if d["chunks"] is None else f", {d['chunks']} chunks"
+    return f"{d['bytes'] / 1e6:.1f} MB{chunks} ({', '.join(d['compression']) or 'no chunks'})"
+
+
+def _times(start_ns: int | None, end_ns: int | None) -> str:
+    """The first and last message's log times, as UTC (a lockstep export's are k Delta from
+    the epoch: 1970-01-01)."""
+    import datetime
+
+    if start_ns is None or end_ns is None:
+        return "-"
+    utc = datetime.timezone.utc
+    a, b = (datetime.datetime.fromtimestamp(t / 1e9, utc) for t in (start_ns, end_ns))
+    return f"{a.isoformat(timespec='milliseconds')}, {b.isoformat(timespec='milliseconds')}"
 
 
 def cat(

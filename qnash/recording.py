@@ -18,6 +18,7 @@ CONFIG = "qnash.config"  # toml, rounds, mode, run, Delta, seed; a python game: 
 DOS = "qnash.dos"  # intervals (JSON), kind
 SUMMARY = "qnash.summary"  # json: the run's summary, written last
 REPAIR = "qnash.repair"  # states asked for again at the end are recorded from this sequence on
+FOXGLOVE = "qnash.foxglove"  # an export's (qnash export): how its time axis was made
 
 DRAFT = "https://json-schema.org/draft/2020-12/schema"  # what every schema declares
 _INT = {"type": "integer"}

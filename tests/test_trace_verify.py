@@ -6,6 +6,7 @@ import msgpack
 import pytest
 
 from qnash import wire
+from qnash.config import load
 from qnash.traces.recover import rewrite
 from qnash.wire import topic_kind
 from tests.conftest import CONFIGS, cli_json, run_cli
@@ -218,6 +219,32 @@ def test_info_describes_the_recording(paper):
     assert 0 < d["duration_s"] < res["wall_s"] + 30
     p = run_cli("info", path)
     assert p.returncode == 0 and "channels (" in p.stdout and "DoS share" in p.stdout
+    # its make-up, as `mcap info` shows it, and what wrote it
+    assert d["made_by"] == "emulation" and d["compression"] == ["zstd"] and d["chunks"] >= 1
+    assert d["bytes"] == path.stat().st_size and d["start_ns"] <= d["end_ns"]
+    lines = p.stdout.splitlines()
+    assert f"  file             {d['bytes'] / 1e6:.1f} MB, {d['chunks']} chunks (zstd)" in lines
+    assert "  made by          an emulation (players, jammer, coordinator over Zenoh)" in lines
+    assert any(line.startswith("  start, end       20") for line in lines), p.stdout
+
+
+def test_info_says_what_wrote_the_file(tmp_path):
+    """simulate --out and an export, each said as such (an emulation: above)."""
+    from qnash.coordinator.simrecord import record
+
+    sim, view = tmp_path / "sim.mcap", tmp_path / "view.mcap"
+    record(load(CONFIGS / "paper.toml"), 300, sim)
+    assert run_cli("export", sim, "--foxglove", view).returncode == 0
+    said = {}
+    for f in (sim, view):
+        p = run_cli("info", f)
+        assert p.returncode == 0, p.stderr
+        said[f.name] = next(ln for ln in p.stdout.splitlines() if ln.startswith("  made by"))
+        assert cli_json("info", f)["compression"] == ["zstd"]
+    assert said == {
+        "sim.mcap": "  made by          qnash simulate --out (one process, in-memory medium)",
+        "view.mcap": "  made by          qnash export (a Foxglove view of a recording)"}
+    assert cli_json("info", view)["start_ns"] == 0  # a lockstep export's time is k Delta
 
 
 def _nudged_x_star(by):

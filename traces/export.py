@@ -34,11 +34,10 @@ from qnash.config import Config
 from qnash.coordinator.mcapwriter import McapWriter
 from qnash.coordinator.summary import error
 from qnash.outfile import whole_file
-from qnash.recording import DRAFT
+from qnash.recording import DRAFT, FOXGLOVE
 
 from .trace import Msg, Trace, TraceError
 
-FOXGLOVE = "qnash.foxglove"  # metadata: how the export's time axis was made
 WINDOW = 8192  # rounds: messages are written in log-time order within this reach
 
 _INT, _NUM = {"type": "integer"}, {"type": "number"}

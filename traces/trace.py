@@ -57,7 +57,7 @@ from qnash import wire
 from qnash.config import MAX_CONFIG, Config, ConfigError, game_origin, parse
 from qnash.coordinator import summary as run_summary
 from qnash.errors import BAD_INPUT, QnashError
-from qnash.recording import CONFIG, DOS, SUMMARY
+from qnash.recording import CONFIG, DOS, FOXGLOVE, SUMMARY
 from qnash.wire import topic_kind
 
 
@@ -516,6 +516,7 @@ class Trace:
         self.counts: dict[int, int] = {}  # messages per channel id
         self.start_ns: int | None = None
         self.end_ns: int | None = None
+        self.compressions: set[str] = set()  # of its chunks ("" for none)
         self.damage: list[Damage] = []  # what did not read, found on opening
         self.known: tuple[int, ...] = ()  # where the summary says records start
         self.chunks: tuple[tuple[int, int], ...] = ()  # (offset, length) of each, by the summary
@@ -555,6 +556,7 @@ class Trace:
             finally:
                 release()
         self.chunks = tuple((c.chunk_start_offset, c.chunk_length) for c in s.chunk_indexes)
+        self.compressions = {c.compression for c in s.chunk_indexes}
         self._index = [dict(c.message_index_offsets) for c in s.chunk_indexes]
         self.known = tuple([c.chunk_start_offset for c in s.chunk_indexes]
                            + [m.offset for m in s.metadata_indexes] + [self.data_end])
@@ -613,6 +615,7 @@ class Trace:
                 pending = None
                 if isinstance(r, Chunk):
                     pending = (r, [])
+                    self.compressions.add(r.compression)
                 elif isinstance(r, Metadata):
                     self.metadata[r.name] = dict(r.metadata)
                 else:
@@ -983,7 +986,23 @@ def info(trace: Trace, progress: Tell | None = None) -> dict[str, Any]:
         "x_final": x_final, "x_star": [float(v) for v in cfg.game.x_star],
         "theta_final": theta, "error_final": error,
         "duration_s": trace.duration_s,
+        "start_ns": trace.start_ns, "end_ns": trace.end_ns,
+        "chunks": len(trace.chunks) if trace.complete else None,
+        "compression": sorted(c or "none" for c in trace.compressions),
+        "made_by": made_by(trace),
     }
+
+
+def made_by(trace: Trace) -> str | None:
+    """What wrote the file: "export" (qnash export, a Foxglove view), "simulate" (simulate
+    --out: one process, the in-memory medium), "emulation" (up or a coordinator: a run over
+    Zenoh); None when nothing says (a killed writer's file has no summary)."""
+    if FOXGLOVE in trace.metadata:
+        return "export"
+    s = trace.summary
+    if s is None:
+        return None
+    return "simulate" if s.get("simulated") else "emulation"
 
 
 def _counts(d: object) -> bool:
