@@ -60,14 +60,24 @@ def _find_run(cmd: str, run: str, connect: list[str] | None, zenoh_config: Path 
     from qnash.bus import DEFAULT_ENDPOINT, BusError
 
     if connect or zenoh_config:
-        return bus_errors(lambda: fn(connect))
+        def hinted() -> T:
+            try:
+                return fn(connect)
+            except BusError as e:  # nobody there (not Refused: credentials)
+                if type(e) is BusError and cmd == "replay" and connect:
+                    raise BusError(f"{e}; replay publishes through a router: `qnash router "
+                                   f"--listen {connect[0]}` starts one there") from None
+                raise
+        return bus_errors(hinted)
     found = runfile.find(run)
     try:
         return fn([found or DEFAULT_ENDPOINT])
     except BusError:
+        # replay needs a router to publish on, not a run; the monitor watches a run
+        start = ("start a router with `qnash router` (players and a monitor connect to it)"
+                 if cmd == "replay" else "start one with `qnash up CONFIG`")
         fail(f"qnash {cmd}: no run {run!r} found on this machine (no `qnash up` of it, and no "
-             f"router at {DEFAULT_ENDPOINT}); start one with `qnash up CONFIG`, or give "
-             "--connect ENDPOINT", 1)
+             f"router at {DEFAULT_ENDPOINT}); {start}, or give --connect ENDPOINT", 1)
 
 
 def _trace(cmd: str, path: Path, progress: Callable[[int], None] | None = None) -> Trace:

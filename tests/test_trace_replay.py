@@ -133,7 +133,10 @@ def test_monitor_sees_a_replayed_run(realtime, router):
 
 
 def test_replay_needs_a_router(realtime):
-    p = run_cli("replay", realtime[0], "--connect", f"tcp/127.0.0.1:{free_port()}", "--wait", 0,
-                timeout=60)
+    """Nobody at --connect: one line, and the hint names what replay needs, a router (not
+    `qnash up`: a run is not what it replays into)."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    p = run_cli("replay", realtime[0], "--connect", ep, "--wait", 0, timeout=60)
     assert p.returncode == 1 and "cannot open a Zenoh session" in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr
+    assert f"`qnash router --listen {ep}` starts one there" in p.stderr
