@@ -69,7 +69,10 @@ def _find_run(cmd: str, run: str, connect: list[str] | None, zenoh_config: Path 
                                    f"--listen {connect[0]}` starts one there") from None
                 raise
         return bus_errors(hinted)
-    found = runfile.find(run)
+    try:
+        found = runfile.find(run)
+    except runfile.SeveralRuns as e:
+        fail(f"qnash {cmd}: {e}")
     try:
         return fn([found or DEFAULT_ENDPOINT])
     except BusError:

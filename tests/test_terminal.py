@@ -614,12 +614,11 @@ def test_ctrl_c_ends_the_live_monitor_with_130(tmp_path):
 
 
 def _run_file_pid(run: str) -> int | None:
+    """The router pid of the one live run file of this name (None: none, or several)."""
     from qnash import runfile
 
-    try:
-        return json.loads((runfile.folder() / f"{run}.json").read_text())["pid"]
-    except (OSError, ValueError, KeyError):
-        return None
+    runs = runfile.live(run)
+    return runs[0][1] if len(runs) == 1 else None
 
 
 
