@@ -10,8 +10,7 @@ import pytest
 
 from qnash.config import load
 from qnash.coordinator.simulate import simulate as simulate_in_process
-from qnash.jammer.medium import STRETCH
-from qnash.wire import topic_kind, tx_key
+from qnash.wire import STRETCH, topic_kind, tx_key
 from tests.conftest import CONFIGS, ROOT
 from tests.emulation import (
     QNASH,
