@@ -483,7 +483,7 @@ def test_info_of_a_cut_short_file_shows_its_progress_at_a_terminal(long_recordin
         text.lines
     rc, text = at_terminal(qnash("info", src), 120)
     assert_clean(rc, text)
-    assert " MB" not in text and "━" not in text, text
+    assert "info: " not in text and "━" not in text, text  # no bar (its " MB" line is the file)
     assert text.lines[0] == f"{src} (complete)", text.lines
     p = run_cli("info", cut)
     assert p.returncode == 0 and p.stderr == "", p.stderr
