@@ -332,7 +332,6 @@ class _Whole:
         self.rounds = trace.rounds
         self.conv_key = wire.key(trace.run, "convergence")
         self.dos_key = wire.key(trace.run, "dos")
-        n = self.cfg.n
         self.pending = (np.zeros(0, dtype=np.int64), np.zeros((0, 8)))  # (places, state rows)
         self.complete = np.zeros(self.rounds, dtype=bool)  # rounds whose row is made
         self.qr = [0, 0, 0, 0]  # q_x_min, q_x_max, q_y_min, q_y_max so far
@@ -347,7 +346,6 @@ class _Whole:
         self.wait: tuple[_I64, _I64, _I64, list[bytes]] = (
             np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64),
             np.zeros(0, dtype=np.int64), [])
-        assert n >= 1
 
     def at(self, ks: _I64) -> _I64:  # round(k Delta 1e9), halves to even as round()
         return np.rint(ks.astype(np.float64) * self.cfg.Delta * 1e9).astype(np.int64)
