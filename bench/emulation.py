@@ -36,13 +36,17 @@ def up(config: Path, rounds: int | None, *flags) -> dict:
 
 
 def cpu_line(r: dict) -> str:
-    """CPU us per round: each role (players: mean of all)."""
+    """CPU us per round: each role (players: mean of all); the coordinator's per recorded
+    message too (issue 21's goal: <= 3 us at N = 5 and N = 20)."""
     k, c = r["rounds"], r["cpu_s"]
+    recorded = sum(r.get("messages", {}).values())
     players = [v for name, v in c.items() if name.startswith("player")]
     parts = [f"{role} {c[role] / k * 1e6:.0f}" for role in ("router", "coordinator", "jammer")]
     parts.append(f"player {sum(players) / len(players) / k * 1e6:.0f} (x{len(players)})")
     rss = max(v for name, v in r["peak_rss_mb"].items() if name.startswith("player"))
-    return "    CPU us/round: " + ", ".join(parts) + f"; player peak RSS {rss:.0f} MB"
+    per = f"; coordinator {c['coordinator'] / recorded * 1e6:.1f} us/recorded message" \
+        if recorded else ""
+    return "    CPU us/round: " + ", ".join(parts) + f"; player peak RSS {rss:.0f} MB" + per
 
 
 def main() -> None:

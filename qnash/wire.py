@@ -308,6 +308,15 @@ def round_(k: int, decision: int) -> bytes:
     return pack([k, decision])
 
 
+def stretch_records(k: int, count: int, decision: int) -> tuple[list[bytes], list[bytes]]:
+    """What the trace records of rounds k .. k+count-1, none delivered: each player's rx of
+    every round (one per round, also where one notice closed them all) and the round
+    channel's decisions. The one owner: the coordinator's recording, simulate --out and
+    replay --verify's expectation."""
+    return ([rx(j, None) for j in range(k, k + count)],
+            [round_(j, decision) for j in range(k, k + count)])
+
+
 def bundle(k: int, decision: int, tx_bytes: list[bytes | None], rx_bytes: list[bytes],
            count: int = 1) -> bytes:
     """count > 1: rounds k .. k+count-1, all jammed, closed at once (tx: round k's)."""
@@ -472,12 +481,23 @@ def well_made_entries(entries: list[Any]) -> bool:
 
 def state_records(i: int, entries: Sequence[Sequence[Any]], Delta: float | None) -> list[bytes]:
     """state_record(st, Delta) of each state [i, *entry] of a well-made batch
-    (well_made_entries), without a dict per state."""
+    (well_made_entries), without a dict per state. A finite state is one f-string (repr is
+    json.dumps's text of a finite float): the coordinator's largest cost per state, 5.3 ->
+    3.4 us (the rest is mostly float repr's three shortest texts); one with inf or NaN, or
+    without t, is written by the general template."""
     out = []
     for e in entries:
-        k = e[0]
-        t = "" if Delta is None else f'"t": {_jfloat(state_time(k, Delta))}, '
-        out.append((f'{{"id": {i}, "k": {k}, {t}' + _state_rest(e[1], e[2], e[3:])).encode())
+        k, x, theta, s, mqx, mqy, sat, qx0, qx1, qy0, qy1, satd = e
+        t = 0.0 if Delta is None else state_time(k, Delta)
+        if Delta is None or x - x != 0.0 or theta - theta != 0.0 or t - t != 0.0:
+            head = "" if Delta is None else f'"t": {_jfloat(t)}, '
+            out.append((f'{{"id": {i}, "k": {k}, {head}' + _state_rest(x, theta, e[3:])).encode())
+            continue
+        out.append(f'{{"id": {i}, "k": {k}, "t": {t!r}, "x": {x!r}, '
+                   f'"theta": {theta!r}, "successes": {s}, "max_abs_q_x": {mqx}, '
+                   f'"max_abs_q_y": {mqy}, "saturations": {sat}, "q_x_min": {qx0}, '
+                   f'"q_x_max": {qx1}, "q_y_min": {qy0}, "q_y_max": {qy1}, '
+                   f'"saturations_delivered": {satd}}}'.encode())
     return out
 
 
