@@ -12,7 +12,6 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 from qnash.config import Config
 from qnash.jammer.medium import run_jammer
@@ -21,12 +20,13 @@ from qnash.players.process import run_player
 from qnash.wire import Mode
 
 from .process import run_coordinator
+from .summary import Summary
 
 
 def run_in_process(cfg: Config, rounds: int, out: Path, mode: str = Mode.lockstep,
                    run: str = "memory", window: int = 256,
                    log: Callable[[str], None] | None = None,
-                   wait_s: float = 30.0) -> dict[str, Any]:
+                   wait_s: float = 30.0) -> Summary:
     """The summary of a run of every role in this process; an error of any role is raised."""
     net = MemoryNet()
     failed: list[BaseException] = []

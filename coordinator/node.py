@@ -36,7 +36,7 @@ from qnash.recording import REPAIR
 
 from .history import History
 from .recorder import Recorder
-from .summary import EPSILONS, describe_lost, error, summary
+from .summary import EPSILONS, Summary, describe_lost, error, summary
 
 LATE_WARN = 0.01  # real time: a warning when more rounds than this share are late
 FINAL_WAIT = 5.0  # s: every round closed but a final state missing: ask for it after this
@@ -255,11 +255,10 @@ class CoordinatorNode:
                     self.history.add(i, k, r)
             self.rec.record(self.round_key, "round", wire.round_(k, code))
         else:  # nothing delivered: each channel's rounds in one call
-            rxs = [wire.rx(j, None) for j in range(k, end)]
+            rxs, decided = wire.stretch_records(k, count, code)
             for key in self.rx_keys:
                 self.rec.record_many(key, "rx", rxs)
-            self.rec.record_many(self.round_key, "round",
-                                 [wire.round_(j, code) for j in range(k, end)])
+            self.rec.record_many(self.round_key, "round", decided)
         self.recent[end - 1] = data
         self.decisions[k:end] = code
         self.closed = max(self.closed, end - 1)
@@ -473,11 +472,11 @@ class CoordinatorNode:
         return out
 
     # -- the end --------------------------------------------------------------------------
-    def result(self) -> dict[str, Any]:
+    def result(self) -> Summary:
         """The summary; `lost` in it when the recording lacks anything after asking again."""
         return self._complete(self._summary(self.wall))
 
-    def _summary(self, wall: float) -> dict[str, Any]:
+    def _summary(self, wall: float) -> Summary:
         # a final state still missing after asking again: its figures are unknown (NaN,
         # null in JSON), and `lost` says so
         def nan(i: int) -> wire.State:
@@ -517,7 +516,7 @@ class CoordinatorNode:
                 self.log(f"coordinator: warning: {res['warnings'][-1]}")
         return res
 
-    def _complete(self, res: dict[str, Any]) -> dict[str, Any]:
+    def _complete(self, res: Summary) -> Summary:
         """The rule of the recorder: complete, or the summary says what it lacks."""
         lost: dict[str, dict[str, Gap]] = {}
 

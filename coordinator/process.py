@@ -24,7 +24,6 @@ import time
 from collections import deque
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 from qnash import wire
 from qnash.bus import open_bus
@@ -34,8 +33,9 @@ from qnash.recording import SUMMARY
 from qnash.stderr import say
 from qnash.transport import Bus
 
-from .node import CoordinatorError, CoordinatorNode, Phase, ranges  # noqa: F401  (their home)
+from .node import CoordinatorError, CoordinatorNode, Phase
 from .recorder import Recorder, RecorderError
+from .summary import Summary
 
 HISTORY_EVERY = 0.02  # s between two history answers, at the least (<= 50/s)
 HEARTBEAT = 0.1  # s: the main loop wakes at least this often (the node's clock events)
@@ -48,7 +48,7 @@ def run_coordinator(cfg: Config, rounds: int, mode: str = wire.Mode.lockstep, ru
                     progress: Callable[[int], None] | None = None,
                     log: Callable[[str], None] | None = None, on_missing: str = "wait",
                     summary_file: Path | None = None, repair_s: float = 15.0,
-                    bus: Bus | None = None) -> dict[str, Any]:
+                    bus: Bus | None = None) -> Summary:
     """The run's summary; `lost` in it (and a non-zero exit of the CLI) when the recording
     lacks anything after asking again. With summary_file, the summary is also written
     there (atomically): a channel no terminal, logger or library can redirect. On `bus`
@@ -86,7 +86,7 @@ def run_coordinator(cfg: Config, rounds: int, mode: str = wire.Mode.lockstep, ru
             pass  # already said
 
 
-def write_summary(path: Path, res: dict[str, Any]) -> None:
+def write_summary(path: Path, res: Summary) -> None:
     text = json.dumps(clean(res), allow_nan=False) + "\n"
     if str(path).startswith("/proc/self/fd/"):  # a file handed to us (qnash up's)
         path.write_text(text)
@@ -233,7 +233,7 @@ class Loop:
             self._publish(node.on_presence(*self._presence.popleft(), now))
         self._publish(node.on_clock(now))
 
-    def run(self, progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+    def run(self, progress: Callable[[int], None] | None = None) -> Summary:
         node = self.node
         self._spawn(self._heartbeat)
         self._spawn(self._serve_history)

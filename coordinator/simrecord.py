@@ -17,7 +17,7 @@ import json
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Final
+from typing import Final
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,7 +31,7 @@ from qnash.recording import SUMMARY
 
 from .recorder import Recorder
 from .simulate import CHECK_EVERY, _diverged, team_summary
-from .summary import first_below
+from .summary import Summary, first_below
 
 # emit(topic, kind, k, datas): the messages of one channel for rounds k, k+1, ... (a tx: one
 # message, of round k), in the order a recorder writes them
@@ -93,7 +93,7 @@ def play(cfg: Config, rounds: int, run: str, emit: Emit,
 
 def record(cfg: Config, rounds: int, out: Path, run: str = "default",
            progress: Callable[[int], None] | None = None,
-           every: int = 2000) -> dict[str, Any]:
+           every: int = 2000) -> Summary:
     """Simulate `rounds` rounds into the MCAP `out`; the summary (with "mcap")."""
     rec = Recorder(out, cfg, rounds, wire.Mode.lockstep.value, run)
 
@@ -108,8 +108,9 @@ def record(cfg: Config, rounds: int, out: Path, run: str = "default",
         team, decisions, rows = play(cfg, rounds, run, emit, progress, every)
         res = team_summary(cfg, rounds, team, time.perf_counter() - t0,
                            first_below(rows, cfg.game.x_star))
-        res.update(mode=wire.Mode.lockstep.value, simulated=True, decisions=wire.tally(decisions),
-                   messages=dict(rec.counts), dropped={}, mcap=str(out))
+        res["mode"], res["simulated"] = wire.Mode.lockstep.value, True
+        res["decisions"], res["messages"] = wire.tally(decisions), dict(rec.counts)
+        res["dropped"], res["mcap"] = {}, str(out)
         rec.metadata(SUMMARY, {"json": json.dumps(clean(res))})
     finally:
         rec.close()
@@ -128,10 +129,10 @@ def _held(emit: Emit, team: Players, k: int, count: int, code: int,
     if count > 1:
         team.hold(k + 1, count - 1)
     last = team.reports()
-    rxs = [wire.rx(j, None) for j in range(k, k + count)]
+    rxs, decided = wire.stretch_records(k, count, code)
     for key in rx_keys:
         emit(key, "rx", k, rxs)
-    emit(round_key, "round", k, [wire.round_(j, code) for j in range(k, k + count)])
+    emit(round_key, "round", k, decided)
     # saturations in a report (x, theta, successes, max|Q_x|, max|Q_y|, saturations, ...)
     s: Final = 5  # Final: a[s] is a[5], the int
     times = wire.state_times(k + 1, count - 1, Delta)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import Any
 
 import numpy as np
 
@@ -18,7 +17,7 @@ from qnash.jammer.delivery import decision
 from qnash.players import Players
 from qnash.wire import DELIVERED
 
-from .summary import first_below, summary
+from .summary import Summary, first_below, summary
 
 CHECK_EVERY = 1024  # rounds between checks that the state is finite (Players.nonfinite: ~3 us)
 
@@ -34,7 +33,7 @@ def runs(jammed: np.ndarray) -> list[tuple[int, int, bool]]:
 
 def simulate(cfg: Config, rounds: int | None = None, jammed: np.ndarray | None = None,
              progress: Callable[[int], None] | None = None,
-             every: int = 2000) -> dict[str, Any]:
+             every: int = 2000) -> Summary:
     """Run `rounds` rounds; `jammed` overrides the config's schedule (e.g. a recorded one)."""
     rounds = cfg.rounds if rounds is None else rounds
     jammed = np.asarray(cfg.jammed(rounds) if jammed is None else jammed, dtype=bool)
@@ -77,7 +76,7 @@ def simulate(cfg: Config, rounds: int | None = None, jammed: np.ndarray | None =
 
 
 def team_summary(cfg: Config, rounds: int, team: Players, wall: float,
-                 first_round_below: dict[str, int | None] | None) -> dict[str, Any]:
+                 first_round_below: dict[str, int | None] | None) -> Summary:
     """The summary of a run all of whose players are `team` (simulate, verify)."""
     return summary(cfg, rounds, team.x, team.theta[0], int(team.successes[0]),
                    team.max_abs_q_x, team.max_abs_q_y, team.saturations, wall,

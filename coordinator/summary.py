@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
-from typing import TYPE_CHECKING, Any, SupportsFloat, SupportsInt
+from typing import TYPE_CHECKING, Any, NotRequired, SupportsFloat, SupportsInt, TypedDict
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -13,6 +13,57 @@ from qnash.config import Config
 
 if TYPE_CHECKING:
     from .node import Gap
+
+
+class Summary(TypedDict):
+    """A run's summary: what `simulate --json` prints and the recording's qnash.summary
+    holds. summary() builds the first part, the figures of every run; the rest is added by
+    the run that knows it (coordinator/node.py, simrecord.py, process.py, up.py)."""
+
+    rounds: int
+    successful_rounds: int
+    x_final: list[float]
+    x_star: list[float]
+    error_final: float  # ||x(K) - x*||
+    theta_final: float
+    max_abs_q_x: int
+    max_abs_q_y: int
+    saturations: list[int]  # per player, every encoding (a jammed stretch's repeats too)
+    q_x_range: list[int] | None  # [min, max] of the delivered Q_i; None: none delivered
+    q_y_range: list[int] | None
+    saturations_delivered: list[int] | None
+    first_round_below: dict[str, int | None] | None  # per EPSILONS
+    bits_per_round: int
+    seed: int | None  # the DoS schedule's
+    wall_s: float
+    rounds_per_s: float | None
+    # a recorded run (the emulation, simulate --out)
+    mode: NotRequired[str]  # wire.Mode's value
+    simulated: NotRequired[bool]  # simulate --out: no network
+    decisions: NotRequired[dict[str, int]]  # wire.tally
+    messages: NotRequired[dict[str, int]]  # recorded, per kind
+    dropped: NotRequired[dict[str, Any]]  # what the coordinator dropped, and why
+    mcap: NotRequired[str]
+    # real time
+    tick_lateness_ms: NotRequired[dict[str, float]]  # p50, p99, max
+    late_rounds: NotRequired[int]
+    late_share: NotRequired[float]
+    late_messages: NotRequired[dict[str, int]]
+    warnings: NotRequired[list[str]]
+    # what the recording lacks or had to ask again for
+    lost: NotRequired[dict[str, dict[str, Gap]]]
+    repaired: NotRequired[dict[str, int]]
+    # qnash up: every process's
+    exit_codes: NotRequired[dict[str, int | None]]  # None: still running
+    cpu_s: NotRequired[dict[str, float]]
+    peak_rss_mb: NotRequired[dict[str, float]]
+
+
+# what a re-run of the config on the recorded decisions gives again, bit for bit (verify)
+REPRODUCED = ("rounds", "successful_rounds", "x_final", "x_star", "error_final", "theta_final",
+              "max_abs_q_x", "max_abs_q_y", "saturations", "bits_per_round", "seed",
+              "q_x_range", "q_y_range", "saturations_delivered", "first_round_below")
+assert set(REPRODUCED) <= Summary.__required_keys__
 
 
 def bits_per_round(cfg: Config) -> int:
@@ -57,8 +108,8 @@ def summary(cfg: Config, rounds: int, x: ArrayLike, theta: float, successes: int
             max_q_x: ArrayLike, max_q_y: ArrayLike, saturations: Iterable[SupportsInt],
             wall_s: float, q_x: ArrayLike | None = None, q_y: ArrayLike | None = None,
             saturations_delivered: Iterable[SupportsInt] | None = None,
-            first_round_below: dict[str, int | None] | None = None) -> dict[str, Any]:
-    """q_x, q_y: per player [min, max] of the signed Q it delivered; first_round_below: from
+            first_round_below: dict[str, int | None] | None = None) -> Summary:
+    """The figures of every run (Summary's first part). q_x, q_y: per player [min, max] of the signed Q it delivered; first_round_below: from
     first_below()."""
     x = np.asarray(x, dtype=float)
     x_star = cfg.game.x_star

@@ -18,7 +18,7 @@ import json
 import logging
 import math
 import signal
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
@@ -38,10 +38,13 @@ from qnash.errors import QnashError
 from qnash.outfile import take
 from qnash.players.game import GameEnded, GameError, PythonGame
 
+from .summary import Summary
+
 # the summary fields of a row, in order (wall_s and rounds_per_s are left out: timings)
 SUMMARY = ("rounds", "successful_rounds", "error_final", "x_final", "x_star", "theta_final",
            "first_round_below", "max_abs_q_x", "max_abs_q_y", "q_x_range", "q_y_range",
            "saturations", "saturations_delivered", "bits_per_round")
+assert set(SUMMARY) <= Summary.__required_keys__
 SCHEDULE = ("jammed_rounds", "transitions", "resilience", "within_bound")
 
 
@@ -260,7 +263,8 @@ def run(task: Task) -> dict[str, Any]:
         raise  # the game tried to end the process: the sweep stops (the CLI's one line)
     except GameError as e:  # a python game's gradient failed: the point's config is bad
         return {**row, "error": str(e)}
-    row.update({k: res[k] for k in SUMMARY})
+    figures: Mapping[str, Any] = res
+    row.update({k: figures[k] for k in SUMMARY})
     return row
 
 

@@ -20,10 +20,12 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import FrameType
-from typing import Any, NoReturn
+from typing import NoReturn
 
 from qnash.errors import BAD_INPUT, QnashError
 from qnash.stderr import say
+
+from .summary import Summary
 
 _libc = ctypes.CDLL(None, use_errno=True)
 PR_SET_PDEATHSIG = 1
@@ -165,10 +167,10 @@ class Up:
             stdout=subprocess.DEVNULL, preexec_fn=_die_with(os.getpid()),
             pass_fds=[*self.fds.get(name, ()), *extra_fds])
 
-    def summary(self) -> dict[str, Any] | None:
+    def summary(self) -> Summary | None:
         try:
             self._summary.seek(0)
-            res: dict[str, Any] = json.loads(self._summary.read())  # the coordinator's
+            res: Summary = json.loads(self._summary.read())  # the coordinator's (Summary)
             return res
         except (OSError, ValueError):
             return None
@@ -246,7 +248,7 @@ def up(config: Path, n: int, mode: str, rounds: int | None, out: Path, run: str 
        extra: Sequence[str] = (), zenoh_configs: dict[str, Path] | None = None,
        endpoint: str | None = None, fds: dict[str, list[int]] | None = None,
        sets: Sequence[str] = (), out_fd: int | None = None
-       ) -> tuple[int, dict[str, Any] | None, str]:
+       ) -> tuple[int, Summary | None, str]:
     """Returns (exit code, summary or None, a one-line reason when it failed). sets: the
     config's --set overrides (SECTION.KEY=VALUE), passed to the coordinator; out_fd: `out`
     already open and locked (qnash.outfile.keep), which the coordinator inherits."""

@@ -7,7 +7,7 @@ import os
 import re
 import sys
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import TYPE_CHECKING, Annotated, Any, Optional
 
 import typer
 import typer.core  # a submodule: imported by name, or an editor does not know typer.core
@@ -30,6 +30,9 @@ from .cli_common import (
 from .config import MAX_ROUNDS, Config, ConfigError, load
 from .errors import INTERRUPTED, QnashError
 from .stderr import say
+
+if TYPE_CHECKING:  # the commands import their modules when run (startup time)
+    from .coordinator.summary import Summary
 
 app = typer.Typer(
     add_completion=False,
@@ -548,7 +551,7 @@ def up(
 
 def _up(config: Path, cfg: Config, out: Path, out_fd: int, realtime: bool,
         rounds: Optional[int], secure: bool, secure_dir: Optional[Path],
-        sets: Optional[list[str]]) -> tuple[int, Optional[dict[str, Any]], str]:
+        sets: Optional[list[str]]) -> tuple[int, Optional[Summary], str]:
     import shutil
     import tempfile
 
@@ -625,7 +628,7 @@ def secure_files(
           f"     qnash player --id 1 --run {run} --zenoh-config {files['player1']}")
 
 
-def _exit_codes(codes: dict[str, int]) -> str:
+def _exit_codes(codes: dict[str, int | None]) -> str:
     """Every process's exit code in a few words: '0 (all 8 processes)', or the others'."""
     if set(codes.values()) == {0}:
         return f"0 (all {len(codes)} processes)"
@@ -633,7 +636,7 @@ def _exit_codes(codes: dict[str, int]) -> str:
     return ", ".join(bad) + f"; the other {len(codes) - len(bad)} 0"
 
 
-def _print_summary(title: str, res: dict[str, Any],
+def _print_summary(title: str, res: Summary,
                    more: tuple[tuple[str, object], ...] = ()) -> None:
     output.emit_table(title, [
         ("rounds", res["rounds"]), ("successful rounds", res["successful_rounds"]),

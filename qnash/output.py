@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import math
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from .stderr import say
@@ -22,7 +22,7 @@ def clean(v: Any) -> Any:
     return v
 
 
-def emit_json(obj: dict[str, Any]) -> None:
+def emit_json(obj: Mapping[str, Any]) -> None:
     sys.stdout.write(json.dumps(clean(obj), allow_nan=False) + "\n")
 
 

@@ -8,7 +8,7 @@ import time
 import pytest
 
 from qnash.coordinator.simulate import simulate as simulate_in_process
-from qnash.players.process import BATCH
+from qnash.wire import BATCH
 from tests.conftest import CONFIGS, run_cli
 from tests.emulation import (
     assert_same_result,

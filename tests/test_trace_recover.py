@@ -13,9 +13,8 @@ from mcap.reader import NonSeekingReader, make_reader
 
 from qnash import wire
 from qnash.coordinator.up import free_port
-from qnash.players.process import BATCH
 from qnash.traces.recover import rewrite
-from qnash.wire import STRETCH, topic_kind
+from qnash.wire import BATCH, STRETCH, topic_kind
 from tests.conftest import CONFIGS, cli_json, run_cli
 from tests.emulation import start, stop, wait_for
 from tests.trace_recordings import RUNS, messages, official_reader_check, recording, round_of

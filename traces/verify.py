@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from qnash import wire
 from qnash.config import Config
 from qnash.coordinator.simulate import team_summary
-from qnash.coordinator.summary import bits_per_round, describe_lost, first_below
+from qnash.coordinator.summary import REPRODUCED, bits_per_round, describe_lost, first_below
 from qnash.errors import QnashError
 from qnash.jammer.delivery import decision, deliveries
 from qnash.players import Players
@@ -31,9 +31,6 @@ from .trace import Msg, Trace, TraceError
 
 # How many rounds a message may trail its round in the file (lockstep grants 256 ahead).
 LAG = 4096
-SUMMARY_FIELDS = ("rounds", "successful_rounds", "x_final", "x_star", "error_final", "theta_final",
-                  "max_abs_q_x", "max_abs_q_y", "saturations", "bits_per_round", "seed",
-                  "q_x_range", "q_y_range", "saturations_delivered", "first_round_below")
 
 
 class NotVerified(QnashError):
@@ -156,10 +153,11 @@ def _reproduces(trace: Trace, cfg: Config) -> bool:
     """
     from qnash.coordinator.simulate import simulate
 
-    res = simulate(cfg, trace.rounds, jammed=trace.decisions() != wire.DELIVERED)
+    res: dict[str, Any] = {**simulate(cfg, trace.rounds,
+                                      jammed=trace.decisions() != wire.DELIVERED)}
     # the caller checked that there is a summary
     return all(cast("dict[str, Any]", trace.summary).get(key) == res[key]
-               for key in SUMMARY_FIELDS)
+               for key in REPRODUCED)
 
 
 def _replay(trace: Trace, cfg: Config, progress: Callable[[int], None] | None = None
@@ -497,8 +495,9 @@ def _tail(k: int, rounds_in: Iterable[tuple[int, _Round]]) -> None:
 def _check_summary(trace: Trace, cfg: Config, team: Players, rounds: int,
                    rows: list[tuple[int, NDArray[np.float64]]]) -> None:
     s = cast("dict[str, Any]", trace.summary)  # the callers checked that there is one
-    ref = team_summary(cfg, rounds, team, 1.0, first_below(rows, cfg.game.x_star))
-    for key in SUMMARY_FIELDS:
+    ref: dict[str, Any] = {**team_summary(cfg, rounds, team, 1.0,
+                                          first_below(rows, cfg.game.x_star))}
+    for key in REPRODUCED:
         if s.get(key) != ref[key] and not _lapack_only(key, s, ref):
             raise NotVerified(f"summary: {key} is {s.get(key)} in the recording, {ref[key]} in the "
                               "re-run", field=f"summary.{key}")
