@@ -119,12 +119,22 @@ class Config:
         return self.schedule_for(rounds).jammed(rounds, self.Delta)
 
 
+# Every key a config may hold, the one list: per [game] and [dos] kind (besides "kind" and
+# the keys every kind takes), then per section. An unknown key, or one of another kind, is
+# an error naming it, in the file as in --set.
+GAME_KEYS = {"hvac": {"rho", "xd", "p0", "q0"}, "quadratic": {"M", "b"},
+             "python": {"module", "path", "gradient", "gradient_batch", "params", "n", "mu",
+                        "l", "box"}}  # and x0
+BUDGET_KEYS = ("eta", "kappa", "tau_D", "T")
+DOS_KEYS = {"none": set(), "intervals": {"intervals"},
+            "periodic": {"period_s", "on_s", "offset_s", "horizon_s"},
+            "random": {"transitions", "duration_s", "horizon_s", "seed"},
+            "bernoulli": {"p", "seed", "horizon_s"},
+            "budget": {*BUDGET_KEYS, "horizon_s"}}  # and budget: Assumptions 3-4's, checked
 SECTIONS = {
-    "game": {"kind", "rho", "xd", "p0", "q0", "M", "b", "x0",
-             "module", "path", "gradient", "gradient_batch", "params", "n", "mu", "l", "box"},
+    "game": {"kind", "x0"}.union(*GAME_KEYS.values()),
     "graph": {"kind", "edges", "weights"},
-    "dos": {"kind", "intervals", "period_s", "on_s", "offset_s", "transitions", "duration_s",
-            "horizon_s", "seed", "p", "eta", "kappa", "tau_D", "T", "budget"},
+    "dos": {"kind", "budget"}.union(*DOS_KEYS.values()),
     "algorithm": {"h", "delta", "gamma1", "theta0", "R", "quantizer", "self_estimate"},
     "run": {"Delta", "rounds"},
 }
@@ -423,15 +433,11 @@ def _short(v: object) -> str:
     return r if len(r) <= 80 else r[:77] + "..."
 
 
-PYTHON_KEYS = {"kind", "module", "path", "gradient", "gradient_batch", "params", "n", "x0", "mu",
-               "l", "box"}
-
-
 def _game(t: _Table, base: Path, elsewhere: bool = False) -> Game | PythonGame:
-    kind = t.string("kind", ("hvac", "quadratic", "python"))
+    kind = t.string("kind", tuple(GAME_KEYS))
     big: dict[str, Any] = {"magnitude": MAX_GAME}
     for k in t.data:
-        if (k in PYTHON_KEYS - {"kind", "x0"}) != (kind == "python") and k not in ("kind", "x0"):
+        if k not in GAME_KEYS[kind] | {"kind", "x0"}:
             raise t.err(k, f"not used with kind = {kind!r}")
     if kind == "python":
         return _python_game(t, base, elsewhere)
@@ -597,15 +603,9 @@ def _algorithm(t: _Table) -> Algorithm:
 
 def _schedule(t: _Table, rounds: int, Delta: float) -> Schedule:
     run_horizon = rounds * Delta
-    kind = t.string("kind", ("none", "intervals", "periodic", "random", "bernoulli", "budget"),
-                    "none")
-    allowed = {"none": set(), "intervals": {"intervals"},
-               "periodic": {"period_s", "on_s", "offset_s", "horizon_s"},
-               "random": {"transitions", "duration_s", "horizon_s", "seed"},
-               "bernoulli": {"p", "seed", "horizon_s"},
-               "budget": {*BUDGET_KEYS, "horizon_s"}}[kind] | {"kind", "budget"}
+    kind = t.string("kind", tuple(DOS_KEYS), "none")
     for k in t.data:
-        if k not in allowed:
+        if k not in DOS_KEYS[kind] | {"kind", "budget"}:
             raise t.err(k, f"not used with kind = {kind!r}")
     if kind == "none":
         return Schedule.none()
@@ -665,9 +665,6 @@ def _schedule(t: _Table, rounds: int, Delta: float) -> Schedule:
     if d >= horizon:
         raise t.err("duration_s", f"must be < horizon_s = {horizon}, got {d}")
     return Schedule.random(n, d, horizon, t.integer("seed", minimum=0, maximum=MAX_SEED))
-
-
-BUDGET_KEYS = ("eta", "kappa", "tau_D", "T")
 
 
 def _budget(t: _Table) -> Budget:

@@ -261,3 +261,26 @@ def test_up_records_the_effective_config(tmp_path):
     assert res["x_final"] == simulate(want, 50)["x_final"] != simulate(load(NODOS), 50)["x_final"]
     p = verify(out)
     assert p.returncode == 0 and p.stdout.startswith("verified 50 rounds"), p.stdout + p.stderr
+
+
+
+QUADRATIC = """
+[game]
+kind = "quadratic"
+M = [[2.0, 0.0], [0.0, 2.0]]
+b = [1.0, 1.0]
+"""
+
+
+@pytest.mark.parametrize("bad", ["game.M=[[1.0, 0.0], [0.0, 1.0]]", "game.b=[1.0, 2.0]",
+                                 "game.mu=1.0", "game.p0=0.5"])
+def test_a_game_key_of_another_kind_is_named_not_ignored(bad):
+    """Each [game] kind takes its own keys (config.GAME_KEYS): hvac once ignored M and b."""
+    key = bad.split("=")[0].split(".")[1]
+    if key == "p0":
+        with pytest.raises(ConfigError, match=r"\[game\]\.p0: not used with kind = 'quadratic' "
+                                              r"\(from --set game.p0=0.5\)"):
+            parse(QUADRATIC, sets=[bad])
+        return
+    with pytest.raises(ConfigError, match=rf"\[game\]\.{key}: not used with kind = 'hvac'"):
+        load(PAPER, [bad])
