@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
+from numpy.typing import NDArray
 
 from qnash.config import Config, Diverged
 from qnash.jammer.delivery import decision
@@ -31,10 +33,27 @@ def runs(jammed: np.ndarray) -> list[tuple[int, int, bool]]:
     return [(a, b, bool(jammed[a])) for a, b in zip(edges, edges[1:])]
 
 
+class Trajectory(NamedTuple):
+    """A simulated run: its summary, and x after every round it moved (it holds through a
+    jammed one), which the summary's first_round_below is read from (qnash.api.Run)."""
+
+    summary: Summary
+    jammed: NDArray[np.bool_]  # per round
+    ks: list[int]  # the rounds after which X's rows hold (ascending)
+    X: NDArray[np.float64]  # (len(ks), N)
+
+
 def simulate(cfg: Config, rounds: int | None = None, jammed: np.ndarray | None = None,
              progress: Callable[[int], None] | None = None,
              every: int = 2000) -> Summary:
     """Run `rounds` rounds; `jammed` overrides the config's schedule (e.g. a recorded one)."""
+    return trajectory(cfg, rounds, jammed, progress, every).summary
+
+
+def trajectory(cfg: Config, rounds: int | None = None, jammed: np.ndarray | None = None,
+               progress: Callable[[int], None] | None = None, every: int = 2000) -> Trajectory:
+    """simulate's run, with x after every round it moved (memory: 8 N bytes a delivered
+    round, held by simulate too)."""
     rounds = cfg.rounds if rounds is None else rounds
     jammed = np.asarray(cfg.jammed(rounds) if jammed is None else jammed, dtype=bool)
     if len(jammed) < rounds:
@@ -72,7 +91,9 @@ def simulate(cfg: Config, rounds: int | None = None, jammed: np.ndarray | None =
                 progress(b)
                 told = b
     wall = time.perf_counter() - t0
-    return team_summary(cfg, rounds, team, wall, first_below(zip(ks, X), cfg.game.x_star))
+    X = X[: len(ks)]
+    res = team_summary(cfg, rounds, team, wall, first_below(zip(ks, X), cfg.game.x_star))
+    return Trajectory(res, jammed, ks, X)
 
 
 def team_summary(cfg: Config, rounds: int, team: Players, wall: float,

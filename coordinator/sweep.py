@@ -347,7 +347,7 @@ def on_dask(ts: Sequence[Task], address: str) -> Iterator[dict[str, Any]]:
         raise SweepError(f"--dask {address}: no scheduler there ({e})") from None
     except ValueError as e:  # tcp://HOST without a port, a port that is no number
         raise SweepError(f"--dask {address}: not a scheduler address ({e})") from None
-    return _dask_rows(client, ts, address)
+    return dask_rows(client, ts, address)
 
 
 # a scheduler's handshake, the first thing it sends: a frame of a few hundred bytes
@@ -394,7 +394,10 @@ def _probe(address: str) -> None:
         raise SweepError(f"--dask {address}: not a Dask scheduler (it said {head!r}...)")
 
 
-def _dask_rows(client: Any, ts: Sequence[Task], address: str) -> Iterator[dict[str, Any]]:
+def dask_rows(client: Any, ts: Sequence[Task], address: str, close: bool = True
+              ) -> Iterator[dict[str, Any]]:
+    """Rows as they finish, from `client` (closed at the end unless close is False: a
+    caller's own, qnash.sweep's)."""
     from concurrent.futures import CancelledError
 
     from distributed import as_completed
@@ -420,7 +423,9 @@ def _dask_rows(client: Any, ts: Sequence[Task], address: str) -> Iterator[dict[s
         client.cancel(futures)
         raise
     finally:
-        if lost is None:
+        if not close:
+            pass
+        elif lost is None:
             client.close()
         else:  # nobody to say goodbye to: do not wait for the scheduler
             client.close(timeout=1)
@@ -514,11 +519,32 @@ def plot(rows: Sequence[dict[str, Any]], grids: Sequence[Grid], where: Path) -> 
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     if not 1 <= len(grids) <= 2:
         raise SweepError(f"--plot: draws one or two swept keys, not {len(grids)}")
     where.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(6.4, 4.4), dpi=120)
+    table = draw(ax, rows, grids)
+    keys = [g.key for g in grids]
+    data = where / "sweep-plot.csv"
+    with open(data, "w", newline="") as f:
+        w = csv.DictWriter(f, [*keys, "error_final_median", "resilience", "runs"])
+        w.writeheader()
+        w.writerows({k: cell(v) for k, v in t.items()} for t in table)
+    fig.tight_layout()
+    png = where / "error_final.png"
+    fig.savefig(png)
+    plt.close(fig)
+    return [png, data]
+
+
+def draw(ax: Any, rows: Sequence[dict[str, Any]], grids: Sequence[Grid]) -> list[dict[str, Any]]:
+    """plot's figure into the matplotlib Axes ax (qnash.plot.sweep too); the table it is
+    drawn from: per point, the median error_final and resilience over its seeds."""
+    import numpy as np
+
+    if not 1 <= len(grids) <= 2:
+        raise SweepError(f"draws one or two swept keys, not {len(grids)}")
     ok = [r for r in rows if not r.get("error")]
     keys = [g.key for g in grids]
     # a key whose values are not all numbers (dos.kind=random,periodic, a list) is drawn
@@ -537,11 +563,6 @@ def plot(rows: Sequence[dict[str, Any]], grids: Sequence[Grid], where: Path) -> 
         return float(np.median([float(r[f]) for r in rs]))
     table = [{**{key: rs[0][key] for key in keys}, "error_final_median": med(rs, "error_final"),
               "resilience": med(rs, "resilience"), "runs": len(rs)} for rs in by.values()]
-    data = where / "sweep-plot.csv"
-    with open(data, "w", newline="") as f:
-        w = csv.DictWriter(f, [*keys, "error_final_median", "resilience", "runs"])
-        w.writeheader()
-        w.writerows({k: cell(v) for k, v in t.items()} for t in table)
 
     def ticks(k: int, axis: Any) -> list[float]:
         """The positions along key k; its values' names as the ticks where categorical."""
@@ -550,7 +571,6 @@ def plot(rows: Sequence[dict[str, Any]], grids: Sequence[Grid], where: Path) -> 
         vs = grids[k].values
         axis.set_ticks(range(len(vs)), [str(cell(v)) for v in vs])
         return [float(i) for i in range(len(vs))]
-    fig, ax = plt.subplots(figsize=(6.4, 4.4), dpi=120)
     if len(keys) == 1:
         ticks(0, ax.xaxis)
         xs = [at(0, r[keys[0]]) for r in ok]
@@ -573,7 +593,7 @@ def plot(rows: Sequence[dict[str, Any]], grids: Sequence[Grid], where: Path) -> 
             Rz[i, j] = med(rs, "resilience")
         # float64's floor for x - x* is ~1e-13: below it the colours would say nothing
         im = ax.pcolormesh(a, b, np.clip(Z, -13, 3), shading="nearest", cmap="viridis")
-        fig.colorbar(im, ax=ax, label="log10 ‖x − x*‖ at the end (median)")
+        ax.figure.colorbar(im, ax=ax, label="log10 ‖x − x*‖ at the end (median)")
         if (all(k.startswith("dos.") for k in keys) and all(nums) and len(a) > 1
                 and len(b) > 1):
             cs = ax.contour(a, b, Rz, levels=[1.0], colors="red", linewidths=1.5)
@@ -583,8 +603,4 @@ def plot(rows: Sequence[dict[str, Any]], grids: Sequence[Grid], where: Path) -> 
         ax.set_xlabel(keys[0])
         ax.set_ylabel(keys[1])
     ax.set_title(f"{len(ok)} runs")
-    fig.tight_layout()
-    png = where / "error_final.png"
-    fig.savefig(png)
-    plt.close(fig)
-    return [png, data]
+    return table

@@ -71,6 +71,7 @@ def test_the_wheel_holds_only_qnash(tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     assert {n.split("/")[0] for n in names} == {"qnash", wheel.name.split("-py")[0] + ".dist-info"}
     assert {n for n in names if n.endswith(".py")} == modules()
+    assert "qnash/py.typed" in names  # the API's types reach a user's mypy and editor
     # the sdist carries them too (as files: a symlink does not survive every unpacker)
     sdist = tmp_path / "sdist"
     p = subprocess.run([sys.executable, "-c", "import sys; from setuptools import build_meta; "
@@ -107,6 +108,11 @@ def test_the_wheel_holds_only_qnash(tmp_path):
     p = subprocess.run([str(py), "-c", probe], cwd=tmp_path, capture_output=True, text=True,
                        timeout=60)
     assert p.stdout.strip().startswith(site), (p.stdout, site)
+    probe = ("import qnash; r = qnash.simulate(qnash.load_config(%r), rounds=20); "
+             "print(r.x.shape)" % str(ROOT / "configs" / "paper-nodos.toml"))
+    p = subprocess.run([str(py), "-c", probe], cwd=tmp_path, capture_output=True, text=True,
+                       timeout=60)
+    assert p.stdout.strip() == "(21, 5)", p.stderr  # the API, installed
 
 
 def _declared() -> set[str]:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import re
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
@@ -27,6 +28,8 @@ from .trace import Trace, TraceError, decided
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
+
+    from qnash.config import Config
 
 _Colour = tuple[float, float, float, float]  # RGBA, as a colormap gives it
 
@@ -215,7 +218,7 @@ class Series:
         self.decisions, self.Q = self.decisions[:K], self.Q[:K]
         if self.Q_self is not None:
             self.Q_self = self.Q_self[:K]
-        self.t = np.arange(K + 1) * self.Delta
+        self.t = np.arange(K + 1, dtype=np.float64) * self.Delta
         self.delivered = self.decisions == wire.DELIVERED
         x_star = cfg.game.x_star
         self.error = np.linalg.norm(self.x - x_star, axis=1)
@@ -259,7 +262,9 @@ def report(trace: Trace, out: Path, style: Style | None = None,
                                               report_files(ext))}
     parts = progress or _Quiet()
     parts.phase("report: drawing", 3, "figures")
-    for j, (name, draw) in enumerate((("fig1", _fig1), ("fig3", _fig3), ("fig4", _fig4))):
+    draws: list[tuple[str, Callable[[Series, Style], Figure]]] = [
+        ("fig1", _fig1), ("fig3", _fig3), ("fig4", _fig4)]
+    for j, (name, draw) in enumerate(draws):
         _save(draw(s, style), paths[name], style)
         parts.update(j + 1)
     _fig4_csv(paths["fig4_csv"], s)
@@ -306,7 +311,31 @@ def _legend(fig: Figure, ax: Axes, n: int) -> None:
                ncol=-(-n // 12))
 
 
-def _bands(ax: Axes, s: Series) -> None:
+class Curves(Protocol):
+    """What Fig. 1 and Fig. 4 draw, one array row per round (k = 0 .. K): a report's Series,
+    or a qnash.Run."""
+
+    @property
+    def cfg(self) -> Config: ...
+    @property
+    def Delta(self) -> float: ...
+    @property
+    def K(self) -> int: ...
+    @property
+    def t(self) -> NDArray[np.float64]: ...
+    @property
+    def x(self) -> NDArray[np.float64]: ...
+    @property
+    def theta(self) -> NDArray[np.float64]: ...
+    @property
+    def decisions(self) -> NDArray[np.int8]: ...
+    @property
+    def error(self) -> NDArray[np.float64]: ...
+    @property
+    def error_unquantized(self) -> NDArray[np.float64]: ...
+
+
+def _bands(ax: Axes, s: Curves) -> None:
     """Grey bands over the jammed rounds (the DoS intervals), orange over late rounds."""
     for code, colour, label in ((wire.JAMMED, "0.8", "DoS"), (wire.INCOMPLETE, "#f5c9a0", "late")):
         hit = np.concatenate([[0], (s.decisions == code).astype(np.int8), [0]])
@@ -321,22 +350,42 @@ def report_files(ext: str) -> list[str]:
     return [f"fig1.{ext}", f"fig3.{ext}", f"fig4.{ext}", "fig4.csv", "report.md"]
 
 
-def _fig1(s: Series, style: Style) -> Figure:
-    fig, (top, bottom) = _figure(2)
+def draw_x(ax: Axes, s: Curves) -> None:
+    """Fig. 1, top: each x_i(k) in its colour, x* dotted, the DoS intervals grey."""
     st = _stride(s.K)
-    n = s.cfg.n
-    _bands(top, s)
-    for i, c in enumerate(_colours(n)):
-        top.plot(s.t[::st], s.x[::st, i], lw=1.2, color=c, label=f"$x_{{{i + 1}}}$")
+    _bands(ax, s)
+    for i, c in enumerate(_colours(s.cfg.n)):
+        ax.plot(s.t[::st], s.x[::st, i], lw=1.2, color=c, label=f"$x_{{{i + 1}}}$")
     for v in s.cfg.game.x_star:
-        top.axhline(v, color="k", lw=0.5, ls=":")
-    top.plot([], [], color="k", lw=0.5, ls=":", label="$x^*$")
-    top.set_ylabel("$x_i(k)$")
-    _legend(fig, top, n + 2)
-    _bands(bottom, s)
-    bottom.semilogy(s.t[::st], s.theta[::st], color="C3", lw=1.2)
-    bottom.set_ylabel(r"$\theta(k)$")
-    bottom.set_xlabel("t = k $\\Delta$ (s)")
+        ax.axhline(v, color="k", lw=0.5, ls=":")
+    ax.plot([], [], color="k", lw=0.5, ls=":", label="$x^*$")
+    ax.set_ylabel("$x_i(k)$")
+
+
+def draw_theta(ax: Axes, s: Curves) -> None:
+    """Fig. 1, bottom: theta(k), log scale."""
+    _bands(ax, s)
+    st = _stride(s.K)
+    ax.semilogy(s.t[::st], s.theta[::st], color="C3", lw=1.2)
+    ax.set_ylabel(r"$\theta(k)$")
+    ax.set_xlabel("t = k $\\Delta$ (s)")
+
+
+def draw_error(ax: Axes, s: Curves) -> None:
+    """Fig. 4: ||x(k) - x*|| without and under quantization, log scale."""
+    st = _stride(s.K)
+    ax.semilogy(s.t[::st], s.error_unquantized[::st], lw=1.5, label="without quantization")
+    ax.semilogy(s.t[::st], s.error[::st], lw=1.5, ls="--", label="under quantization")
+    ax.set_xlabel("t = k $\\Delta$ (s)")
+    ax.set_ylabel(r"$\|x(k) - x^*\|$")
+    ax.legend()
+
+
+def _fig1(s: Curves, style: Style) -> Figure:
+    fig, (top, bottom) = _figure(2)
+    draw_x(top, s)
+    _legend(fig, top, s.cfg.n + 2)
+    draw_theta(bottom, s)
     if style.titles:
         fig.suptitle("Fig. 1: time responses of x(k) (top) and $\\theta$(k) (bottom)")
     return fig
@@ -444,15 +493,9 @@ def _fig3(s: Series, style: Style) -> Figure:
     return fig
 
 
-def _fig4(s: Series, style: Style) -> Figure:
+def _fig4(s: Curves, style: Style) -> Figure:
     fig = Figure(figsize=FIGSIZE, dpi=DPI, layout="constrained")
-    ax = fig.add_subplot()
-    st = _stride(s.K)
-    ax.semilogy(s.t[::st], s.error_unquantized[::st], lw=1.5, label="without quantization")
-    ax.semilogy(s.t[::st], s.error[::st], lw=1.5, ls="--", label="under quantization")
-    ax.set_xlabel("t = k $\\Delta$ (s)")
-    ax.set_ylabel(r"$\|x(k) - x^*\|$")
-    ax.legend()
+    draw_error(fig.add_subplot(), s)
     if style.titles:
         fig.suptitle("Fig. 4: dynamics of $\\|x(k) - x^*\\|$ without and under quantization")
     return fig
