@@ -19,7 +19,7 @@ from qnash.memory import MemoryNet
 from qnash.players.process import run_player
 from qnash.wire import Mode
 
-from .process import run_coordinator
+from .process import CoordinatorOptions, run_coordinator
 from .summary import Summary
 
 
@@ -43,8 +43,9 @@ def run_in_process(cfg: Config, rounds: int, out: Path, mode: str = Mode.lockste
 
     threads = [role(run_jammer)] + [role(run_player, i) for i in range(1, cfg.n + 1)]
     try:
-        res = run_coordinator(cfg, rounds, mode, run, out=out, window=window, log=log,
-                              wait_s=wait_s, bus=net.bus())
+        res = run_coordinator(cfg, rounds, CoordinatorOptions(mode, run, out, window=window,
+                                                              wait_s=wait_s),
+                              log=log, bus=net.bus())
     finally:
         for t in threads:
             t.join(timeout=10.0)

@@ -69,8 +69,12 @@ class Phase(str, Enum):
 class CoordinatorNode:
     def __init__(self, cfg: Config, rounds: int, mode: str, run: str, rec: Recorder,
                  log: Callable[[str], None], on_missing: str = "wait", window: int = 256,
-                 wait_s: float = 60.0, idle_s: float = 30.0, repair_s: float = 15.0):
+                 wait_s: float = 60.0, idle_s: float = 30.0, repair_s: float = 15.0,
+                 wall_ns: Callable[[], int] = time.time_ns):
+        """wall_ns: the wall clock a tick's recorded time is read from (a fake one in
+        tests); every other time comes in with the event (`now`, monotonic s)."""
         self.cfg, self.rounds, self.mode, self.run = cfg, rounds, mode, run
+        self._wall_ns = wall_ns
         self.realtime = mode == wire.Mode.realtime
         self.rec, self.log, self.on_missing = rec, log, on_missing
         self.window, self.wait_s, self.idle_s, self.repair_s = window, wait_s, idle_s, repair_s
@@ -362,7 +366,7 @@ class CoordinatorNode:
         return self._tick(self.last_tick) if self.last_tick >= 0 else []
 
     def _tick(self, k: int) -> Out:
-        self.on_ticked(k, time.time_ns())
+        self.on_ticked(k, self._wall_ns())
         data = wire.tick(k)
         return [(key, data) for key in self.tick_keys]
 

@@ -23,6 +23,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 from qnash import wire
@@ -41,29 +42,47 @@ HISTORY_EVERY = 0.02  # s between two history answers, at the least (<= 50/s)
 HEARTBEAT = 0.1  # s: the main loop wakes at least this often (the node's clock events)
 
 
-def run_coordinator(cfg: Config, rounds: int, mode: str = wire.Mode.lockstep, run: str = "default",
-                    listen: list[str] | None = None, connect: list[str] | None = None,
-                    zenoh_config: Path | None = None, out: Path | None = None,
-                    wait_s: float = 60.0, idle_s: float = 30.0, window: int = 256,
+@dataclass(frozen=True)
+class CoordinatorOptions:
+    """How a coordinator runs a run (rosbag2_py's style: one object, built by the CLI and
+    the in-process run; `qnash up` passes the same as the coordinator's flags)."""
+
+    mode: str = wire.Mode.lockstep
+    run: str = "default"  # the run's name: its keys' prefix
+    out: Path | None = None  # the MCAP; default runs/RUN.mcap
+    listen: list[str] | None = None  # Zenoh endpoints (the coordinator as the router)
+    connect: list[str] | None = None  # or a router's
+    zenoh_config: Path | None = None
+    wait_s: float = 60.0  # for the players and the jammer to come
+    idle_s: float = 30.0  # without progress before it says whom the run waits on
+    window: int = 256  # lockstep: rounds granted ahead of the last recorded
+    on_missing: str = "wait"  # a process that leaves: "wait" for it, or "stop" the run
+    repair_s: float = 15.0  # asking again for what the recording lacks, at the end
+    summary_file: Path | None = None  # the summary written there too (atomically)
+
+
+def run_coordinator(cfg: Config, rounds: int, options: CoordinatorOptions | None = None,
                     progress: Callable[[int], None] | None = None,
-                    log: Callable[[str], None] | None = None, on_missing: str = "wait",
-                    summary_file: Path | None = None, repair_s: float = 15.0,
+                    log: Callable[[str], None] | None = None,
                     bus: Bus | None = None) -> Summary:
     """The run's summary; `lost` in it (and a non-zero exit of the CLI) when the recording
-    lacks anything after asking again. With summary_file, the summary is also written
-    there (atomically): a channel no terminal, logger or library can redirect. On `bus`
-    (an in-memory one, say) instead of a Zenoh session of its own when given."""
+    lacks anything after asking again. With options.summary_file, the summary is also
+    written there: a channel no terminal, logger or library can redirect. On `bus` (an
+    in-memory one, say) instead of a Zenoh session of its own when given."""
+    o = options or CoordinatorOptions()
+    mode, run, wait_s, summary_file = o.mode, o.run, o.wait_s, o.summary_file
     log = log or say
-    out = out or Path("runs") / f"{run}.mcap"
+    out = o.out or Path("runs") / f"{run}.mcap"
     try:
         rec = Recorder(out, cfg, rounds, mode, run)
     except RecorderError as e:
         raise CoordinatorError(str(e)) from None
     try:
-        with bus or open_bus(connect=connect, listen=listen, user_config=zenoh_config,
+        with bus or open_bus(connect=o.connect, listen=o.listen, user_config=o.zenoh_config,
                              wait_s=wait_s) as b:
-            node = CoordinatorNode(cfg, rounds, mode, run, rec, log, on_missing, window=window,
-                                   wait_s=wait_s, idle_s=idle_s, repair_s=repair_s)
+            node = CoordinatorNode(cfg, rounds, mode, run, rec, log, o.on_missing,
+                                   window=o.window, wait_s=wait_s, idle_s=o.idle_s,
+                                   repair_s=o.repair_s)
             c = Loop(b, node, rounds, cfg.Delta)
             try:
                 res = c.run(progress)

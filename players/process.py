@@ -38,8 +38,10 @@ class PlayerNode:
     """Player i's side of the bus. on_message() takes what arrived, returns what to send:
     a list of (kind, bytes) with kind 'tx' | 'state' | 'drops', or None to stop."""
 
-    def __init__(self, cfg: Config, rounds: int, i: int, run: str, realtime: bool = False):
-        self.cfg, self.run, self.realtime = cfg, run, realtime
+    def __init__(self, cfg: Config, rounds: int, i: int, run: str, realtime: bool = False,
+                 clock: Callable[[], float] = time.monotonic):
+        """clock: s, monotonic (a fake one in tests): when a batch of states is due."""
+        self.cfg, self.run, self.realtime, self._clock = cfg, run, realtime, clock
         self.behind = False  # real time: the medium has closed rounds we have not seen
         self.i, self.n, self.R, self.rounds = i, cfg.n, cfg.algo.R, rounds
         self.me = Players(cfg.game, cfg.graph, cfg.algo, [i - 1])
@@ -49,7 +51,7 @@ class PlayerNode:
         self.granted = -1
         self.sent: bytes | None = None  # round k's message, once sent
         self._states: list[wire.StateEntry] = []
-        self._batch_t = time.monotonic()
+        self._batch_t = clock()
 
     @property
     def k(self) -> int:
@@ -183,7 +185,7 @@ class PlayerNode:
             self._states.append(wire.state_entry(k, *me.report(0)))
 
     def _flush(self, force: bool = False) -> list[tuple[str, bytes]]:
-        now = time.monotonic()
+        now = self._clock()
         if not self._states or not (force or len(self._states) >= BATCH
                                     or self.k >= self.rounds or now - self._batch_t >= BATCH_S):
             return []

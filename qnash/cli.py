@@ -460,7 +460,7 @@ def coordinator(
     record every message and state into MCAP, then tell everyone to stop. Exit code 1 when
     the recording lacks anything after asking again (the summary's `lost` says what)."""
     from qnash.bus import native_stdout_to_stderr, warn_if_open
-    from qnash.coordinator.process import run_coordinator
+    from qnash.coordinator.process import CoordinatorOptions, run_coordinator
     from qnash.coordinator.summary import describe_lost
 
     from .progress import Progress
@@ -482,9 +482,10 @@ def coordinator(
     try:
         with Progress(f"{mode.value} {config.name}", k,
                       min_total=1 if progress else 10**18) as bar:
-            res = bus_errors(lambda: run_coordinator(
-                cfg, k, mode.value, run, listen, connect, zenoh_config, out, wait,
-                progress=bar.update, on_missing=on_missing.value, summary_file=summary_file))
+            options = CoordinatorOptions(mode.value, run, out, listen, connect, zenoh_config,
+                                         wait, on_missing=on_missing.value,
+                                         summary_file=summary_file)
+            res = bus_errors(lambda: run_coordinator(cfg, k, options, progress=bar.update))
     except KeyboardInterrupt:
         fail(f"qnash coordinator: interrupted; {out} holds what was recorded, whole "
              f"(qnash replay {out} --verify)", INTERRUPTED)
