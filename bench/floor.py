@@ -19,7 +19,7 @@ import zenoh
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 from qnash.bus import open_session  # noqa: E402
-from qnash.coordinator.up import free_port  # noqa: E402
+from qnash.up import free_port  # noqa: E402
 
 
 def pong(endpoint: str) -> None:

@@ -34,8 +34,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # run as a script from anywhere, as bench/simulate.py
 from qnash.config import Config, load  # noqa: E402
-from qnash.coordinator.simulate import simulate  # noqa: E402
 from qnash.players.reference import q_R  # noqa: E402
+from qnash.simulator.simulate import simulate  # noqa: E402
 
 PAPER = ROOT / "configs" / "paper.toml"
 

@@ -24,7 +24,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # run as a script from anywhere, as bench/emulation.py
 from qnash.config import parse  # noqa: E402
-from qnash.coordinator.simulate import simulate  # noqa: E402
+from qnash.simulator.simulate import simulate  # noqa: E402
 
 
 def ring_config(n: int, rounds: int) -> str:

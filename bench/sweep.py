@@ -2,7 +2,7 @@
 
 The README's sweep of configs/paper.toml (150,000 rounds a run): dos.duration_s =
 1300:1490:10 x dos.transitions = 50,500,1000,2000,4000 x 2 seeds = 200 runs, through the
-library (coordinator.sweep.sweep, what `qnash sweep` calls), once on 1 worker (in this
+library (simulator.sweep.sweep, what `qnash sweep` calls), once on 1 worker (in this
 process) and once on a pool of os.cpu_count() workers; and one simulate of the same config
 timed in the same run, the rate a worker cannot beat.
 
@@ -22,8 +22,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # run as a script from anywhere, as bench/emulation.py
 from qnash.config import load, parse  # noqa: E402
-from qnash.coordinator import sweep as sw  # noqa: E402
-from qnash.coordinator.simulate import simulate  # noqa: E402
+from qnash.simulator import sweep as sw  # noqa: E402
+from qnash.simulator.simulate import simulate  # noqa: E402
 
 CONFIG = ROOT / "configs/paper.toml"
 GRID = ["dos.duration_s=1300:1490:10", "dos.transitions=50,500,1000,2000,4000"]

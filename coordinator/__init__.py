@@ -1,1 +1,1 @@
-"""The coordinator: the clock and the recorder; also the in-process simulator."""
+"""The coordinator process: the clock and the recorder (node, process), the MCAP writer, the history a restarted player rebuilds from, and the run summary."""

@@ -3,7 +3,7 @@
 Round k is jammed when the DoS schedule covers k*Delta (Assumptions 3-4), incomplete when
 some player's message is not in by its deadline; otherwise each player gets exactly its
 neighbours' messages. Rounds are atomic, so theta stays synchronised in every player. The
-medium (jammer/medium.py), the simulator (coordinator/simulate.py) and the verifier
+medium (jammer/medium.py), the simulator (simulator/simulate.py) and the verifier
 (traces/verify.py) all decide and deliver through these two functions.
 """
 

@@ -18,8 +18,8 @@ from typing import cast
 
 from qnash import wire
 from qnash.bus import open_bus
-from qnash.config import Config, Diverged
-from qnash.errors import QnashError
+from qnash.config import Config
+from qnash.errors import Diverged, QnashError
 from qnash.output import Lines
 from qnash.stderr import say
 from qnash.transport import Bus, check_absent, fetch, query, watch_coordinator

@@ -51,7 +51,7 @@ def in_order(terms: list[Floats]) -> Floats:
 
 
 class Reference:
-    """All N players. Drive it as coordinator/simulate.py drives Players: for k, jam in
+    """All N players. Drive it as simulator/simulate.py drives Players: for k, jam in
     enumerate(cfg.jammed(rounds)): ref.step(k, delivered=not jam). Then x, theta, successes,
     max_abs_q_x, max_abs_q_y and saturations are what Players' summary reads."""
 

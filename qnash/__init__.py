@@ -8,9 +8,9 @@ As a library (qnash.api; the figures in qnash.plot):
     >>> qnash.open("runs/paper.mcap").verify().ok
 
 The roles live in top-level folders of the repository (players/, jammer/, coordinator/,
-traces/); qnash/players & co. are symlinks to them, so they are qnash.players,
-qnash.jammer, qnash.coordinator and qnash.traces to Python and to every tool, in a checkout
-and installed alike.
+simulator/, traces/); qnash/players & co. are symlinks to them, so they are qnash.players,
+qnash.jammer, qnash.coordinator, qnash.simulator and qnash.traces to Python and to every
+tool, in a checkout and installed alike.
 """
 
 from __future__ import annotations
@@ -22,8 +22,11 @@ if TYPE_CHECKING:
     from qnash.api import (
         Config,
         ConfigError,
+        Message,
+        QnashError,
         Recording,
         Run,
+        TraceError,
         Verified,
         emulate,
         load_config,
@@ -32,8 +35,8 @@ if TYPE_CHECKING:
         sweep,
     )
 
-__all__ = ["Config", "ConfigError", "Recording", "Run", "Verified", "emulate", "load_config",
-           "open", "plot", "simulate", "sweep"]
+__all__ = ["Config", "ConfigError", "Message", "QnashError", "Recording", "Run", "TraceError",
+           "Verified", "emulate", "load_config", "open", "plot", "simulate", "sweep"]
 
 
 def __getattr__(name: str) -> Any:

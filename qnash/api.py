@@ -26,9 +26,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from qnash import wire
-from qnash.config import Config, ConfigError, load, parse_set
+from qnash.config import MAX_ROUNDS, Config, ConfigError, load, parse_set
 from qnash.coordinator.summary import Summary, error
+from qnash.errors import QnashError
 from qnash.jammer.delivery import decision
+from qnash.traces.trace import TraceError
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -36,19 +38,29 @@ if TYPE_CHECKING:
 
     from qnash.traces.trace import Trace
 
-__all__ = ["Config", "ConfigError", "Recording", "Run", "Verified", "emulate", "load_config",
-           "open", "simulate", "sweep"]
+__all__ = ["Config", "ConfigError", "Message", "QnashError", "Recording", "Run", "TraceError",
+           "Verified", "emulate", "load_config", "open", "simulate", "sweep"]
 
 Keep = Literal["all", "final"] | int | str  # "every N" (or the int N): rows k = 0, N, 2N, ..., K
 
 
-def load_config(path: str | os.PathLike[str], sets: Sequence[str] = ()) -> Config:
-    """The config at path with `--set`-style overrides ("algorithm.R=1"): the CLI's checks,
-    a ConfigError whose str() is the CLI's one line otherwise.
+def load_config(path: str | os.PathLike[str], sets: str | Sequence[str] = ()) -> Config:
+    """The config at path with `--set`-style overrides ("algorithm.R=1", or a list of
+    them): the CLI's checks, a ConfigError whose str() is the CLI's one line otherwise.
 
         >>> cfg = qnash.load_config("configs/paper.toml", ["algorithm.R=1"])
     """
-    return load(Path(path), list(sets))
+    return load(Path(path), [sets] if isinstance(sets, str) else list(sets))
+
+
+def _rounds(rounds: int | None) -> None:
+    """rounds as --rounds takes it: None (the config's), or an int in 1 .. MAX_ROUNDS."""
+    if rounds is None:
+        return
+    if not isinstance(rounds, (int, np.integer)) or isinstance(rounds, bool):
+        raise TypeError(f"rounds={rounds!r}: an int (or None: the config's [run].rounds)")
+    if not 1 <= rounds <= MAX_ROUNDS:
+        raise ValueError(f"rounds={rounds}: 1 .. {MAX_ROUNDS:,} (or None: the config's)")
 
 
 def _config(cfg: Config | str | os.PathLike[str]) -> Config:
@@ -71,6 +83,12 @@ class Run:
     theta: NDArray[np.float64]
     decisions: NDArray[np.int8]
     mcap: Path | None = None  # the recording it was read from, if any
+
+    def __repr__(self) -> str:
+        e = None if self.summary is None else self.summary.get("error_final")
+        return (f"qnash.Run({self.K:,} rounds, {self.config.n} players, {len(self.k):,} rows"
+                + ("" if e is None else f", error_final={e:.6g}")
+                + ("" if self.mcap is None else f", mcap={str(self.mcap)!r}") + ")")
 
     @property
     def cfg(self) -> Config:  # the name the report's figures read (traces.report.Curves)
@@ -124,7 +142,7 @@ class Run:
     def save(self, path: str | os.PathLike[str], overwrite: bool = False) -> Path:
         """The MCAP `qnash simulate CONFIG --rounds K --out path` writes (the run again:
         it is a pure function of its config). FileExistsError unless overwrite."""
-        from qnash.coordinator.simrecord import record
+        from qnash.simulator.simrecord import record
 
         p = Path(path)
         if p.exists() and not overwrite:
@@ -172,8 +190,9 @@ def simulate(cfg: Config | str | os.PathLike[str], rounds: int | None = None,
         >>> run = qnash.simulate("configs/paper.toml")
         >>> run.frame().plot(y="error", logy=True)
     """
-    from qnash.coordinator.simulate import trajectory
+    from qnash.simulator.simulate import trajectory
 
+    _rounds(rounds)
     c = _config(cfg)
     K = c.rounds if rounds is None else rounds
     tr = trajectory(c, K)
@@ -263,6 +282,8 @@ class Recording:
     def messages(self, topic: str | None = None, kind: str | None = None) -> Iterator[Message]:
         """Every message in recorded order, decoded as it is read; only those on `topic`,
         or of `kind` (tx, rx, tick, round, state, drops), when given."""
+        if kind is not None and kind not in wire.KINDS:
+            raise ValueError(f"kind={kind!r}: one of {', '.join(wire.KINDS)}")
         kinds = None if kind is None else [kind]
         for m in self._trace.messages(kinds):
             if topic is not None and m.topic != topic:
@@ -271,8 +292,11 @@ class Recording:
             yield Message(m.topic, m.kind, m.player, m.log_time, value, m.data)
 
     def states(self) -> pd.DataFrame:
-        """Every recorded state, a row per player per round: round, t, player, then the
-        state's fields (x, theta, successes, the Q ranges, saturations...)."""
+        """Every recorded state, a row per player per round, in round order: round k, t,
+        player i, then the state's fields (x, theta, successes, the Q ranges, saturations).
+        A state is the player's after round k: its x is x_i(k + 1), Run.x[k + 1], and t is
+        (k + 1) Delta, from when it holds. A Q range with nothing delivered yet is <NA>
+        (the summary's null). About 10 us a state (the paper's 750,000: ~10 s)."""
         import pandas as pd
 
         from qnash.traces.trace import TraceError
@@ -289,6 +313,10 @@ class Recording:
             "t": [r.get("t", wire.state_time(r["k"], Delta)) for r in rows],
             **{f: [r.get(f) for r in rows] for f in fields}}
         out = pd.DataFrame(cols, columns=["round", "t", "player", *fields])
+        for q in ("q_x", "q_y"):  # min > max: none delivered yet (wire.NONE_YET's sentinels)
+            none = out[f"{q}_min"] > out[f"{q}_max"]
+            for end in ("min", "max"):
+                out[f"{q}_{end}"] = out[f"{q}_{end}"].astype("Int64").mask(none)
         return out.sort_values(["round", "player"], kind="stable", ignore_index=True)
 
     def verify(self) -> Verified:
@@ -319,15 +347,20 @@ def sweep(cfg: Config | str | os.PathLike[str], grid: Mapping[str, Sequence[Any]
 
         >>> qnash.sweep("configs/paper.toml", {"algorithm.R": [1, 3], "dos.duration_s": [1000, 1465]})
     """
+    import warnings
+
     import pandas as pd
 
-    from qnash.coordinator import sweep as sw
+    from qnash.simulator import sweep as sw
 
+    _rounds(rounds)
     base = _config(cfg)
     where = "config" if isinstance(cfg, Config) else str(cfg)
     grids = []
     for key, values in grid.items():
         parse_set(f"{key}=0")  # SECTION.KEY, as --grid takes it; the values as each run's
+        if isinstance(values, (str, bytes)) or not isinstance(values, Sequence):
+            raise TypeError(f"grid[{key!r}]: a list of values, not {values!r}")
         vs = tuple(values)
         grids.append(sw.Grid(key, vs, f"{key}={','.join(json.dumps(v) for v in vs)}"))
     pts = sw.points(grids, zip)
@@ -343,27 +376,36 @@ def sweep(cfg: Config | str | os.PathLike[str], grid: Mapping[str, Sequence[Any]
     cols = sw.columns(grids)
     frame = pd.DataFrame([{c: r.get(c) for c in cols} for r in rows], columns=cols)
     frame.attrs["grid"] = {g.key: list(g.values) for g in grids}  # for qnash.plot.sweep
+    failed = [r for r in rows if r.get("error")]
+    if failed:  # as the CLI exits 1 saying so; the rows are still the caller's
+        warnings.warn(f"{len(failed)} of {len(rows)} run(s) failed (the error column); the "
+                      f"first: {failed[0]['error']}", stacklevel=2)
     return frame
 
 
 def emulate(cfg: Config | str | os.PathLike[str], rounds: int | None = None,
             mode: Literal["lockstep", "realtime"] = "lockstep",
-            out: str | os.PathLike[str] | None = None, processes: bool = True) -> Run:
+            out: str | os.PathLike[str] | None = None, processes: bool = True,
+            overwrite: bool = False) -> Run:
     """The emulation: `qnash up` (router, coordinator, jammer and a process per player over
     Zenoh), or with processes=False every role in this process over the in-memory bus;
     its Run read back from the recording `out` (default: a new file in a temporary folder,
-    kept). Ctrl-C (KeyboardInterrupt) stops every process it started, then is raised.
+    kept; an existing `out` is FileExistsError unless overwrite). Ctrl-C
+    (KeyboardInterrupt) stops every process it started, then is raised.
 
         >>> run = qnash.emulate("configs/paper-nodos.toml", rounds=500)
         >>> run.mcap, run.summary["cpu_s"]
     """
-    from qnash.errors import QnashError
-
+    if mode not in (wire.Mode.lockstep.value, wire.Mode.realtime.value):
+        raise ValueError(f"mode={mode!r}: 'lockstep' or 'realtime'")
+    _rounds(rounds)
     c = _config(cfg)
     K = c.rounds if rounds is None else rounds
+    if out is not None and Path(out).exists() and not overwrite:
+        raise FileExistsError(f"{out} exists: give overwrite=True to write over it")
     path = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="qnash-")) / "run.mcap"
     if processes:
-        from qnash.coordinator.up import up
+        from qnash.up import up
 
         with tempfile.TemporaryDirectory(prefix="qnash-config-") as d:
             text = Path(d) / "config.toml"  # the config as the coordinator serves it
@@ -375,7 +417,7 @@ def emulate(cfg: Config | str | os.PathLike[str], rounds: int | None = None,
             raise QnashError(f"qnash.emulate: {why or f'exit code {code}'}")
         summary: Summary = res
     else:
-        from qnash.coordinator.inprocess import run_in_process
+        from qnash.simulator.inprocess import run_in_process
 
         summary = run_in_process(c, K, path, mode=mode)
     run = Recording(path).run

@@ -191,7 +191,7 @@ def simulate(config: ConfigArg, rounds: RoundsOpt = None, json: JsonOpt = False,
              force: Annotated[bool, typer.Option("--force", help="Overwrite an existing "
                                                  "--out file.")] = False) -> None:
     """Run CONFIG in one process (all players over the in-memory medium)."""
-    from qnash.coordinator.simulate import simulate as run
+    from qnash.simulator.simulate import simulate as run
 
     from .progress import Progress
 
@@ -200,7 +200,7 @@ def simulate(config: ConfigArg, rounds: RoundsOpt = None, json: JsonOpt = False,
     _say_schedule_ends(cfg, k)
     if out is not None:
         from qnash.coordinator.recorder import RecorderError
-        from qnash.coordinator.simrecord import record
+        from qnash.simulator.simrecord import record
 
         take_out("simulate", out, config, force)  # taken now: another writer is refused
         interrupts.install()  # Ctrl-C finishes the MCAP, between two records
@@ -254,8 +254,8 @@ def sweep(config: ConfigArg,
     Ctrl-C keeps the rows done so far and exits 130."""
     import time
 
-    from qnash.coordinator import sweep as sw
     from qnash.players.game import GameEnded
+    from qnash.simulator import sweep as sw
 
     from .progress import Progress
 
@@ -556,8 +556,8 @@ def _up(config: Path, cfg: Config, out: Path, out_fd: int, realtime: bool,
     import shutil
     import tempfile
 
-    from qnash.coordinator.up import free_port
-    from qnash.coordinator.up import up as run_up
+    from qnash.up import free_port
+    from qnash.up import up as run_up
 
     files, fds, endpoint = None, None, None
     if secure:

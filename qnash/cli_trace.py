@@ -102,13 +102,14 @@ def _too_large(cmd: str, path: Path | None) -> NoReturn:
 def _or_fail(cmd: str, fn: Callable[[], T], file: Path | None = None) -> T:
     """A recording that lacks what the command needs is bad input: one line, exit 2."""
     from qnash.config import ConfigError
+    from qnash.errors import Diverged
     from qnash.traces.trace import TraceError
 
     try:
         return fn()
     except TraceError as e:
         fail(f"qnash {cmd}: {e}")
-    except ConfigError as e:  # e.g. a recorded round count beyond what any config may ask
+    except (ConfigError, Diverged) as e:  # e.g. a round count beyond what any config may ask
         fail(f"qnash {cmd}: {file}: {e}")
     except MemoryError:
         _too_large(cmd, file)

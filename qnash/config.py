@@ -29,23 +29,6 @@ class ConfigError(QnashError, ValueError, exit_code=BAD_INPUT):
     """A bad config: str() is one line naming the key and the problem."""
 
 
-class Diverged(ConfigError):
-    """A valid config whose run's state is not finite any more: one line naming the round and
-    the player. A config error too (exit code 2): the run is a pure function of the config
-    (and --rounds), so the same config diverges again, wherever it runs."""
-
-    @classmethod
-    def at(cls, k: int, i: int, s: Sequence[float] | NDArray[np.float64],
-           n: int | None = None) -> "Diverged":
-        """After round k, player i (0-based, as Players.nonfinite() names it) holds the state
-        s (its row: x_i at i, y_ij elsewhere, y_ii at n in the separate reading), not all
-        finite."""
-        j = next(j for j, v in enumerate(s) if not math.isfinite(v))
-        name = f"x_{i + 1}" if j == i else f"y_{i + 1},{(i if j == n else j) + 1}"
-        return cls(f"round {k}: the state of player {i + 1} is not finite ({name} = {s[j]}): "
-                   f"the iteration diverges (see qnash design: ||H||, rho(Hbar))")
-
-
 # The bounds of README "Config format". Every number is finite and within them, so that the
 # schedule, the design and the run's arithmetic stay finite (only a diverging iteration can
 # overflow, and that is caught: Diverged), and what a run allocates stays small.

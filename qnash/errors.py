@@ -14,6 +14,10 @@ This module imports nothing of qnash: any module can import it.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+from typing import Any
+
 OK = 0
 FAILED = 1      # the run failed, or what it wrote is incomplete; a recording not verified
 BAD_INPUT = 2   # a bad config, flag or file; a file refused; credentials refused; a role taken
@@ -37,3 +41,20 @@ def said(e: BaseException, limit: int = 200) -> str:
     most `limit` characters."""
     s = " ".join(str(e).split())
     return s if len(s) <= limit else s[:limit - 3] + "..."
+
+
+class Diverged(QnashError, exit_code=BAD_INPUT):
+    """A valid config whose run's state is not finite any more: one line naming the round and
+    the player. Exit code 2, as bad input: the run is a pure function of the config (and
+    --rounds), so the same config diverges again, wherever it runs."""
+
+    @classmethod
+    def at(cls, k: int, i: int, s: Sequence[float] | Any,
+           n: int | None = None) -> "Diverged":
+        """After round k, player i (0-based, as Players.nonfinite() names it) holds the state
+        s (its row: x_i at i, y_ij elsewhere, y_ii at n in the separate reading), not all
+        finite."""
+        j = next(j for j, v in enumerate(s) if not math.isfinite(v))
+        name = f"x_{i + 1}" if j == i else f"y_{i + 1},{(i if j == n else j) + 1}"
+        return cls(f"round {k}: the state of player {i + 1} is not finite ({name} = {s[j]}): "
+                   f"the iteration diverges (see qnash design: ||H||, rho(Hbar))")

@@ -7,7 +7,7 @@ unbounded FIFO: the recording path's BLOCK), a `ring` of questions keeps its las
 Liveliness tokens go when their bus closes. Key expressions: `*` is one chunk, `**` any
 number (the subset qnash uses).
 
-This is what `qnash.coordinator.inprocess` runs a whole emulation on (PlayerNodes, the
+This is what `qnash.simulator.inprocess` runs a whole emulation on (PlayerNodes, the
 Medium and the CoordinatorNode, each in its loop, in threads): the same loops as over Zenoh.
 """
 

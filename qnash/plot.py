@@ -64,6 +64,9 @@ def fig3(rec: Recording) -> Figure:
     panels per player). Drawn from a recording, which holds them."""
     from qnash.traces.report import Series, Style, _fig3
 
+    if not isinstance(rec, Recording):
+        raise TypeError("fig3 draws the integers that travelled, which a recording holds: "
+                        "qnash.open(path), or run.save(path) first")
     return _fig3(Series(rec._trace), Style())
 
 
@@ -79,7 +82,7 @@ def fig4(r: Run | Recording, ax: Axes | None = None) -> Axes:
 def sweep(frame: pd.DataFrame, ax: Axes | None = None) -> Axes:
     """`qnash sweep --plot` of qnash.sweep's frame: error_final against the one swept key,
     or a heatmap over two (with Theorem 1's boundary where both are DoS parameters)."""
-    from qnash.coordinator.sweep import Grid, draw
+    from qnash.simulator.sweep import Grid, draw
 
     grid: dict[str, list[Any]] = frame.attrs.get("grid", {})
     if not grid:

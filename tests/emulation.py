@@ -121,7 +121,7 @@ class Cluster:
 
         from qnash import wire
         from qnash.bus import open_session
-        from qnash.coordinator.up import free_port
+        from qnash.up import free_port
 
         self.dir, self.endpoint = tmp_path, f"tcp/127.0.0.1:{free_port()}"
         self.out = tmp_path / "run.mcap"

@@ -20,7 +20,7 @@ from mcap.reader import make_reader
 import qnash
 import qnash.plot
 from qnash import wire
-from qnash.coordinator.sweep import cell
+from qnash.simulator.sweep import cell
 from qnash.traces.recover import rewrite
 from tests.conftest import CONFIGS, ROOT, cli_json, run_cli
 
@@ -274,7 +274,61 @@ def test_the_readmes_python_block_runs_as_written(tmp_path):
     shutil.copytree(CONFIGS, tmp_path / "configs")
     (tmp_path / "runs").mkdir()
     qnash.simulate(PAPER, rounds=20000).save(tmp_path / "runs" / "paper.mcap")
-    p = subprocess.run([sys.executable, "-c", "import matplotlib; matplotlib.use('Agg')\n"
-                        + block], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    # as README says to run it in a script: under the main guard (sweep's workers import it)
+    script = tmp_path / "example.py"
+    script.write_text("import matplotlib\nmatplotlib.use('Agg')\n\n\ndef main():\n"
+                      + textwrap.indent(block, "    ") + "\n\nif __name__ == '__main__':\n"
+                      "    main()\n")
+    p = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True,
+                       text=True, timeout=600)
     assert p.returncode == 0, p.stderr
     assert (tmp_path / "runs" / "paper-sim.mcap").exists()
+
+
+def test_bad_arguments_are_one_line_before_anything_runs(tmp_path):
+    """What a new user tried: each a clear exception naming the argument, and nothing
+    started, nothing overwritten."""
+    keep = tmp_path / "keep.mcap"
+    keep.write_bytes(b"a recording of mine")
+    with pytest.raises(FileExistsError, match="overwrite=True"):
+        qnash.emulate(NODOS, rounds=10, out=keep)
+    with pytest.raises(FileExistsError):
+        qnash.emulate(NODOS, rounds=10, out=keep, processes=False)
+    assert keep.read_bytes() == b"a recording of mine"
+    with pytest.raises(ValueError, match="mode='fast'"):
+        qnash.emulate(NODOS, rounds=10, mode="fast")  # type: ignore[arg-type]
+    for bad, err in ((-5, ValueError), (0, ValueError), (10.5, TypeError), ("100", TypeError),
+                     (True, TypeError)):
+        with pytest.raises(err, match="rounds="):
+            qnash.simulate(NODOS, rounds=bad)
+        with pytest.raises(err, match="rounds="):
+            qnash.emulate(NODOS, rounds=bad)
+    with pytest.raises(ValueError, match="rounds="):
+        qnash.sweep(NODOS, {"algorithm.R": [1]}, rounds=-1)
+    with pytest.raises(TypeError, match=r"grid\['algorithm.R'\]: a list"):
+        qnash.sweep(NODOS, {"algorithm.R": "1,3"})
+    assert qnash.load_config(NODOS, "algorithm.R=3").algo.R == 3  # one --set as a string
+    p = qnash.simulate(NODOS, rounds=20).save(tmp_path / "r.mcap")
+    with pytest.raises(ValueError, match="kind='txx': one of tx, rx"):
+        next(qnash.open(p).messages(kind="txx"))
+    with pytest.raises(TypeError, match="a recording holds"):
+        qnash.plot.fig3(qnash.simulate(NODOS, rounds=20))  # type: ignore[arg-type]
+    with pytest.raises(qnash.TraceError):
+        qnash.open(keep)
+    assert issubclass(qnash.TraceError, qnash.QnashError)
+
+
+def test_a_sweep_whose_runs_fail_warns_as_the_cli_exits_1():
+    with pytest.warns(UserWarning, match=r"2 of 2 run\(s\) failed.*unknown key"):
+        frame = qnash.sweep(NODOS, {"algorithm.Rx": [1, 3]}, workers=1, rounds=10)
+    assert frame["error"].str.contains("unknown key").all()
+
+
+def test_a_run_says_itself_in_one_line_and_states_say_none_yet_as_na(tmp_path):
+    run = qnash.simulate(NODOS, rounds=20)
+    assert repr(run).startswith("qnash.Run(20 rounds, 5 players, 21 rows, error_final=")
+    assert "\n" not in repr(run) and len(repr(run)) < 120
+    st = qnash.open(run.save(tmp_path / "r.mcap")).states()
+    first = st[st["round"] == 0]
+    assert first["q_x_min"].isna().all() and first["q_y_max"].isna().all()  # none delivered
+    assert st["q_x_min"].dtype == "Int64" and not st[st["round"] == 5]["q_x_min"].isna().any()

@@ -14,10 +14,10 @@ from hypothesis import strategies as st
 
 from qnash import wire
 from qnash.config import ConfigError, parse
-from qnash.coordinator.inprocess import run_in_process
-from qnash.coordinator.simulate import simulate
 from qnash.jammer.budget import Budget, attacker, needed
 from qnash.jammer.dos import Schedule
+from qnash.simulator.inprocess import run_in_process
+from qnash.simulator.simulate import simulate
 from tests.conftest import CONFIGS, one_line_exit_2, run_cli
 from tests.emulation import assert_same_result, assert_whole, decisions, up, verify
 
@@ -247,7 +247,7 @@ def test_lockstep_processes_under_the_budget_attacker_equal_simulate(tmp_path):
 
 
 def test_sweep_seeds_a_bernoulli_schedule():
-    from qnash.coordinator import sweep as sw
+    from qnash.simulator import sweep as sw
 
     cfg = parse(with_dos('kind = "bernoulli"\np = 0.5\nseed = 1', 300), "b.toml")
     pts = sw.points([sw.parse_grid("dos.p=0.2,0.5")])

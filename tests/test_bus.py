@@ -63,6 +63,6 @@ def test_a_role_process_ends_without_interpreter_teardown():
 
 def test_up_and_the_bus_name_one_default_port():
     from qnash.bus import DEFAULT_ENDPOINT
-    from qnash.coordinator.up import DEFAULT_PORT
+    from qnash.up import DEFAULT_PORT
 
     assert DEFAULT_ENDPOINT == f"tcp/127.0.0.1:{DEFAULT_PORT}"

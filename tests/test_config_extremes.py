@@ -13,12 +13,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from qnash import output
-from qnash.config import MAX_PLAYERS, MAX_ROUNDS, ConfigError, Diverged, load, parse
-from qnash.coordinator.simulate import simulate
+from qnash.config import MAX_PLAYERS, MAX_ROUNDS, ConfigError, load, parse
+from qnash.errors import Diverged
 from qnash.jammer.dos import stats
 from qnash.players import Players
 from qnash.players import design as design_mod
 from qnash.players.design import design
+from qnash.simulator.simulate import simulate
 from tests.conftest import CONFIGS, run_cli
 
 NAMED = re.compile(r"\[(game|graph|dos|algorithm|run)\](\.\w+(\[\d+\])*)?: ")

@@ -8,11 +8,11 @@ import pytest
 
 from qnash.cli import main
 from qnash.config import Config, load, parse
-from qnash.coordinator.simulate import simulate
 from qnash.players import Game, Graph
 from qnash.players.design import closed_loop, design, rho_closed_loop
 from qnash.players.player import Players
 from qnash.players.unquantized import stepper, unquantized
+from qnash.simulator.simulate import simulate
 from tests.conftest import CONFIGS, cli_json, run_cli
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from qnash.config import load
-from qnash.coordinator.simulate import simulate as simulate_in_process
+from qnash.simulator.simulate import simulate as simulate_in_process
 from qnash.wire import STRETCH, topic_kind, tx_key
 from tests.conftest import CONFIGS, ROOT
 from tests.emulation import (
@@ -107,7 +107,7 @@ def test_sigint_stops_every_process(tmp_path):
 
 def test_player_with_an_id_outside_the_run_fails_clearly(tmp_path):
     from qnash.config import load as _load  # noqa: F401
-    from qnash.coordinator.up import free_port
+    from qnash.up import free_port
     from tests.emulation import start, stop
 
     ep = f"tcp/127.0.0.1:{free_port()}"

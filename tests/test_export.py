@@ -26,9 +26,9 @@ from mcap.reader import make_reader
 
 from qnash import wire
 from qnash.config import load
-from qnash.coordinator.inprocess import run_in_process
-from qnash.coordinator.simrecord import record
 from qnash.recording import DRAFT
+from qnash.simulator.inprocess import run_in_process
+from qnash.simulator.simrecord import record
 from qnash.traces.trace import Trace
 from qnash.traces.verify import verify
 from tests.conftest import CONFIGS, ROOT, cli_json, run_cli

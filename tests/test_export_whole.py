@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 from qnash import wire
 from qnash.config import load
 from qnash.coordinator.mcapwriter import McapWriter
-from qnash.coordinator.simrecord import record
+from qnash.simulator.simrecord import record
 from qnash.traces.export import WINDOW, _start, _Whole, export
 from qnash.traces.recover import rewrite
 from qnash.traces.trace import Trace, TraceError

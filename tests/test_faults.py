@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from qnash.coordinator.simulate import simulate as simulate_in_process
+from qnash.simulator.simulate import simulate as simulate_in_process
 from qnash.wire import BATCH
 from tests.conftest import CONFIGS, run_cli
 from tests.emulation import (

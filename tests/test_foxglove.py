@@ -18,7 +18,7 @@ import time
 
 import pytest
 
-from qnash.coordinator.up import free_port, listening
+from qnash.up import free_port, listening
 from tests.conftest import CONFIGS, ROOT, run_cli
 from tests.emulation import QNASH, verify, wait_for
 from tests.test_export import read_all

@@ -28,9 +28,9 @@ from qnash import wire
 from qnash.config import load, parse
 from qnash.coordinator.node import CoordinatorNode
 from qnash.coordinator.recorder import Recorder
-from qnash.coordinator.simulate import simulate as simulate_in_process
 from qnash.jammer.medium import Medium
 from qnash.players.process import PlayerNode
+from qnash.simulator.simulate import simulate as simulate_in_process
 from tests.conftest import CONFIGS
 from tests.emulation import messages
 

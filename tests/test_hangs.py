@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from qnash.coordinator.simulate import simulate as simulate_in_process
+from qnash.simulator.simulate import simulate as simulate_in_process
 from tests.conftest import CONFIGS
 from tests.emulation import (
     Cluster,

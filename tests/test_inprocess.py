@@ -11,9 +11,9 @@ import pytest
 
 from qnash import wire
 from qnash.config import load
-from qnash.coordinator.inprocess import run_in_process
-from qnash.coordinator.simulate import simulate
 from qnash.memory import Closed, MemoryNet, matches
+from qnash.simulator.inprocess import run_in_process
+from qnash.simulator.simulate import simulate
 from qnash.transport import AlreadyPresent, check_absent, fetch, query
 from tests.conftest import CONFIGS
 from tests.emulation import assert_same_result, assert_whole, decisions

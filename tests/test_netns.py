@@ -14,7 +14,7 @@ import uuid
 import numpy as np
 import pytest
 
-from qnash.coordinator.simulate import simulate as simulate_in_process
+from qnash.simulator.simulate import simulate as simulate_in_process
 from tests.conftest import CONFIGS, ROOT
 from tests.emulation import assert_same_result, decisions, load, simulate, stop, verify, wait_for
 

@@ -15,9 +15,9 @@ from qnash import wire
 from qnash.config import load
 from qnash.coordinator.node import CoordinatorError, CoordinatorNode, Phase
 from qnash.coordinator.recorder import Recorder
-from qnash.coordinator.simulate import simulate
 from qnash.jammer.medium import Medium
 from qnash.players.process import BATCH_S, PlayerNode
+from qnash.simulator.simulate import simulate
 from qnash.wire import BATCH
 from tests.conftest import CONFIGS
 

@@ -14,7 +14,7 @@ import time
 
 import pytest
 
-from qnash.coordinator.up import free_port
+from qnash.up import free_port
 from tests.conftest import CONFIGS, ROOT, run_cli
 from tests.emulation import verify
 

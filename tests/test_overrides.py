@@ -225,7 +225,7 @@ def test_bad_set_at_a_terminal():
 
 
 def test_up_passes_the_overrides_to_its_coordinator(tmp_path):
-    from qnash.coordinator.up import Up
+    from qnash.up import Up
 
     u = Up(NODOS, 5, "lockstep", 50, tmp_path / "x.mcap", "default",
            sets=["algorithm.h=0.4", "dos.kind=periodic"])
@@ -244,7 +244,7 @@ def test_up_passes_the_overrides_to_its_coordinator(tmp_path):
 
 @pytest.mark.slow
 def test_up_records_the_effective_config(tmp_path):
-    from qnash.coordinator.simulate import simulate
+    from qnash.simulator.simulate import simulate
     from qnash.traces.trace import Trace
     from tests.emulation import verify
 

@@ -17,7 +17,7 @@ import pytest
 
 from tests.conftest import ROOT
 
-ROLES = ("players", "jammer", "coordinator", "traces")
+ROLES = ("players", "jammer", "coordinator", "simulator", "traces")
 
 
 def test_a_source_tree_uses_its_own_roles(tmp_path):

@@ -19,13 +19,13 @@ import scipy.optimize
 
 from qnash import wire
 from qnash.config import ConfigError, load
-from qnash.coordinator.inprocess import run_in_process
-from qnash.coordinator.simrecord import record
-from qnash.coordinator.simulate import simulate
 from qnash.memory import MemoryNet
 from qnash.players.design import design
 from qnash.players.game import GameError, PythonGame
 from qnash.players.process import run_player
+from qnash.simulator.inprocess import run_in_process
+from qnash.simulator.simrecord import record
+from qnash.simulator.simulate import simulate
 from qnash.transport import GameMismatch
 from tests.conftest import CONFIGS, ROOT, one_line_exit_2, run_cli
 from tests.emulation import assert_same_result, assert_whole, start, stop, up, wait_for
@@ -278,7 +278,7 @@ def test_up_lockstep_is_simulate_bit_for_bit(tmp_path, name, rounds):
 def test_a_player_with_another_module_refuses_at_a_terminal(tmp_path):
     """A coordinator started with one module; the module then changes on 'this host': the
     player typed at a terminal refuses in one line, exit code 2."""
-    from qnash.coordinator.up import free_port, listening
+    from qnash.up import free_port, listening
 
     games = tmp_path / "games"
     games.mkdir()

@@ -12,12 +12,13 @@ import numpy as np
 import pytest
 
 from qnash import wire
-from qnash.config import Diverged, load
-from qnash.coordinator.inprocess import run_in_process
-from qnash.coordinator.simulate import simulate
+from qnash.config import load
+from qnash.errors import Diverged
 from qnash.players import Players
 from qnash.players.design import closed_loop, design, rho_closed_loop
 from qnash.players.unquantized import stepper, unquantized
+from qnash.simulator.inprocess import run_in_process
+from qnash.simulator.simulate import simulate
 from qnash.wire import topic_kind
 from tests.conftest import CONFIGS, cli_json, one_line_exit_2, run_cli
 from tests.emulation import assert_same_result, assert_whole, messages, up

@@ -8,7 +8,7 @@ import pytest
 
 from bench.reconstruct import PAPER, Batch, run_batch, sets
 from qnash.config import load
-from qnash.coordinator.simulate import simulate
+from qnash.simulator.simulate import simulate
 from tests.conftest import CONFIGS
 
 RECONSTRUCTED = CONFIGS / "paper-reconstructed.toml"

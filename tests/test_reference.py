@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from qnash.config import Config, load, parse
-from qnash.coordinator.simulate import simulate
 from qnash.players import Players, reference
 from qnash.players.reference import Reference
+from qnash.simulator.simulate import simulate
 from tests.conftest import CONFIGS
 
 PERIODIC = 'kind = "periodic"\nperiod_s = 0.5\non_s = 0.2\noffset_s = 0.13'  # 20 of 50 jammed
@@ -93,7 +93,7 @@ def neighbour_slots(cfg: Config) -> np.ndarray:
 
 
 def run(cfg: Config, rounds: int, ref: Reference | None = None) -> tuple[int | None, Reference]:
-    """Step Players as coordinator/simulate.py does, and the reference beside it; the first
+    """Step Players as simulator/simulate.py does, and the reference beside it; the first
     round after which some shared state differs in any bit, else None."""
     team = Players(cfg.game, cfg.graph, cfg.algo, range(cfg.n))
     ref = Reference(cfg.game, cfg.graph, cfg.algo) if ref is None else ref

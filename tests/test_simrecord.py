@@ -9,9 +9,9 @@ from collections import defaultdict
 import pytest
 
 from qnash.config import load
-from qnash.coordinator.inprocess import run_in_process
-from qnash.coordinator.simrecord import record
-from qnash.coordinator.simulate import simulate
+from qnash.simulator.inprocess import run_in_process
+from qnash.simulator.simrecord import record
+from qnash.simulator.simulate import simulate
 from tests.conftest import CONFIGS, run_cli
 from tests.emulation import assert_same_result, assert_whole, messages, up
 

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from qnash.config import load, parse
-from qnash.coordinator.simulate import simulate
 from qnash.players import Players
+from qnash.simulator.simulate import simulate
 from tests.conftest import CONFIGS, cli_json
 
 SIMULATE_KEYS = {"rounds", "successful_rounds", "x_final", "x_star", "error_final", "theta_final",

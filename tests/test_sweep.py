@@ -1,6 +1,6 @@
 """qnash sweep: grids of overrides, each point a simulate, one row per run.
 
-The grid syntax and the points are checked on the library (coordinator/sweep.py); the rows
+The grid syntax and the points are checked on the library (simulator/sweep.py); the rows
 through the command as a person runs it (real processes: the CLI, its pool of workers, a
 real Dask LocalCluster, Ctrl-C from a terminal), each against `simulate` of the same point
 computed here, bit for bit.
@@ -25,9 +25,9 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from qnash.config import ConfigError, load, parse
-from qnash.coordinator import sweep as sw
-from qnash.coordinator.simulate import simulate
 from qnash.jammer.dos import stats
+from qnash.simulator import sweep as sw
+from qnash.simulator.simulate import simulate
 from tests.conftest import CONFIGS, ROOT, one_line_exit_2, run_cli
 from tests.test_terminal import ctrl_c_at_terminal
 

@@ -25,7 +25,7 @@ from typing import NamedTuple
 
 import pytest
 
-from qnash.coordinator.up import free_port, listening
+from qnash.up import free_port, listening
 from tests.conftest import CONFIGS, ROOT, run_cli
 from tests.emulation import QNASH, alive, children, start, stop, verify, wait_for
 

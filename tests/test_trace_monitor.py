@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from qnash.coordinator.up import free_port
+from qnash.up import free_port
 from tests.conftest import CONFIGS, ROOT, cli_json, run_cli
 from tests.emulation import QNASH, children, wait_for
 

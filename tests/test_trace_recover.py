@@ -12,8 +12,8 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 
 from qnash import wire
-from qnash.coordinator.up import free_port
 from qnash.traces.recover import rewrite
+from qnash.up import free_port
 from qnash.wire import BATCH, STRETCH, topic_kind
 from tests.conftest import CONFIGS, cli_json, run_cli
 from tests.emulation import start, stop, wait_for

@@ -9,7 +9,7 @@ import pytest
 
 from qnash import wire
 from qnash.bus import open_session
-from qnash.coordinator.up import free_port
+from qnash.up import free_port
 from tests.conftest import cli_json, run_cli
 from tests.emulation import start, stop, wait_for
 from tests.trace_recordings import messages, recording

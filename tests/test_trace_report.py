@@ -9,9 +9,9 @@ from hypothesis import strategies as st
 
 from qnash import wire
 from qnash.config import load, parse
-from qnash.coordinator.simrecord import record
-from qnash.coordinator.simulate import simulate
 from qnash.players.unquantized import unquantized
+from qnash.simulator.simrecord import record
+from qnash.simulator.simulate import simulate
 from qnash.traces.report import Series, Style, _fig1, _fig3, _numbers, report, states_of
 from qnash.traces.trace import Trace
 from tests.conftest import CONFIGS, cli_json, run_cli

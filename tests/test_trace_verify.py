@@ -230,7 +230,7 @@ def test_info_describes_the_recording(paper):
 
 def test_info_says_what_wrote_the_file(tmp_path):
     """simulate --out and an export, each said as such (an emulation: above)."""
-    from qnash.coordinator.simrecord import record
+    from qnash.simulator.simrecord import record
 
     sim, view = tmp_path / "sim.mcap", tmp_path / "view.mcap"
     record(load(CONFIGS / "paper.toml"), 300, sim)

@@ -11,11 +11,11 @@ import pytest
 from qnash import wire
 from qnash.config import load
 from qnash.coordinator.recorder import Recorder
-from qnash.coordinator.simrecord import play, record
-from qnash.coordinator.simulate import team_summary
 from qnash.coordinator.summary import first_below
 from qnash.output import clean
 from qnash.recording import SUMMARY
+from qnash.simulator.simrecord import play, record
+from qnash.simulator.simulate import team_summary
 from qnash.traces import verify as v
 from qnash.traces.trace import Trace
 from tests.conftest import CONFIGS

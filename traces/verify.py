@@ -19,12 +19,12 @@ from numpy.typing import NDArray
 
 from qnash import wire
 from qnash.config import Config
-from qnash.coordinator.simulate import team_summary
 from qnash.coordinator.summary import REPRODUCED, bits_per_round, describe_lost, first_below
 from qnash.errors import QnashError
 from qnash.jammer.delivery import decision, deliveries
 from qnash.players import Players
 from qnash.recording import CONFIG, DOS, REPAIR
+from qnash.simulator.simulate import team_summary
 from qnash.wire import BATCH, STRETCH
 
 from .trace import Msg, Trace, TraceError
@@ -151,7 +151,7 @@ def _reproduces(trace: Trace, cfg: Config) -> bool:
     The re-run depends on nothing else, so a corrupt message leaves this true, while a config
     that is not the one that ran makes it false.
     """
-    from qnash.coordinator.simulate import simulate
+    from qnash.simulator.simulate import simulate
 
     res: dict[str, Any] = {**simulate(cfg, trace.rounds,
                                       jammed=trace.decisions() != wire.DELIVERED)}
@@ -169,7 +169,7 @@ def _replay(trace: Trace, cfg: Config, progress: Callable[[int], None] | None = 
 def _whole(trace: Trace, cfg: Config, progress: Callable[[int], None] | None = None
            ) -> dict[str, Any] | None:
     """A finished lockstep recording, verified channel by channel: the lockstep recording
-    is a function of the config alone (coordinator/simrecord.py plays it), so each
+    is a function of the config alone (simulator/simrecord.py plays it), so each
     channel's recorded payloads must be that list of byte strings, and each message may
     trail the furthest round recorded before it by at most LAG rounds. None when it is not
     such a file or anything differs: _by_round then names the first difference (this is ~10x
@@ -178,7 +178,7 @@ def _whole(trace: Trace, cfg: Config, progress: Callable[[int], None] | None = N
 
     import numpy as np
 
-    from qnash.coordinator.simrecord import play
+    from qnash.simulator.simrecord import play
 
     s = trace.summary
     if (not trace.complete or s is None or s.get("lost") or trace.mode != wire.Mode.lockstep

@@ -22,10 +22,9 @@ from pathlib import Path
 from types import FrameType
 from typing import NoReturn
 
+from qnash.coordinator.summary import Summary
 from qnash.errors import BAD_INPUT, QnashError
 from qnash.stderr import say
-
-from .summary import Summary
 
 _libc = ctypes.CDLL(None, use_errno=True)
 PR_SET_PDEATHSIG = 1
@@ -282,7 +281,7 @@ def up(config: Path, n: int, mode: str, rounds: int | None, out: Path, run: str 
     res["cpu_s"] = {name: round(c, 3) for name, c in u.cpu_s.items()}
     res["peak_rss_mb"] = {name: round(m, 1) for name, m in u.rss_mb.items()}
     if "lost" in res:
-        from .summary import describe_lost
+        from qnash.coordinator.summary import describe_lost
 
         return 1, res, f"the recording {res['mcap']} is incomplete: {describe_lost(res['lost'])}"
     bad = [k for k, c in codes.items() if k != "router" and c != 0]

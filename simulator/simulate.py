@@ -14,12 +14,12 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from qnash.config import Config, Diverged
+from qnash.config import Config
+from qnash.coordinator.summary import Summary, first_below, summary
+from qnash.errors import Diverged
 from qnash.jammer.delivery import decision
 from qnash.players import Players
 from qnash.wire import DELIVERED
-
-from .summary import Summary, first_below, summary
 
 CHECK_EVERY = 1024  # rounds between checks that the state is finite (Players.nonfinite: ~3 us)
 

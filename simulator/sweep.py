@@ -27,18 +27,16 @@ from typing import Any
 from qnash.config import (
     Config,
     ConfigError,
-    Diverged,
     EndedOnLoad,
     Override,
     game_origin,
     parse,
     parse_set,
 )
-from qnash.errors import QnashError
+from qnash.coordinator.summary import Summary
+from qnash.errors import Diverged, QnashError
 from qnash.outfile import take
 from qnash.players.game import GameEnded, GameError, PythonGame
-
-from .summary import Summary
 
 # the summary fields of a row, in order (wall_s and rounds_per_s are left out: timings)
 SUMMARY = ("rounds", "successful_rounds", "error_final", "x_final", "x_star", "theta_final",
@@ -303,7 +301,7 @@ def local(ts: Sequence[Task], workers: int) -> Iterator[dict[str, Any]]:
         pool = ctx.Pool(workers, initializer=_quiet, initargs=(started,))
     except OSError as e:
         raise WorkerDied(f"could not start {workers} worker processes ({e.strerror or e}); "
-                         "--workers 1 runs the points in this process") from None
+                         "--workers 1 (workers=1 in qnash.sweep) runs the points in this process") from None
     # its workers, to watch (the pool's own list; typeshed leaves out the private _pool)
     procs = list(pool._pool)  # type: ignore[attr-defined]
     try:
@@ -320,7 +318,7 @@ def local(ts: Sequence[Task], workers: int) -> Iterator[dict[str, Any]]:
                 if dead is not None and not started.is_set():
                     raise WorkerDied(f"the worker processes could not start (one exited with "
                                      f"code {dead.exitcode} before it took a point); --workers "
-                                     "1 runs the points in this process") from None
+                                     "1 (workers=1 in qnash.sweep) runs the points in this process") from None
                 if dead is not None:
                     raise WorkerDied(f"a worker process ended (exit code {dead.exitcode}) "
                                      "while it ran a point; stopped the sweep (a python "
@@ -597,9 +595,10 @@ def draw(ax: Any, rows: Sequence[dict[str, Any]], grids: Sequence[Grid]) -> list
         if (all(k.startswith("dos.") for k in keys) and all(nums) and len(a) > 1
                 and len(b) > 1):
             cs = ax.contour(a, b, Rz, levels=[1.0], colors="red", linewidths=1.5)
-            ax.clabel(cs, fmt={1.0: "1/T + Δ/τ_D = 1"}, fontsize=7)
-            ax.plot([], [], color="red", label="Theorem 1's bound (converges to its left)")
-            ax.legend(loc="upper left", fontsize=7)
+            if any(len(seg) for seg in cs.allsegs[0]):  # the grid crosses the bound
+                ax.clabel(cs, fmt={1.0: "1/T + Δ/τ_D = 1"}, fontsize=7)
+                ax.plot([], [], color="red", label="Theorem 1's bound (converges to its left)")
+                ax.legend(loc="upper left", fontsize=7)
         ax.set_xlabel(keys[0])
         ax.set_ylabel(keys[1])
     ax.set_title(f"{len(ok)} runs")

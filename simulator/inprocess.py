@@ -14,13 +14,12 @@ from collections.abc import Callable
 from pathlib import Path
 
 from qnash.config import Config
+from qnash.coordinator.process import CoordinatorOptions, run_coordinator
+from qnash.coordinator.summary import Summary
 from qnash.jammer.medium import run_jammer
 from qnash.memory import MemoryNet
 from qnash.players.process import run_player
 from qnash.wire import Mode
-
-from .process import CoordinatorOptions, run_coordinator
-from .summary import Summary
 
 
 def run_in_process(cfg: Config, rounds: int, out: Path, mode: str = Mode.lockstep,

@@ -24,14 +24,14 @@ from numpy.typing import NDArray
 
 from qnash import wire
 from qnash.config import Config
+from qnash.coordinator.recorder import Recorder
+from qnash.coordinator.summary import Summary, first_below
 from qnash.jammer.delivery import decision, deliveries, stretch, stretch_ends
 from qnash.output import clean
 from qnash.players import Players
 from qnash.recording import SUMMARY
 
-from .recorder import Recorder
 from .simulate import CHECK_EVERY, _diverged, team_summary
-from .summary import Summary, first_below
 
 # emit(topic, kind, k, datas): the messages of one channel for rounds k, k+1, ... (a tx: one
 # message, of round k), in the order a recorder writes them
