@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 from qnash import wire
 from qnash.config import Config
 from qnash.errors import QnashError
-from qnash.output import Lines
+from qnash.output import FewLines
 from qnash.recording import REPAIR
 
 from .history import History
@@ -114,7 +114,7 @@ class CoordinatorNode:
         self.dropped: dict[str, dict[str, dict[str, int]]] = {}  # at -> key -> reason -> count
         self.late: dict[str, int] = {}  # real time: messages after their deadline, per sender
         self.lateness: list[float] = []  # real time: s each tick was late (the ticker's)
-        self._say = Lines("coordinator", write=log)  # lines about drops: a few, then a count
+        self._say = FewLines("coordinator", write=log)  # lines about drops: a few, then a count
         # presence and the clocks (when, not what)
         self.present: set[str] = set()
         self.missing_since: float | None = None

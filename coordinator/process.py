@@ -29,7 +29,7 @@ from pathlib import Path
 from qnash import wire
 from qnash.bus import open_bus
 from qnash.config import Config, game_origin
-from qnash.output import clean
+from qnash.output import json_safe
 from qnash.recording import SUMMARY
 from qnash.stderr import say
 from qnash.transport import Bus
@@ -87,7 +87,7 @@ def run_coordinator(cfg: Config, rounds: int, options: CoordinatorOptions | None
             try:
                 res = c.run(progress)
                 res["mcap"] = str(out)
-                rec.metadata(SUMMARY, {"json": json.dumps(clean(res))})
+                rec.metadata(SUMMARY, {"json": json.dumps(json_safe(res))})
                 rec.close()  # complete before anyone is told to stop
             except RecorderError as e:
                 # nothing more can be recorded: stop everyone now rather than run blind
@@ -106,7 +106,7 @@ def run_coordinator(cfg: Config, rounds: int, options: CoordinatorOptions | None
 
 
 def write_summary(path: Path, res: Summary) -> None:
-    text = json.dumps(clean(res), allow_nan=False) + "\n"
+    text = json.dumps(json_safe(res), allow_nan=False) + "\n"
     if str(path).startswith("/proc/self/fd/"):  # a file handed to us (qnash up's)
         path.write_text(text)
         return

@@ -20,7 +20,7 @@ from qnash import wire
 from qnash.bus import open_bus
 from qnash.config import Config
 from qnash.errors import QnashError
-from qnash.output import Lines
+from qnash.output import FewLines
 from qnash.stderr import say
 from qnash.transport import Bus, check_absent, fetch, query, watch_coordinator
 
@@ -37,7 +37,7 @@ class JammerError(QnashError, RuntimeError):
 
 
 @dataclass
-class Closed:
+class ClosedRound:
     """A round the medium closed: what each player gets, and the bundle for the recorder."""
     k: int
     rx: list[bytes]  # per player 1..N
@@ -54,7 +54,7 @@ class Medium:
     realtime: bool
     k: int = 0  # the open round
     ticked: int = -1
-    last: Closed | None = None
+    last: ClosedRound | None = None
     drops: wire.Drops = field(init=False)
 
     def __post_init__(self) -> None:
@@ -70,18 +70,18 @@ class Medium:
         self.drops = wire.Drops(self.run)
         self.got: dict[int, tuple[list[int], bytes]] = {}  # round k's messages by sender
         self.resend_key = wire.medium_resend_key(self.run)
-        self.kept: deque[Closed] = deque()  # the last RETAIN rounds, for the recorder
+        self.kept: deque[ClosedRound] = deque()  # the last RETAIN rounds, for the recorder
 
-    def resume(self, last_bundle: bytes | None) -> Closed | None:
+    def resume(self, last_bundle: bytes | None) -> ClosedRound | None:
         """Continue after the last round the coordinator recorded; returns it to resend,
         since some players may not have got it."""
         if last_bundle is None:
             return None
         k, code, _, rx, count = wire.decode_bundle(last_bundle, self.n)
-        self.k, self.last = k + count, Closed(k, rx, last_bundle, count)
+        self.k, self.last = k + count, ClosedRound(k, rx, last_bundle, count)
         return replace(self.last, again=True)
 
-    def again(self, data: bytes) -> list[bytes]:
+    def kept_rounds(self, data: bytes) -> list[bytes]:
         """The recorder's request for rounds it lacks: the round messages of those kept."""
         try:
             ranges = wire.decode_resend(data, self.rounds)
@@ -99,7 +99,7 @@ class Medium:
             return None
         return wire.awaiting(self.k, [i for i in range(1, self.n + 1) if i not in self.got])
 
-    def on_message(self, topic: str, data: bytes) -> list[Closed] | None:
+    def on_message(self, topic: str, data: bytes) -> list[ClosedRound] | None:
         """The rounds this message closes (in order); None means stop."""
         try:
             if topic == self.tick_key:
@@ -135,7 +135,7 @@ class Medium:
             return  # the same message resent after an outage: nothing new
         self.got[i] = (q, data)
 
-    def _close(self) -> list[Closed]:
+    def _close(self) -> list[ClosedRound]:
         out = []
         while self.k < self.rounds:
             k, got = self.k, self.got
@@ -149,7 +149,7 @@ class Medium:
             rx = deliveries(k, {i: q for i, (q, _) in got.items()} if code == wire.DELIVERED
                             else None, self.neighbours, count)
             tx = [got[i][1] if i in got else None for i in range(1, self.n + 1)]
-            self.last = Closed(k, rx, wire.bundle(k, code, tx, rx, count), count)
+            self.last = ClosedRound(k, rx, wire.bundle(k, code, tx, rx, count), count)
             out.append(self.last)
             self.kept.append(self.last)
             while self.kept[0].k + self.kept[0].count <= self.k + count - RETAIN:
@@ -184,7 +184,7 @@ def run_jammer(run: str = "default", connect: list[str] | None = None,
         if resent:
             say(f"jammer: resuming run {run!r} at round {medium.k}")
 
-        def publish(closed: list[Closed]) -> None:
+        def publish(closed: list[ClosedRound]) -> None:
             for c in closed:
                 # the recorder first: it then holds every round any player has got (a round
                 # sent again is the players'; the recorder asks for what it lacks itself)
@@ -195,12 +195,12 @@ def run_jammer(run: str = "default", connect: list[str] | None = None,
 
         publish([resent] if resent else [])
         b.token(wire.key(run, "alive", "jammer"))
-        drop_line = Lines("jammer")
+        drop_line = FewLines("jammer")
         watch_coordinator(b, run, "jammer")
         while True:
             key, data = inbox.recv()
             if key == medium.resend_key:
-                for m in medium.again(data):
+                for m in medium.kept_rounds(data):
                     to_coordinator.put(m)  # the recorder's alone: the players had theirs
                 if (w := medium.awaiting()) is not None:
                     awaiting.put(w)

@@ -112,7 +112,7 @@ class Players:
                 entry[D + 1 + d, rows[real], nbr[real, d]] = n
                 entry[D + 1 + d, rows[real], n] = self.ids[real]
             entry[2 * D + 1, :, n] = entry[D + 1, :, n]  # weight 0: slot 0's, finite
-        self._src = sender * m + entry
+        self._sources = sender * m + entry
         self._own = rows * m + self.ids  # flat index of s[p, i] = x_i
         self._rows = np.repeat(rows, m).reshape(P, m)
         ymask = np.ones((P, m))
@@ -132,9 +132,9 @@ class Players:
         self._xy = self.s[:, :n]  # x_i and y_ij (j != i): what P_i reads; all of s if m == n
         self._z = self._xy.view()  # what the user's gradient reads: it may not write our state
         self._z.flags.writeable = False
-        self._E = np.zeros((2 * D + 2, P, m))  # x_hat(0) = y_hat(0) = 0
-        self.zhat = self._E[0]
-        self.Z = self._E[D + 1 : 2 * D + 1].transpose(1, 0, 2)  # (P, D, N): slot d's decoder
+        self._decoders = np.zeros((2 * D + 2, P, m))  # x_hat(0) = y_hat(0) = 0
+        self.zhat = self._decoders[0]
+        self.Z = self._decoders[D + 1 : 2 * D + 1].transpose(1, 0, 2)  # (P, D, N): slot d's decoder
         self._theta = float(algo.theta0)
         self._successes = 0
         self._enc = self.q_R.encoder((P, m))  # |b|, |Q| and the saturation counts, per entry
@@ -145,7 +145,7 @@ class Players:
         # little, so that a delivered round pays nothing for saturations_delivered)
         self._qmin = np.full((P, m), np.iinfo(np.int64).max)
         self._qmax = np.full((P, m), np.iinfo(np.int64).min)
-        self._satj = np.zeros((P, m))
+        self._sat_jammed = np.zeros((P, m))
         self._q = np.zeros((P, m), dtype=np.int64)
         # a batch of all players, in id order, is its own inbox: step(k, encode(k)) needs no copy
         self._whole = P == n and bool((self.ids == np.arange(n)).all())
@@ -153,16 +153,16 @@ class Players:
         # scratch, overwritten every round; views made once
         self._th = np.empty(())  # theta(k-1) as a 0-d array, then theta(k-1) * step
         self._bq = np.empty((P, m))  # (s - zhat) / theta
-        self._qf = np.empty((P, m))  # Q as floats
-        self._qf_flat = self._qf.ravel()
-        self._msg = np.empty_like(self._E)  # the Q each decoder reads, then theta Q
+        self._q_float = np.empty((P, m))  # Q as floats
+        self._qf_flat = self._q_float.ravel()
+        self._msg = np.empty_like(self._decoders)  # the Q each decoder reads, then theta Q
         self._diff = np.empty((D + 1, P, m))
         self._cons = np.empty((P, m))
         self._Ms = np.empty((P, n))
         self._Psum = np.empty((P, n))
         self._grad = np.empty(P)
         self._u = np.empty((2, P, m))
-        self._views = (self._E[: D + 1], self._E[D + 1 :], self._Psum[:, n - 1], self._u[0],
+        self._views = (self._decoders[: D + 1], self._decoders[D + 1 :], self._Psum[:, n - 1], self._u[0],
                        self._u[1])
         self._terms = tuple(self._diff[1:])
 
@@ -207,7 +207,7 @@ class Players:
     def saturations_delivered(self) -> NDArray[np.int64]:
         """Per player, saturated entries among its delivered messages (`saturations` counts
         every encoding, also the repeats of a jammed stretch, which nobody receives)."""
-        return (self._enc.sat - self._satj).sum(axis=1).astype(np.int64)  # type: ignore[no-any-return]
+        return (self._enc.sat - self._sat_jammed).sum(axis=1).astype(np.int64)  # type: ignore[no-any-return]
 
     def reports(self) -> list[tuple[float, float, int, int, int, int, int, int, int, int, int]]:
         """Every row's state as a state message carries it (wire.STATE_FIELDS after id and
@@ -243,7 +243,7 @@ class Players:
         if k == 0:
             self._q = np.zeros_like(self._q)
             return self._q
-        b, z, qf = self._bq, self._enc.z, self._qf
+        b, z, qf = self._bq, self._enc.z, self._q_float
         self._th[()] = self._theta
         np.subtract(self.s, self.zhat, b)
         np.divide(b, self._th, b)
@@ -277,7 +277,7 @@ class Players:
         added = sat - before
         if count > 1:
             sat += added * (count - 1)
-        self._satj += added * count  # none of these encodings is received
+        self._sat_jammed += added * count  # none of these encodings is received
         self.k = k + count
 
     def step(self, k: int, received: Mapping[int, ArrayLike] | ArrayLike | None) -> None:
@@ -292,21 +292,21 @@ class Players:
         self.k = k + 1
         if received is None:
             if k >= 1:  # nobody receives this round's encoding: nor its saturations
-                np.add(self._satj, self._enc.over, self._satj)
+                np.add(self._sat_jammed, self._enc.over, self._sat_jammed)
             return  # k in H_q: theta holds (gamma2 = 1), decoders hold, u = 0, sigma = 0
         if self._whole and received is self._q:
             inbox = self._qf_flat
         else:
             inbox = self._inbox(received).ravel()
         zhats, decoders, Psum_n, u0, u1 = self._views
-        E, s, u, diff, cons = self._E, self._xy, self._u, self._diff, self._cons
+        E, s, u, diff, cons = self._decoders, self._xy, self._u, self._diff, self._cons
         state = self.s  # s is its x and y_ij entries (all of it, but y_ii in "separate")
         if k >= 1:
             q = self._q  # what the held rows sent, delivered
             np.minimum(self._qmin, q, out=self._qmin)
             np.maximum(self._qmax, q, out=self._qmax)
             # Decoders: zhat(k) = zhat(k-1) + theta(k-1) Q(k)   (eqs. (7a), (8a))
-            msg = inbox.take(self._src, 0, self._msg, "clip")
+            msg = inbox.take(self._sources, 0, self._msg, "clip")
             self._th[()] = self._theta * self.q_R.step
             np.multiply(msg, self._th, msg)
             np.add(E, msg, E)

@@ -20,7 +20,7 @@ from qnash import wire
 from qnash.bus import open_bus
 from qnash.config import Config
 from qnash.errors import Diverged, QnashError
-from qnash.output import Lines
+from qnash.output import FewLines
 from qnash.stderr import say
 from qnash.transport import Bus, check_absent, fetch, query, watch_coordinator
 from qnash.wire import BATCH
@@ -235,7 +235,7 @@ def run_player(i: int, run: str = "default", connect: list[str] | None = None,
         for kind, m in out:
             pubs[kind].put(m)
         b.token(wire.key(run, "alive", "player", i))
-        drop_line = Lines(f"player {i}")
+        drop_line = FewLines(f"player {i}")
         watch_coordinator(b, run, f"player {i}")
         while True:
             key, data = inbox.recv()

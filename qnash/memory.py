@@ -33,7 +33,7 @@ def _match(e: list[str], k: list[str]) -> bool:
     return bool(k) and (e[0] == "*" or e[0] == k[0]) and _match(e[1:], k[1:])
 
 
-class Closed(BusError):
+class BusClosed(BusError):
     """recv() on a bus that was closed (or lost its coordinator) with nothing left."""
 
 
@@ -51,7 +51,7 @@ class _Inbox:
         with self._ready:
             while not self._q:
                 if self._bus._closed:
-                    raise Closed(self._bus.why or "the bus is closed")
+                    raise BusClosed(self._bus.why or "the bus is closed")
                 self._ready.wait()
             return self._q.popleft()
 
@@ -169,7 +169,7 @@ class MemoryBus:
         return not self._closed
 
     def lost(self, why: str) -> None:
-        """The coordinator is gone: this bus closes, and its loop's recv() raises Closed."""
+        """The coordinator is gone: this bus closes, and its loop's recv() raises BusClosed."""
         self.why = why
         self.close()
 

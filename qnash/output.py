@@ -11,19 +11,19 @@ from typing import Any
 from .stderr import say
 
 
-def clean(v: Any) -> Any:
+def json_safe(v: Any) -> Any:
     """JSON has no infinity: an unbounded figure is null."""
     if isinstance(v, float) and not math.isfinite(v):
         return None
     if isinstance(v, dict):
-        return {k: clean(x) for k, x in v.items()}
+        return {k: json_safe(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return [clean(x) for x in v]
+        return [json_safe(x) for x in v]
     return v
 
 
 def emit_json(obj: Mapping[str, Any]) -> None:
-    sys.stdout.write(json.dumps(clean(obj), allow_nan=False) + "\n")
+    sys.stdout.write(json.dumps(json_safe(obj), allow_nan=False) + "\n")
 
 
 def emit_table(title: str, rows: list[tuple[str, object]],
@@ -46,7 +46,7 @@ def _fmt(v: object) -> str:
     return str(v)
 
 
-class Lines:
+class FewLines:
     """Lines about bad input on stderr: at most one per `every` s, then how many were left
     unsaid, so that a flood cannot bury the terminal (the counts are in the summary)."""
 

@@ -27,7 +27,7 @@ from qnash.config import Config
 from qnash.coordinator.recorder import Recorder
 from qnash.coordinator.summary import Summary, first_below
 from qnash.jammer.delivery import decision, deliveries, stretch, stretch_ends
-from qnash.output import clean
+from qnash.output import json_safe
 from qnash.players import Players
 from qnash.recording import SUMMARY
 
@@ -111,7 +111,7 @@ def record(cfg: Config, rounds: int, out: Path, run: str = "default",
         res["mode"], res["simulated"] = wire.Mode.lockstep.value, True
         res["decisions"], res["messages"] = wire.tally(decisions), dict(rec.counts)
         res["dropped"], res["mcap"] = {}, str(out)
-        rec.metadata(SUMMARY, {"json": json.dumps(clean(res))})
+        rec.metadata(SUMMARY, {"json": json.dumps(json_safe(res))})
     finally:
         rec.close()
     return res

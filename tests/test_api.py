@@ -79,9 +79,16 @@ def test_run_rows_are_the_recordings_states_bit_for_bit(tmp_path):
     # and every row is the recorded state, as the mcap package reads it
     with open(p, "rb") as f:
         recorded = sorted((json.loads(m.data) for _, c, m in make_reader(f).iter_messages()
-                           if c.topic.endswith("/state")), key=lambda r: (r["k"], r["id"]))
+                           if wire.topic_kind(c.topic)[0] == "state"),
+                          key=lambda r: (r["k"], r["id"]))
+    assert len(recorded) == len(st)
+    for r in recorded:  # a Q range with nothing delivered yet (min > max) reads as <NA>
+        for q in ("q_x", "q_y"):
+            if r[f"{q}_min"] > r[f"{q}_max"]:
+                r[f"{q}_min"] = r[f"{q}_max"] = None
     rows = st.rename(columns={"round": "k", "player": "id"}).to_dict("records")
     assert [{k: r[k] for k in want} for r, want in zip(rows, recorded)] == recorded
+    assert any(r["q_x_min"] is None for r in recorded)  # round 0 at least
 
 
 def test_keep_final_and_every_n():

@@ -326,7 +326,7 @@ def _check(text: str) -> tuple[str, int]:
         _rejected(line, "c.toml: ")
         assert NAMED.search(line), line
         return "rejected", 0
-    json.dumps(output.clean(design(cfg.game, cfg.graph, cfg.algo).json()), allow_nan=False)
+    json.dumps(output.json_safe(design(cfg.game, cfg.graph, cfg.algo).json()), allow_nan=False)
     rounds = min(cfg.rounds, 300)
     s = stats(cfg.schedule, rounds * cfg.Delta, cfg.Delta)
     assert all(math.isfinite(v) for v in (s.dos_duration_s, s.inv_T, s.eta, s.kappa))

@@ -162,7 +162,7 @@ def result(net: Net) -> dict:
     for i, p in net.players.items():
         me = p.me
         out[i] = {"k": me.k, "theta": me._theta, "successes": me._successes,
-                  "s": me.s.copy(), "zhat": me.zhat.copy(), "Z": me.Z.copy(), "E": me._E.copy(),
+                  "s": me.s.copy(), "zhat": me.zhat.copy(), "Z": me.Z.copy(), "E": me._decoders.copy(),
                   "maxq": me._maxq.copy(), "sat": me._enc.sat.copy(), "x": me.x,
                   "saturations": me.saturations, "max_abs_q_x": me.max_abs_q_x,
                   "max_abs_q_y": me.max_abs_q_y}

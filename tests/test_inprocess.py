@@ -11,7 +11,7 @@ import pytest
 
 from qnash import wire
 from qnash.config import load
-from qnash.memory import Closed, MemoryNet, matches
+from qnash.memory import BusClosed, MemoryNet, matches
 from qnash.simulator.inprocess import run_in_process
 from qnash.simulator.simulate import simulate
 from qnash.transport import AlreadyPresent, check_absent, fetch, query
@@ -63,9 +63,9 @@ def test_a_memory_bus_delivers_in_order_answers_and_tells_presence():
     assert seen == [("alive/player/1", True), ("late alive/player/1", True),
                     ("alive/player/1", False), ("late alive/player/1", False)]
     assert not b.anyone("alive/player/1")
-    # a closed bus: its loop's recv() ends with Closed instead of blocking for ever
+    # a closed bus: its loop's recv() ends with BusClosed instead of blocking for ever
     b.lost("the coordinator is gone")
-    with pytest.raises(Closed, match="gone"):
+    with pytest.raises(BusClosed, match="gone"):
         inbox.recv()
 
 

@@ -53,7 +53,7 @@ def shared(team: Players) -> bytes:
     """Every state Players holds, in a fixed order: s, zhat, the decoders Z of each
     neighbour's zhat (padded slots: of its own), the x_hat_j decoders (j in N_i), theta,
     the success count and the summary's per-player figures."""
-    xhat_decoders = team._E[-1][team._weights[-1] > 0]
+    xhat_decoders = team._decoders[-1][team._weights[-1] > 0]
     return b"".join([team.s.tobytes(), team.zhat.tobytes(), team.Z.tobytes(),
                      xhat_decoders.tobytes(), np.float64(team._theta).tobytes(),
                      team.successes.tobytes(), team.max_abs_q_x.tobytes(),

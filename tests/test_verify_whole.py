@@ -12,7 +12,7 @@ from qnash import wire
 from qnash.config import load
 from qnash.coordinator.recorder import Recorder
 from qnash.coordinator.summary import first_below
-from qnash.output import clean
+from qnash.output import json_safe
 from qnash.recording import SUMMARY
 from qnash.simulator.simrecord import play, record
 from qnash.simulator.simulate import team_summary
@@ -50,7 +50,7 @@ def _recorded(tmp_path, cfg, rounds, emit_wrap):
         res = team_summary(cfg, rounds, team, 1.0, first_below(rows, cfg.game.x_star))
         res.update(mode="lockstep", decisions=wire.tally(decisions), messages=dict(rec.counts))
         emit_wrap.flush(emit)
-        rec.metadata(SUMMARY, {"json": json.dumps(clean(res))})
+        rec.metadata(SUMMARY, {"json": json.dumps(json_safe(res))})
     finally:
         rec.close()
     return out

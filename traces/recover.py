@@ -35,7 +35,7 @@ from qnash.coordinator.mcapwriter import McapWriter
 from qnash.outfile import whole_file
 from qnash.wire import topic_kind
 
-from .trace import Damage, Tell, TraceError, held, magic, read_records, read_summary
+from .trace import Damage, Tell, TraceError, chunks_between, magic, read_records, read_summary
 
 if TYPE_CHECKING:
     from mcap.summary import Summary
@@ -146,7 +146,7 @@ def rewrite(src: Path, dst: Path, message: MessageFn | None = None,
         w.finish()
         gaps: list[dict[str, Any]] = []
         for q, d in enumerate(skipped):
-            chunks, held_ = held(f, s.chunk_indexes, d.start, d.end) if s else (None, after.get(q))
+            chunks, held_ = chunks_between(f, s.chunk_indexes, d.start, d.end) if s else (None, after.get(q))
             meta = sum(d.start <= m.offset < d.end for m in s.metadata_indexes) if s else None
             gaps.append({"start": d.start, "end": d.end, "why": d.why, "kind": d.kind,
                          "chunks": chunks, "messages": held_ if d.kind == "skipped" else 0,

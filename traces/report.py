@@ -405,18 +405,18 @@ def _steps(ax: Axes, t: np.ndarray, v: np.ndarray, breaks: np.ndarray, Delta: fl
     tt = np.insert(np.column_stack([t, t + Delta]).ravel(), 2 * breaks, np.nan)
     flat = np.column_stack([t, t + Delta, np.full(len(t), np.nan)]).ravel()
 
-    def held(a: np.ndarray) -> np.ndarray:
+    def holding(a: np.ndarray) -> np.ndarray:
         return np.insert(np.repeat(a.astype(float), 2), 2 * breaks, np.nan)
 
     def levels(a: np.ndarray) -> np.ndarray:
         return np.column_stack([a, a, np.full(len(a), np.nan)]).ravel()
     for a in (v,) if lo is None else (v, lo):
-        line, = ax.plot(tt, held(a), lw=0.5, alpha=0.35, **kw)
+        line, = ax.plot(tt, holding(a), lw=0.5, alpha=0.35, **kw)
         kw["color"] = line.get_color()
         ax.plot(flat, levels(a), lw=1.2, solid_capstyle="butt", **kw)
         ax.plot(t, a, ".", ms=2.5, **kw)
     if lo is not None:
-        ax.fill_between(tt, held(lo), held(v), color=kw["color"], alpha=0.2, lw=0)
+        ax.fill_between(tt, holding(lo), holding(v), color=kw["color"], alpha=0.2, lw=0)
 
 
 def _integer_axis(ax: Axes) -> None:

@@ -461,7 +461,7 @@ def read_summary(f: BinaryIO, data_end: bool = True) -> tuple[Summary, int, int]
         release()
 
 
-def held(f: BinaryIO, chunk_indexes: Iterable[ChunkIndex], start: int, end: int
+def chunks_between(f: BinaryIO, chunk_indexes: Iterable[ChunkIndex], start: int, end: int
          ) -> tuple[int, int | None]:
     """(chunks, messages) that a summary's chunk indexes put in bytes [start, end) of f, the
     messages counted in each chunk's message index records (None if one does not read)."""
