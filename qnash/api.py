@@ -30,7 +30,7 @@ from qnash.config import MAX_ROUNDS, Config, ConfigError, load, parse_set
 from qnash.coordinator.summary import Summary, error
 from qnash.errors import QnashError
 from qnash.jammer.delivery import decision
-from qnash.traces.trace import TraceError
+from qnash.traces.records import TraceError
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -299,7 +299,7 @@ class Recording:
         (the summary's null). About 10 us a state (the paper's 750,000: ~10 s)."""
         import pandas as pd
 
-        from qnash.traces.trace import TraceError
+        from qnash.traces.records import TraceError
 
         trace = self._trace
         try:  # a finished file's, chunk by chunk (no object per message); else one by one

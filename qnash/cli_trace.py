@@ -84,7 +84,8 @@ def _find_run(cmd: str, run: str, connect: list[str] | None, zenoh_config: Path 
 
 
 def _trace(cmd: str, path: Path, progress: Callable[[int], None] | None = None) -> Trace:
-    from qnash.traces.trace import Trace, TraceError
+    from qnash.traces.records import TraceError
+    from qnash.traces.trace import Trace
 
     try:
         return Trace(path, progress)
@@ -103,7 +104,7 @@ def _or_fail(cmd: str, fn: Callable[[], T], file: Path | None = None) -> T:
     """A recording that lacks what the command needs is bad input: one line, exit 2."""
     from qnash.config import ConfigError
     from qnash.errors import Diverged
-    from qnash.traces.trace import TraceError
+    from qnash.traces.records import TraceError
 
     try:
         return fn()
@@ -121,8 +122,8 @@ def info(file: McapArg, json: JsonOpt = False) -> None:
     from mcap.writer import MCAP0_MAGIC as MAGIC
 
     from qnash.progress import MB, Progress
-    from qnash.traces.trace import info as read
-    from qnash.traces.trace import magic
+    from qnash.traces.info import info as read
+    from qnash.traces.records import magic
 
     # a finished file indexes itself (no bar); a killed writer's is scanned, then read
     torn = _or_fail("info", lambda: magic(file) != MAGIC, file)
@@ -300,7 +301,7 @@ def replay(
 def _verify(trace: Trace, file: Path, json: bool) -> None:
     from qnash.config import ConfigError
     from qnash.progress import Progress
-    from qnash.traces.trace import TraceError
+    from qnash.traces.records import TraceError
     from qnash.traces.verify import NotVerified, verify
 
     try:
@@ -358,9 +359,9 @@ def report(
     from mcap.writer import MCAP0_MAGIC as MAGIC
 
     from qnash.progress import MB, Progress
+    from qnash.traces.records import magic
     from qnash.traces.report import FORMATS, Style, report_files
     from qnash.traces.report import report as write
-    from qnash.traces.trace import magic
 
     if format not in FORMATS:
         fail(f"qnash report: --format {format!r}: one of {', '.join(FORMATS)}")

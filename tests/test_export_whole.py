@@ -20,8 +20,9 @@ from qnash.config import load
 from qnash.coordinator.mcapwriter import McapWriter
 from qnash.simulator.simrecord import record
 from qnash.traces.export import WINDOW, _start, _Whole, export
+from qnash.traces.records import TraceError
 from qnash.traces.recover import rewrite
-from qnash.traces.trace import Trace, TraceError
+from qnash.traces.trace import Trace
 from tests.conftest import CONFIGS
 from tests.trace_recordings import recording
 

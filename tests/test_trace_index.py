@@ -10,6 +10,7 @@ import struct
 import pytest
 from mcap.writer import MCAP0_MAGIC
 
+from qnash.traces import info as I
 from qnash.traces import trace as T
 from tests.conftest import CONFIGS, run_cli
 
@@ -26,12 +27,12 @@ def reading(path):
     """What the readers built on Trace see: counts, times, channels, decisions, the last
     whole round's x and info's table."""
     tr = T.Trace(path)
-    d = T.info(tr)
+    d = I.info(tr)
     del d["file"]
     payloads = tr.payloads(("tick", "tx", "rx", "state", "round"))  # every message, by topic
     return (tr.complete, tr.counts, tr.start_ns, tr.end_ns,
             sorted(c.topic for c in tr.channels.values()), tr.decisions().tolist(),
-            T._final(tr, tr.config), d, payloads), tr
+            I._final(tr, tr.config), d, payloads), tr
 
 
 def record_by_record(path, monkeypatch):

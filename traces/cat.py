@@ -26,7 +26,8 @@ import msgpack
 
 from qnash.recording import CONFIG, SUMMARY
 
-from .trace import Damage, Trace
+from .records import Damage
+from .trace import Trace
 
 BATCH = 1000  # lines a write
 SHAPES = 8  # topic shapes named when --topic matches nothing

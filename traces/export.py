@@ -36,7 +36,8 @@ from qnash.coordinator.summary import error
 from qnash.outfile import whole_file
 from qnash.recording import DRAFT, FOXGLOVE
 
-from .trace import Msg, Trace, TraceError
+from .records import TraceError
+from .trace import Msg, Trace
 
 WINDOW = 8192  # rounds: messages are written in log-time order within this reach
 

@@ -35,7 +35,7 @@ from qnash.coordinator.mcapwriter import McapWriter
 from qnash.outfile import whole_file
 from qnash.wire import topic_kind
 
-from .trace import Damage, Tell, TraceError, chunks_between, magic, read_records, read_summary
+from .records import Damage, Tell, TraceError, chunks_between, magic, read_records, read_summary
 
 if TYPE_CHECKING:
     from mcap.summary import Summary

@@ -16,7 +16,8 @@ import zenoh
 
 from qnash import wire
 
-from .trace import Msg, Trace, TraceError
+from .records import TraceError
+from .trace import Msg, Trace
 
 
 def patterns(trace: Trace, topics: list[str] | None) -> list[zenoh.KeyExpr] | None:

@@ -24,7 +24,8 @@ from qnash.coordinator.summary import bits_per_round
 from qnash.output import _fmt
 from qnash.players.unquantized import unquantized
 
-from .trace import Trace, TraceError, decided
+from .records import TraceError
+from .trace import Trace, decided
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes

@@ -27,7 +27,8 @@ from qnash.recording import CONFIG, DOS, REPAIR
 from qnash.simulator.simulate import team_summary
 from qnash.wire import BATCH, STRETCH
 
-from .trace import Msg, Trace, TraceError
+from .records import TraceError
+from .trace import Msg, Trace
 
 # How many rounds a message may trail its round in the file (lockstep grants 256 ahead).
 LAG = 4096
