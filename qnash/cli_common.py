@@ -199,5 +199,6 @@ WaitCoordinatorOpt = Annotated[float, typer.Option(
 """player, jammer: how long to wait for the router and the run's coordinator (its config)."""
 WaitRouterOpt = Annotated[Optional[float], typer.Option(
     "--wait", min=0, help="Seconds to keep retrying the router at start (no coordinator "
-    "needed).  [default: 5]", show_default=False, metavar="S")]
+    "needed).  [default: 5; monitor's live view: until the run is there, or Ctrl-C]",
+    show_default=False, metavar="S")]
 """replay, monitor: how long to wait for a Zenoh router only (None: 5 s)."""

@@ -52,12 +52,31 @@ def _wait(wait: float | None) -> float:
 
 
 def _find_run(cmd: str, run: str, connect: list[str] | None, zenoh_config: Path | None,
-              fn: Callable[[list[str] | None], T]) -> T:
+              fn: Callable[[list[str] | None], T], patient: bool = False) -> T:
     """fn(connect): with no --connect or --zenoh-config, at the router of this machine's
     `qnash up` of that run (its run file), else the default endpoint; a run not found is one
-    line with a hint."""
+    line with a hint. patient: a run not there yet is waited for (one line says so, Ctrl-C
+    stops), its run file looked for again at each try: a monitor started before the run."""
     from qnash import runfile
     from qnash.bus import DEFAULT_ENDPOINT, BusError
+
+    if patient:
+        told = False
+        while True:
+            try:
+                found = None if connect or zenoh_config else runfile.find(run)
+            except runfile.SeveralRuns as e:
+                fail(f"qnash {cmd}: {e}")
+            where = connect or ([found] if found else [DEFAULT_ENDPOINT])
+            try:
+                return fn(None if zenoh_config and not connect else where)
+            except BusError as e:
+                if type(e) is not BusError:  # refused (credentials): waiting will not help
+                    raise
+                if not told:
+                    say(f"qnash {cmd}: waiting for run {run!r} (nothing at {where[0]} yet: "
+                        "`qnash up CONFIG` starts one); Ctrl-C stops")
+                    told = True
 
     if connect or zenoh_config:
         def hinted() -> T:
@@ -508,12 +527,17 @@ def monitor(
                  + " and ".join(f for f, v in (("--once", once), ("--json", json)) if v))
         return _serve_foxglove(connect, run, zenoh_config, wait, port)
 
+    # the live view, with no --wait, waits for the run as `ros2 topic echo` does; a snapshot
+    # (--once, --json: scripts) gives up after --wait (5 s) as before
+    patient = wait is None and not (once or json)
+
     def watch(connect: list[str] | None) -> dict[str, Any] | None:
-        with open_session(connect=connect, user_config=zenoh_config, wait_s=_wait(wait)) as s:
+        with open_session(connect=connect, user_config=zenoh_config,
+                          wait_s=2.0 if patient else _wait(wait)) as s:
             with Watch(s, View(run)) as w:
                 got: dict[str, Any] | None = w.once(for_s, timeout) if once or json else w.live()
                 return got
-    snap = _find_run("monitor", run, connect, zenoh_config, watch)
+    snap = _find_run("monitor", run, connect, zenoh_config, watch, patient)
     if snap is None:
         fail(f"qnash monitor: nothing from run {run!r} within {timeout:g} s", 1)
     if json:

@@ -699,3 +699,47 @@ def test_monitor_foxglove_at_a_terminal():
                                  f"ws://127.0.0.1:{port} ") for ln in text.lines), text
     finally:
         stop([router])
+
+
+@pytest.mark.slow
+def test_the_live_monitor_waits_for_a_run_started_after_it(tmp_path):
+    """Started before the run, as one does (`ros2 topic echo` style): one line saying it
+    waits, then the run's table once `qnash up` is there, then Ctrl-C: 130, no traceback."""
+    try:
+        wait_for(lambda: not listening(7447), 60, "nothing listening on tcp/127.0.0.1:7447")
+    except AssertionError:
+        pytest.skip("something else listens on tcp/127.0.0.1:7447")
+    pid, fd = spawn(qnash("monitor"))
+    raw, up, status = b"", None, None
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and status is None:
+            if select.select([fd], [], [], 0.1)[0]:
+                try:
+                    raw += os.read(fd, 65536)
+                except OSError:
+                    break
+            if up is None and b"waiting for run 'default'" in raw:
+                time.sleep(3.0)  # a while of waiting: it must not give up (it did after 5 s)
+                up = subprocess.Popen([*QNASH, "up", str(CONFIGS / "paper-nodos.toml"),
+                                       "--rounds", "100000", "--out", str(tmp_path / "up.mcap")],
+                                      cwd=ROOT, stdin=subprocess.DEVNULL,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            if up is not None and b"/ 100000" in raw and b"\x03" not in raw:
+                os.write(fd, b"\x03")  # Ctrl-C, as typed
+                raw += b"\x03"
+            status = _reap(pid, 0)
+        status = status if status is not None else _reap(pid, 30)
+    finally:
+        if status is None:
+            os.kill(pid, signal.SIGKILL)
+            _reap(pid, 10)
+        os.close(fd)
+        if up is not None:
+            up.send_signal(signal.SIGINT)
+            up.wait(60)
+    text = Screen(raw.decode(errors="replace"))
+    assert up is not None, text  # it said it waits
+    assert b"\x03" in raw, text  # and the table came once the run was there
+    assert status is not None and os.waitstatus_to_exitcode(status) == 130, text
+    assert "Traceback" not in text and "cannot open a Zenoh session" not in text, text
