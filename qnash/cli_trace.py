@@ -364,6 +364,10 @@ def report(
                                      "rasterized.", min=10, max=1200)] = 100,
     no_title: Annotated[bool, typer.Option("--no-title", help="No titles on the figures (a "
                                            "paper's captions replace them).")] = False,
+    size: Annotated[Optional[str], typer.Option(
+        "--size", help="For a paper: column (3.5 x 2.6 in), page (7 x 4.2 in) or WxH in "
+        "inches, with 8 pt type and thinner curves (default 8 x 6 in at 10 pt).",
+        metavar="column|page|WxH", show_default=False)] = None,
     force: Annotated[bool, typer.Option("--force", help="Write over a report that DIR holds "
                                         "already.")] = False,
     json: JsonOpt = False,
@@ -379,7 +383,7 @@ def report(
 
     from qnash.progress import MB, Progress
     from qnash.traces.records import magic
-    from qnash.traces.report import FORMATS, Style, report_files
+    from qnash.traces.report import FORMATS, Style, report_files, size_of
     from qnash.traces.report import report as write
 
     if format not in FORMATS:
@@ -392,7 +396,11 @@ def report(
         fail(f"qnash report: --out {out} holds a report already ({held[0]}): give --force to "
              "write over it, or another folder")
     created = not out.exists()
-    style = Style(format, dpi, not no_title)
+    try:
+        inches = None if size is None else size_of(size)
+    except ValueError as e:
+        fail(f"qnash report: {e}")
+    style = Style(format, dpi, not no_title, inches)
     # part by part: a killed writer's file scanned, the file read (MB), its messages
     # decoded, the unquantized run (rounds), the figures drawn
     torn = _or_fail("report", lambda: magic(file) != MAGIC, file)

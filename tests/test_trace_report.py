@@ -189,7 +189,7 @@ def test_twenty_players_get_distinct_colours_and_a_legend(simulated):
     fig = _fig1(s, Style())
     (legend,) = fig.legends
     labels = [t.get_text() for t in legend.get_texts()]
-    assert labels[0] == "DoS" and labels[-1] == "$x^*$"
+    assert labels[0] == "DoS" and labels[-1] == "$x_i^*$"
     assert labels[1:-1] == [f"$x_{{{i}}}$" for i in range(1, 21)]  # x_10, not x_1 0
     colours = [tuple(h.get_color()) for h in legend.legend_handles[1:-1]]
     assert len(set(colours)) == 20
@@ -309,3 +309,61 @@ def test_fig4_csv_holds_each_float_as_its_shortest_text_bit_for_bit(simulated, t
         assert got.tobytes() == col.tobytes()
         assert all(r[j] == repr(float(r[j])) for r in rows)
     assert "0.03," in text and "0.029999999999999999" not in text
+
+
+# -- figures for a paper (--size): a column's width, 8 pt type, colours no one shares
+
+def test_a_column_size_figure_is_3_5_in_wide_with_8_pt_type(simulated, tmp_path):
+    import matplotlib
+    from matplotlib.text import Text
+
+    from qnash.traces.report import PAPER_RC, _fig4, size_of
+
+    style = Style("png", 100, True, size_of("column"))
+    report(Trace(simulated[0]), tmp_path / "col", style)
+    assert png_size(tmp_path / "col" / "fig1.png") == (350, 260)
+    assert png_size(tmp_path / "col" / "fig4.png") == (350, 260)
+    assert png_size(tmp_path / "col" / "fig3.png")[0] == 350
+    s = Series(Trace(simulated[0]))
+    with matplotlib.rc_context(PAPER_RC):
+        for fig in (_fig1(s, style), _fig3(s, style), _fig4(s, style)):
+            fig.canvas.draw() if hasattr(fig.canvas, "draw") else None
+            texts = [t for t in fig.findobj(Text) if t.get_visible() and t.get_text().strip()]
+            assert texts and min(t.get_fontsize() for t in texts) >= 8  # readable in print
+            assert max(t.get_fontsize() for t in texts) <= 9
+    assert size_of("page") == (7.0, 4.2) and size_of("4x3") == (4.0, 3.0)
+    for bad in ("3x", "x2", "huge", "0.5x2", "30x2"):
+        with pytest.raises(ValueError, match="column, page, or WxH"):
+            size_of(bad)
+
+
+def test_theta_has_a_colour_no_player_has_and_each_x_star_its_players(simulated):
+    from matplotlib.colors import to_rgba
+
+    from qnash.traces.report import _colours
+
+    s = Series(Trace(simulated[0]))
+    fig = _fig1(s, Style())
+    top, bottom = fig.axes[:2]
+    players = [to_rgba(c) for c in _colours(s.cfg.n)]
+    (theta,) = bottom.lines
+    assert to_rgba(theta.get_color()) not in players
+    stars = [ln for ln in top.lines if ln.get_linestyle() == ":" and len(ln.get_xdata()) == 2]
+    assert [to_rgba(ln.get_color()) for ln in stars] == players  # x*_i in player i's colour
+
+
+def test_fig3_in_a_pdf_is_an_image_inside_vector_axes(paper, tmp_path):
+    """Thousands of steps as paths were ~600 KB; rasterized (300 dpi), with the axes, ticks
+    and text still vectors."""
+    report(Trace(paper[0]), tmp_path / "pdf", Style("pdf"))
+    pdf = (tmp_path / "pdf" / "fig3.pdf").read_bytes()
+    assert b"/Subtype /Image" in pdf and b"/Font" in pdf
+    assert b"/Subtype /Image" not in (tmp_path / "pdf" / "fig1.pdf").read_bytes()
+
+
+def test_a_bad_size_is_one_line(simulated, tmp_path):
+    p = run_cli("report", simulated[0], "--out", tmp_path / "r", "--size", "3x")
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert p.stderr.strip() == ("qnash report: --size '3x': column, page, or WxH in inches, "
+                                "each 1 to 20 (e.g. 3.5x2.6)")
+    assert not (tmp_path / "r").exists()

@@ -13,7 +13,7 @@ import re
 import warnings
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol, cast
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -232,13 +232,46 @@ FORMATS = ("png", "pdf", "svg")
 SMALL_MULTIPLES = 8  # Fig. 3: one row per player up to this many, else ranges over players
 
 
+# --size: a paper's column and page widths (in), and the type size that stays readable there
+SIZES = {"column": (3.5, 2.6), "page": (7.0, 4.2)}
+PAPER_RC = {"font.size": 8, "axes.labelsize": 8, "axes.titlesize": 8.5, "xtick.labelsize": 8,
+            "ytick.labelsize": 8, "legend.fontsize": 8, "figure.titlesize": 9}
+VECTOR_DPI = 300  # what a PDF or SVG rasterizes (Fig. 3's steps) at, at the least: print
+
+
 class Style(NamedTuple):
-    """How the figures are written: file format, resolution, and whether they carry titles
-    (a paper's captions replace them)."""
+    """How the figures are written: file format, resolution, whether they carry titles
+    (a paper's captions replace them), and their size: None (8 x 6 in, 10 pt) or (w, h) in
+    inches at 8 pt type (size_of: column, page or WxH)."""
 
     format: str = "png"
     dpi: int = DPI
     titles: bool = True
+    size: tuple[float, float] | None = None
+
+
+def size_of(text: str) -> tuple[float, float]:
+    """--size's value: column (3.5 x 2.6 in), page (7 x 4.2 in) or WxH in inches."""
+    if text in SIZES:
+        return SIZES[text]
+    w, x, h = text.lower().partition("x")
+    try:
+        size = (float(w), float(h))
+    except ValueError:
+        size = (0.0, 0.0)
+    if not x or not all(1.0 <= v <= 20.0 for v in size):
+        raise ValueError(f"--size {text!r}: column, page, or WxH in inches, each 1 to 20 "
+                         "(e.g. 3.5x2.6)")
+    return size
+
+
+def _size(style: Style, default: tuple[float, float] = FIGSIZE) -> tuple[float, float]:
+    return default if style.size is None else style.size
+
+
+def _lw(style: Style, wide: float = 1.2) -> float:
+    """A curve's line width: thinner at a paper's size, where 1.2 pt would merge curves."""
+    return wide if style.size is None else 0.8 * wide / 1.2
 
 
 def _fig4_csv(path: Path, s: Series) -> None:
@@ -265,9 +298,12 @@ def report(trace: Trace, out: Path, style: Style | None = None,
     parts.phase("report: drawing", 3, "figures")
     draws: list[tuple[str, Callable[[Series, Style], Figure]]] = [
         ("fig1", _fig1), ("fig3", _fig3), ("fig4", _fig4)]
-    for j, (name, draw) in enumerate(draws):
-        _save(draw(s, style), paths[name], style)
-        parts.update(j + 1)
+    import matplotlib
+
+    with matplotlib.rc_context(cast(Any, PAPER_RC) if style.size is not None else None):
+        for j, (name, draw) in enumerate(draws):
+            _save(draw(s, style), paths[name], style)
+            parts.update(j + 1)
     _fig4_csv(paths["fig4_csv"], s)
     numbers = _numbers(trace, s)
     paths["report"].write_text(_markdown(trace, s, numbers, ext))
@@ -281,8 +317,10 @@ def _save(fig: Figure, path: Path, style: Style) -> None:
     # no creation date in PDF and SVG: the same recording gives the same files; SVG text
     # stays text (editable in a paper's figure, and searchable)
     meta = {"png": {}, "pdf": {"CreationDate": None}, "svg": {"Date": None}}[style.format]
+    dpi = style.dpi if style.format == "png" else max(style.dpi, VECTOR_DPI)
     with matplotlib.rc_context({"svg.fonttype": "none", "svg.hashsalt": "qnash"}):
-        fig.savefig(path, dpi=style.dpi, metadata=meta)
+        fig.savefig(path, dpi=dpi, metadata=meta)
+
 
 
 def _stride(K: int) -> int:
@@ -351,42 +389,44 @@ def report_files(ext: str) -> list[str]:
     return [f"fig1.{ext}", f"fig3.{ext}", f"fig4.{ext}", "fig4.csv", "report.md"]
 
 
-def draw_x(ax: Axes, s: Curves) -> None:
-    """Fig. 1, top: each x_i(k) in its colour, x* dotted, the DoS intervals grey."""
+def draw_x(ax: Axes, s: Curves, lw: float = 1.2) -> None:
+    """Fig. 1, top: each x_i(k) in its colour, x*_i dotted in the same colour (a game whose
+    x* are close, as Cournot's, still shows whose is whose), the DoS intervals grey."""
     st = _stride(s.K)
     _bands(ax, s)
-    for i, c in enumerate(_colours(s.cfg.n)):
-        ax.plot(s.t[::st], s.x[::st, i], lw=1.2, color=c, label=f"$x_{{{i + 1}}}$")
-    for v in s.cfg.game.x_star:
-        ax.axhline(v, color="k", lw=0.5, ls=":")
-    ax.plot([], [], color="k", lw=0.5, ls=":", label="$x^*$")
+    colours = _colours(s.cfg.n)
+    for i, c in enumerate(colours):
+        ax.plot(s.t[::st], s.x[::st, i], lw=lw, color=c, label=f"$x_{{{i + 1}}}$")
+    for v, c in zip(s.cfg.game.x_star, colours):
+        ax.axhline(v, color=c, lw=0.6, ls=":")
+    ax.plot([], [], color="0.3", lw=0.6, ls=":", label="$x_i^*$")
     ax.set_ylabel("$x_i(k)$")
 
 
-def draw_theta(ax: Axes, s: Curves) -> None:
+def draw_theta(ax: Axes, s: Curves, lw: float = 1.2) -> None:
     """Fig. 1, bottom: theta(k), log scale."""
     _bands(ax, s)
     st = _stride(s.K)
-    ax.semilogy(s.t[::st], s.theta[::st], color="C3", lw=1.2)
+    ax.semilogy(s.t[::st], s.theta[::st], lw=lw, color="k")  # black: no player's colour
     ax.set_ylabel(r"$\theta(k)$")
     ax.set_xlabel("t = k $\\Delta$ (s)")
 
 
-def draw_error(ax: Axes, s: Curves) -> None:
+def draw_error(ax: Axes, s: Curves, lw: float = 1.5) -> None:
     """Fig. 4: ||x(k) - x*|| without and under quantization, log scale."""
     st = _stride(s.K)
-    ax.semilogy(s.t[::st], s.error_unquantized[::st], lw=1.5, label="without quantization")
-    ax.semilogy(s.t[::st], s.error[::st], lw=1.5, ls="--", label="under quantization")
+    ax.semilogy(s.t[::st], s.error_unquantized[::st], lw=lw, label="without quantization")
+    ax.semilogy(s.t[::st], s.error[::st], lw=lw, ls="--", label="under quantization")
     ax.set_xlabel("t = k $\\Delta$ (s)")
     ax.set_ylabel(r"$\|x(k) - x^*\|$")
     ax.legend()
 
 
 def _fig1(s: Curves, style: Style) -> Figure:
-    fig, (top, bottom) = _figure(2)
-    draw_x(top, s)
+    fig, (top, bottom) = _figure(2, _size(style))
+    draw_x(top, s, _lw(style))
     _legend(fig, top, s.cfg.n + 2)
-    draw_theta(bottom, s)
+    draw_theta(bottom, s, _lw(style))
     if style.titles:
         fig.suptitle("Fig. 1: time responses of x(k) (top) and $\\theta$(k) (bottom)")
     return fig
@@ -402,7 +442,10 @@ def _steps(ax: Axes, t: np.ndarray, v: np.ndarray, breaks: np.ndarray, Delta: fl
     """A step plot of integers: v held over each delivered round [t, t + Delta) (bold, a dot
     on each, so that an isolated round shows too), the risers between rounds faint (dense
     rounds would make them a solid block, hiding which integers occur), broken where rounds
-    were not delivered (nothing travelled then); with lo, the band between lo and v."""
+    were not delivered (nothing travelled then); with lo, the band between lo and v.
+    Rasterized in a PDF or SVG (at VECTOR_DPI; axes and text stay vectors): thousands of
+    steps as paths were 596 KB of the paper's fig3.pdf (now 266 KB)."""
+    kw["rasterized"] = True
     tt = np.insert(np.column_stack([t, t + Delta]).ravel(), 2 * breaks, np.nan)
     flat = np.column_stack([t, t + Delta, np.full(len(t), np.nan)]).ravel()
 
@@ -454,7 +497,7 @@ def _fig3(s: Series, style: Style) -> Figure:
     breaks = _runs(k)
     colours = _colours(n)
     if n > SMALL_MULTIPLES:
-        fig, (top, bottom) = _figure(2)
+        fig, (top, bottom) = _figure(2, _size(style))
         for ax, q, what in ((top, np.diagonal(s.Q[k], axis1=1, axis2=2), "x"),
                             (bottom, _q_y(s, k).reshape(len(k), -1), "y")):
             if len(k):
@@ -462,10 +505,12 @@ def _fig3(s: Series, style: Style) -> Figure:
             ax.set_ylabel(f"Q for {what}")
             _integer_axis(ax)
         top.set_title(f"per round, from the smallest to the largest over the {n} players",
-                      fontsize=9)
+                      fontsize="medium")
         bottom.set_xlabel("t = k $\\Delta$ (s)")
     else:
-        size = (FIGSIZE[0], max(FIGSIZE[1], 1.1 * n + 1.0))
+        w, h = _size(style)
+        # a row per player: 1.1 in each at 10 pt, 0.55 in at a paper's 8 pt
+        size = (w, max(h, (1.1 if style.size is None else 0.55) * n + 1.0))
         fig = Figure(figsize=size, dpi=DPI, layout="constrained")
         axes = fig.subplots(n, 2, sharex=True, sharey="col", squeeze=False)
         q_y = _q_y(s, k)
@@ -483,10 +528,10 @@ def _fig3(s: Series, style: Style) -> Figure:
         for ax in axes.ravel():
             _integer_axis(ax)
             ax.grid(axis="y", lw=0.3, color="0.85")
-        axes[0, 0].set_title("for x: $Q_i$", fontsize=10)
+        axes[0, 0].set_title("for x: $Q_i$", fontsize="medium")
         axes[0, 1].set_title("for y: $Q_{ij}$, from the smallest to the largest over j"
                              + (" (j = i too)" if s.Q_self is not None else " $\\neq$ i"),
-                             fontsize=10)
+                             fontsize="medium")
         for ax in axes[-1]:
             ax.set_xlabel("t = k $\\Delta$ (s)")
     if style.titles:
@@ -495,8 +540,8 @@ def _fig3(s: Series, style: Style) -> Figure:
 
 
 def _fig4(s: Curves, style: Style) -> Figure:
-    fig = Figure(figsize=FIGSIZE, dpi=DPI, layout="constrained")
-    draw_error(fig.add_subplot(), s)
+    fig = Figure(figsize=_size(style), dpi=DPI, layout="constrained")
+    draw_error(fig.add_subplot(), s, _lw(style, 1.5))
     if style.titles:
         fig.suptitle("Fig. 4: dynamics of $\\|x(k) - x^*\\|$ without and under quantization")
     return fig
