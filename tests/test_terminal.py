@@ -235,6 +235,33 @@ def ctrl_c_at_terminal(argv, when, within: float = 120, cwd=ROOT,
     return Pressed(os.waitstatus_to_exitcode(status), screen, after, pid)
 
 
+def press_ctrl_c(argv, ready, within: float) -> tuple[bytes, int | None]:
+    """argv at a terminal; Ctrl-C typed once ready(what the screen got so far) is true, then
+    up to 30 s for it to end: (the raw screen, Ctrl-C as b"\\x03" where it was typed; the
+    wait status, None if it did not end: then it was killed, by pid)."""
+    pid, fd = spawn(argv)
+    raw, status = b"", None
+    try:
+        deadline = time.monotonic() + within
+        while time.monotonic() < deadline and status is None:
+            if select.select([fd], [], [], 0.1)[0]:
+                try:
+                    raw += os.read(fd, 65536)
+                except OSError:
+                    break
+            if b"\x03" not in raw and ready(raw):
+                os.write(fd, b"\x03")  # Ctrl-C, as typed
+                raw += b"\x03"
+            status = _reap(pid, 0)
+        status = status if status is not None else _reap(pid, 30)
+    finally:
+        if status is None:
+            os.kill(pid, signal.SIGKILL)
+            _reap(pid, 10)
+        os.close(fd)
+    return raw, status
+
+
 def _reap(pid: int, within: float) -> int | None:
     """The wait status of child pid once it has exited, or None if it runs past `within` s."""
     end = time.monotonic() + within
@@ -671,27 +698,14 @@ def test_monitor_foxglove_at_a_terminal():
     ep, port = f"tcp/127.0.0.1:{free_port()}", free_port()
     router = start("router", "--listen", ep, stderr=subprocess.DEVNULL)
     try:
-        pid, fd = spawn(qnash("monitor", "--foxglove", "--port", port, "--connect", ep))
-        raw, status = b"", None
-        try:
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline and status is None:
-                if select.select([fd], [], [], 0.2)[0]:
-                    try:
-                        raw += os.read(fd, 65536)
-                    except OSError:
-                        break
-                if b"Ctrl-C stops" in raw and b"\x03" not in raw:
-                    socket.create_connection(("127.0.0.1", port), timeout=5).close()  # it serves
-                    os.write(fd, b"\x03")  # Ctrl-C, as typed
-                    raw += b"\x03"
-                status = _reap(pid, 0)
-            status = status if status is not None else _reap(pid, 30)
-        finally:
-            if status is None:
-                os.kill(pid, signal.SIGKILL)
-                _reap(pid, 10)
-            os.close(fd)
+        def serving(raw: bytes) -> bool:
+            if b"Ctrl-C stops" not in raw:
+                return False
+            socket.create_connection(("127.0.0.1", port), timeout=5).close()  # it serves
+            return True
+
+        raw, status = press_ctrl_c(qnash("monitor", "--foxglove", "--port", port,
+                                         "--connect", ep), serving, 60)
         text = Screen(raw.replace(b"\x03", b"").decode("utf-8", "replace"))
         assert status is not None, text
         assert_clean(os.waitstatus_to_exitcode(status), text, 130)  # Ctrl-C: 130, as up's
@@ -709,32 +723,21 @@ def test_the_live_monitor_waits_for_a_run_started_after_it(tmp_path):
         wait_for(lambda: not listening(7447), 60, "nothing listening on tcp/127.0.0.1:7447")
     except AssertionError:
         pytest.skip("something else listens on tcp/127.0.0.1:7447")
-    pid, fd = spawn(qnash("monitor"))
-    raw, up, status = b"", None, None
+    up: subprocess.Popen[bytes] | None = None
+
+    def shown(raw: bytes) -> bool:
+        nonlocal up
+        if up is None and b"waiting for run 'default'" in raw:
+            time.sleep(3.0)  # a while of waiting: it must not give up (it did after 5 s)
+            up = subprocess.Popen([*QNASH, "up", str(CONFIGS / "paper-nodos.toml"),
+                                   "--rounds", "100000", "--out", str(tmp_path / "up.mcap")],
+                                  cwd=ROOT, stdin=subprocess.DEVNULL,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        return up is not None and b"/ 100000" in raw  # the run's table
+
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and status is None:
-            if select.select([fd], [], [], 0.1)[0]:
-                try:
-                    raw += os.read(fd, 65536)
-                except OSError:
-                    break
-            if up is None and b"waiting for run 'default'" in raw:
-                time.sleep(3.0)  # a while of waiting: it must not give up (it did after 5 s)
-                up = subprocess.Popen([*QNASH, "up", str(CONFIGS / "paper-nodos.toml"),
-                                       "--rounds", "100000", "--out", str(tmp_path / "up.mcap")],
-                                      cwd=ROOT, stdin=subprocess.DEVNULL,
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            if up is not None and b"/ 100000" in raw and b"\x03" not in raw:
-                os.write(fd, b"\x03")  # Ctrl-C, as typed
-                raw += b"\x03"
-            status = _reap(pid, 0)
-        status = status if status is not None else _reap(pid, 30)
+        raw, status = press_ctrl_c(qnash("monitor"), shown, 120)
     finally:
-        if status is None:
-            os.kill(pid, signal.SIGKILL)
-            _reap(pid, 10)
-        os.close(fd)
         if up is not None:
             up.send_signal(signal.SIGINT)
             up.wait(60)
