@@ -195,8 +195,8 @@ def simulate(cfg: Config | str | os.PathLike[str], rounds: int | None = None,
     _rounds(rounds)
     c = _config(cfg)
     K = c.rounds if rounds is None else rounds
+    rows = _rows(K, keep)  # a bad keep before the run, not after
     tr = trajectory(c, K)
-    rows = _rows(K, keep)
     ks, X = np.asarray(tr.ks, dtype=np.int64), tr.X
     # x(k) for k >= 1 is x after round k - 1: the last row of X at or before it, else x0
     j = np.searchsorted(ks, rows - 1, side="right") - 1
