@@ -19,12 +19,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from fractions import Fraction
 
 import numpy as np
 
-from .dos import Schedule
+from .dos import BUDGET_KEYS, Schedule
 
 # An interval jamming rounds a..b (b > a) is [a Delta, (b + EPS) Delta): H_q is half-open, so
 # it must reach past b Delta, by more than jammed()'s tolerance (1e-9 Delta) and the rounding
@@ -47,6 +47,9 @@ class Budget:
     def lemma1_bound(self, k: int, Delta: float) -> float:
         """Lemma 1's floor on T_S(0, k Delta), the successful transmissions in [0, k Delta]."""
         return (1 - self.resilience(Delta)) * k - (self.kappa + self.eta * Delta) / Delta
+
+
+assert BUDGET_KEYS == tuple(f.name for f in fields(Budget))  # the config's keys are its fields
 
 
 @dataclass(frozen=True)

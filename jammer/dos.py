@@ -9,6 +9,16 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+# The config's [dos] kinds and the keys each takes, beside the schedules they make (and
+# besides kind, and budget: Assumptions 3-4's constants, BUDGET_KEYS, which any kind may
+# carry to be checked against, as [dos.budget]; kind = "budget" takes them directly).
+BUDGET_KEYS = ("eta", "kappa", "tau_D", "T")
+DOS_KEYS = {"none": set(), "intervals": {"intervals"},
+            "periodic": {"period_s", "on_s", "offset_s", "horizon_s"},
+            "random": {"transitions", "duration_s", "horizon_s", "seed"},
+            "bernoulli": {"p", "seed", "horizon_s"},
+            "budget": {*BUDGET_KEYS, "horizon_s"}}
+
 
 @dataclass(frozen=True)
 class Schedule:

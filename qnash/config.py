@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from qnash.errors import BAD_INPUT, QnashError
 from qnash.jammer.budget import Budget, attacker, rounds_before
-from qnash.jammer.dos import Schedule
+from qnash.jammer.dos import BUDGET_KEYS, DOS_KEYS, Schedule
 from qnash.players import Algorithm, Game, Graph, gamemodule
 from qnash.players.game import GameEnded, GameError, PythonGame
 
@@ -102,18 +102,12 @@ class Config:
         return self.schedule_for(rounds).jammed(rounds, self.Delta)
 
 
-# Every key a config may hold, the one list: per [game] and [dos] kind (besides "kind" and
-# the keys every kind takes), then per section. An unknown key, or one of another kind, is
+# Every key a config may hold, the one list: per [game] kind (besides "kind" and x0) and
+# per [dos] kind (jammer/dos.py's DOS_KEYS, beside the schedules), then per section. An unknown key, or one of another kind, is
 # an error naming it, in the file as in --set.
 GAME_KEYS = {"hvac": {"rho", "xd", "p0", "q0"}, "quadratic": {"M", "b"},
              "python": {"module", "path", "gradient", "gradient_batch", "params", "n", "mu",
                         "l", "box"}}  # and x0
-BUDGET_KEYS = ("eta", "kappa", "tau_D", "T")
-DOS_KEYS = {"none": set(), "intervals": {"intervals"},
-            "periodic": {"period_s", "on_s", "offset_s", "horizon_s"},
-            "random": {"transitions", "duration_s", "horizon_s", "seed"},
-            "bernoulli": {"p", "seed", "horizon_s"},
-            "budget": {*BUDGET_KEYS, "horizon_s"}}  # and budget: Assumptions 3-4's, checked
 SECTIONS = {
     "game": {"kind", "x0"}.union(*GAME_KEYS.values()),
     "graph": {"kind", "edges", "weights"},

@@ -367,3 +367,34 @@ def test_a_bad_size_is_one_line(simulated, tmp_path):
     assert p.stderr.strip() == ("qnash report: --size '3x': column, page, or WxH in inches, "
                                 "each 1 to 20 (e.g. 3.5x2.6)")
     assert not (tmp_path / "r").exists()
+
+
+def test_every_figure_shares_one_time_axis_to_the_runs_end(simulated):
+    """Fig. 3 draws only delivered rounds: its axis still runs, as Fig. 1's and Fig. 4's,
+    from 0 to K Delta (the run's last round is jammed here)."""
+    from qnash.traces.report import _fig4
+
+    s = Series(Trace(simulated[0]))
+    assert not s.delivered[-1]
+    end = s.K * s.Delta
+    for fig in (_fig1(s, Style()), _fig3(s, Style()), _fig4(s, Style())):
+        for ax in fig.axes:
+            assert ax.get_xlim() == (0.0, end)
+
+
+def test_a_log_axis_over_a_decade_or_so_has_enough_labels():
+    """θ of the paper's whole run spans 1 to ~0.06: more than its two powers of ten
+    labelled (the figures draw a Run as they draw a recording's Series)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    import qnash
+
+    run = qnash.simulate(CONFIGS / "paper.toml")
+    assert 0.01 < run.theta[-1] < 0.1
+    fig = _fig1(run, Style())
+    FigureCanvasAgg(fig).draw()
+    theta_ax = fig.axes[1]
+    lo, hi = theta_ax.get_ylim()
+    labels = [t for t in [*theta_ax.get_yticklabels(), *theta_ax.get_yticklabels(minor=True)]
+              if t.get_text() and lo <= t.get_position()[1] <= hi]
+    assert len(labels) >= 4, [t.get_text() for t in labels]

@@ -401,6 +401,22 @@ def draw_x(ax: Axes, s: Curves, lw: float = 1.2) -> None:
         ax.axhline(v, color=c, lw=0.6, ls=":")
     ax.plot([], [], color="0.3", lw=0.6, ls=":", label="$x_i^*$")
     ax.set_ylabel("$x_i(k)$")
+    _time_axis(ax, s)
+
+
+def _log_labels(ax: Axes) -> None:
+    """A log axis over fewer than two decades labels some minor ticks too (2, 3, 5 x 10^n):
+    θ of the paper's run, 1 to 0.06, showed two labels."""
+    from matplotlib.ticker import LogFormatterSciNotation
+
+    ax.yaxis.set_minor_formatter(LogFormatterSciNotation(labelOnlyBase=False,
+                                                         minor_thresholds=(2, 0.5)))
+
+
+def _time_axis(ax: Axes, s: Curves) -> None:
+    """t from 0 to the last round's end, K Delta, in every figure: Fig. 3 (which draws only
+    delivered rounds) no longer ends where the last delivered round does."""
+    ax.set_xlim(0.0, s.K * s.Delta)
 
 
 def draw_theta(ax: Axes, s: Curves, lw: float = 1.2) -> None:
@@ -409,6 +425,8 @@ def draw_theta(ax: Axes, s: Curves, lw: float = 1.2) -> None:
     st = _stride(s.K)
     ax.semilogy(s.t[::st], s.theta[::st], lw=lw, color="k")  # black: no player's colour
     ax.set_ylabel(r"$\theta(k)$")
+    _log_labels(ax)
+    _time_axis(ax, s)
     ax.set_xlabel("t = k $\\Delta$ (s)")
 
 
@@ -419,6 +437,8 @@ def draw_error(ax: Axes, s: Curves, lw: float = 1.5) -> None:
     ax.semilogy(s.t[::st], s.error[::st], lw=lw, ls="--", label="under quantization")
     ax.set_xlabel("t = k $\\Delta$ (s)")
     ax.set_ylabel(r"$\|x(k) - x^*\|$")
+    _log_labels(ax)
+    _time_axis(ax, s)
     ax.legend()
 
 
@@ -504,6 +524,7 @@ def _fig3(s: Series, style: Style) -> Figure:
                 _steps(ax, t, q.max(axis=1), breaks, s.Delta, lo=q.min(axis=1), color="C0")
             ax.set_ylabel(f"Q for {what}")
             _integer_axis(ax)
+            _time_axis(ax, s)
         top.set_title(f"per round, from the smallest to the largest over the {n} players",
                       fontsize="medium")
         bottom.set_xlabel("t = k $\\Delta$ (s)")
@@ -527,6 +548,7 @@ def _fig3(s: Series, style: Style) -> Figure:
             right.yaxis.tick_right()
         for ax in axes.ravel():
             _integer_axis(ax)
+            _time_axis(ax, s)
             ax.grid(axis="y", lw=0.3, color="0.85")
         axes[0, 0].set_title("for x: $Q_i$", fontsize="medium")
         axes[0, 1].set_title("for y: $Q_{ij}$, from the smallest to the largest over j"
