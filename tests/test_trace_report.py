@@ -346,7 +346,7 @@ def test_theta_has_a_colour_no_player_has_and_each_x_star_its_players(simulated)
     fig = _fig1(s, Style())
     top, bottom = fig.axes[:2]
     players = [to_rgba(c) for c in _colours(s.cfg.n)]
-    (theta,) = bottom.lines
+    (theta,) = [ln for ln in bottom.lines if ln.get_marker() != "|"]  # not the ticks
     assert to_rgba(theta.get_color()) not in players
     stars = [ln for ln in top.lines if ln.get_linestyle() == ":" and len(ln.get_xdata()) == 2]
     assert [to_rgba(ln.get_color()) for ln in stars] == players  # x*_i in player i's colour
@@ -398,3 +398,15 @@ def test_a_log_axis_over_a_decade_or_so_has_enough_labels():
     labels = [t for t in [*theta_ax.get_yticklabels(), *theta_ax.get_yticklabels(minor=True)]
               if t.get_text() and lo <= t.get_position()[1] <= hi]
     assert len(labels) >= 4, [t.get_text() for t in labels]
+
+
+def test_each_stretch_of_delivered_rounds_has_a_tick_whatever_the_resolution(simulated):
+    """A marker (points, not data units) at the top edge for every delivered stretch, in
+    Fig. 1 and Fig. 4 alike."""
+    s = Series(Trace(simulated[0]))
+    ok = np.concatenate([[0], s.delivered.astype(np.int8), [0]])
+    first = np.flatnonzero(np.diff(ok) == 1) * s.Delta
+    top = _fig1(s, Style()).axes[0]
+    (ticks,) = [ln for ln in top.lines if ln.get_marker() == "|"]
+    assert ticks.get_xdata().tolist() == first.tolist() and len(first) > 1
+    assert ticks.get_label() == "_delivered"  # the figure's legend keeps its entries

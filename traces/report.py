@@ -9,6 +9,7 @@ fig4.csv holds the data of Fig. 4, one row per k.
 
 from __future__ import annotations
 
+import math
 import re
 import warnings
 from collections.abc import Callable
@@ -375,13 +376,23 @@ class Curves(Protocol):
 
 
 def _bands(ax: Axes, s: Curves) -> None:
-    """Grey bands over the jammed rounds (the DoS intervals), orange over late rounds."""
+    """Grey bands over the jammed rounds (the DoS intervals), orange over late rounds, and
+    a tick at the top edge for each stretch of delivered rounds. A delivered round between
+    jammed ones is 1/150,000 of the paper's axis: as a gap in the band it shows as a white
+    hairline or not at all depending on the resolution; the tick is a marker, a fixed
+    size in points, so it shows at any size and dpi."""
     for code, colour, label in ((wire.JAMMED, "0.8", "DoS"), (wire.INCOMPLETE, "#f5c9a0", "late")):
         hit = np.concatenate([[0], (s.decisions == code).astype(np.int8), [0]])
         starts, ends = np.flatnonzero(np.diff(hit) == 1), np.flatnonzero(np.diff(hit) == -1)
         for q, (a, b) in enumerate(zip(starts, ends)):
             ax.axvspan(a * s.Delta, b * s.Delta, color=colour, lw=0, zorder=0,
                        label=label if q == 0 else None)
+    ok = np.concatenate([[0], (s.decisions == wire.DELIVERED).astype(np.int8), [0]])
+    first = np.flatnonzero(np.diff(ok) == 1)  # the first round of each delivered stretch
+    if len(first) and (s.decisions != wire.DELIVERED).any():
+        ax.plot(first * s.Delta, np.ones(len(first)), ls="", marker="|", ms=5, mew=0.8,
+                color="0.25", transform=ax.get_xaxis_transform(), clip_on=False,
+                label="_delivered", zorder=3)  # (not in the legend: README says)
 
 
 def report_files(ext: str) -> list[str]:
@@ -404,13 +415,21 @@ def draw_x(ax: Axes, s: Curves, lw: float = 1.2) -> None:
     _time_axis(ax, s)
 
 
-def _log_labels(ax: Axes) -> None:
-    """A log axis over fewer than two decades labels some minor ticks too (2, 3, 5 x 10^n):
-    θ of the paper's run, 1 to 0.06, showed two labels."""
-    from matplotlib.ticker import LogFormatterSciNotation
+def _log_labels(ax: Axes, values: NDArray[np.float64]) -> None:
+    """A log axis over fewer than two decades of values labels its 2 and 5 x 10^n minor
+    ticks too (θ of the paper's run, 1 to 0.06, showed two labels); more would crowd a
+    column-wide figure."""
+    from matplotlib.ticker import FuncFormatter
 
-    ax.yaxis.set_minor_formatter(LogFormatterSciNotation(labelOnlyBase=False,
-                                                         minor_thresholds=(2, 0.5)))
+    v = values[np.isfinite(values) & (values > 0)]
+    if not v.size or v.max() / v.min() >= 100:
+        return
+
+    def label(y: float, _: int) -> str:
+        e = math.floor(math.log10(y) + 1e-9)
+        m = round(y / 10.0**e)
+        return f"${m}\\times10^{{{e}}}$" if m in (2, 5) else ""
+    ax.yaxis.set_minor_formatter(FuncFormatter(label))
 
 
 def _time_axis(ax: Axes, s: Curves) -> None:
@@ -425,7 +444,7 @@ def draw_theta(ax: Axes, s: Curves, lw: float = 1.2) -> None:
     st = _stride(s.K)
     ax.semilogy(s.t[::st], s.theta[::st], lw=lw, color="k")  # black: no player's colour
     ax.set_ylabel(r"$\theta(k)$")
-    _log_labels(ax)
+    _log_labels(ax, s.theta)
     _time_axis(ax, s)
     ax.set_xlabel("t = k $\\Delta$ (s)")
 
@@ -437,7 +456,7 @@ def draw_error(ax: Axes, s: Curves, lw: float = 1.5) -> None:
     ax.semilogy(s.t[::st], s.error[::st], lw=lw, ls="--", label="under quantization")
     ax.set_xlabel("t = k $\\Delta$ (s)")
     ax.set_ylabel(r"$\|x(k) - x^*\|$")
-    _log_labels(ax)
+    _log_labels(ax, np.concatenate([s.error, s.error_unquantized]))
     _time_axis(ax, s)
     ax.legend()
 
