@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from qnash.errors import BAD_INPUT, QnashError, one_line
+from qnash.errors import BAD_INPUT, QnashError, brief
 
 from . import gamemodule
 
@@ -164,7 +164,7 @@ class PythonGame:
             hint = (" (i is 0-based: player 1 is i = 0)"
                     if isinstance(e, (TypeError, IndexError)) else "")
             raise GameError(f"{self._where(k)}the gradient of player {int(ids[p]) + 1} "
-                            f"({self.source}) raised {type(e).__name__}: {one_line(e)}"
+                            f"({self.source}) raised {type(e).__name__}: {brief(e)}"
                             f"{hint}") from None
         except BaseException as e:  # SystemExit, os._exit trapped, its own KeyboardInterrupt
             what = gamemodule.ending(e)
@@ -254,7 +254,7 @@ class PythonGame:
                                     f"{e}, not a float") from None
                 except Exception as e:
                     raise GameError(f"the gradient of player {i + 1} ({self.source}) raised "
-                                    f"{type(e).__name__}: {one_line(e)}") from None
+                                    f"{type(e).__name__}: {brief(e)}") from None
                 except BaseException as e:
                     if (what := gamemodule.ending(e)) is None:
                         raise  # the user's Ctrl-C

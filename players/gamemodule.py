@@ -17,7 +17,7 @@ from types import ModuleType
 from typing import TextIO
 
 from qnash import interrupts
-from qnash.errors import one_line
+from qnash.errors import brief
 
 _LOADED: dict[tuple[str, str], ModuleType] = {}  # (file, digest) -> module: each executed once
 
@@ -166,7 +166,7 @@ def load(module: str | None, path: str | None, base: Path,
                 if not isinstance(e, Exception) and (what := ending(e)) is None:
                     raise  # the user's Ctrl-C
                 raise ModuleLoadError(f"importing {file} " + (
-                    f"raised {type(e).__name__}: {one_line(e)}" if isinstance(e, Exception) else
+                    f"raised {type(e).__name__}: {brief(e)}" if isinstance(e, Exception) else
                     f"tried to end the process ({what}): a game's module must not")) from None
             finally:
                 running(False)
@@ -181,7 +181,7 @@ def load(module: str | None, path: str | None, base: Path,
         if not isinstance(e, Exception) and (what := ending(e)) is None:
             raise  # the user's Ctrl-C
         raise ModuleLoadError(f"cannot import {module!r} (" + (
-            f"{type(e).__name__}: {one_line(e)}" if isinstance(e, Exception) else
+            f"{type(e).__name__}: {brief(e)}" if isinstance(e, Exception) else
             f"it tried to end the process: {what}") + ")") from None
     finally:
         running(False)

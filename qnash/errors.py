@@ -36,7 +36,7 @@ class QnashError(Exception):
             cls.exit_code = exit_code
 
 
-def one_line(e: BaseException, limit: int = 200) -> str:
+def brief(e: BaseException, limit: int = 200) -> str:
     """What an exception says (one raised by the user's code: a game's), on one line of at
     most `limit` characters."""
     s = " ".join(str(e).split())

@@ -256,7 +256,7 @@ def test_a_diverging_run_names_the_first_round_and_player(tmp_path, change):
     note, error = r.stderr.splitlines()
     assert note == ("qnash: note: [dos].horizon_s = 3 s ends the DoS schedule at round 300 of "
                     "3000: no later round is jammed"), r.stderr
-    _rejected(error, f"qnash: config error: {line}")
+    _rejected(error, f"qnash: {line}")  # a run that diverged: no config error (exit 2 still)
 
 
 def test_players_nonfinite_names_the_held_player():
@@ -387,7 +387,7 @@ def test_a_diverging_emulation_stops_in_one_line_as_simulate_does(tmp_path):
     import re
 
     # the first to diverge (several may, in the same round: whichever stops first is named)
-    said = re.findall(rf"qnash: config error: round {k}: the state of player (\d+) is not "
+    said = re.findall(rf"qnash: round {k}: the state of player (\d+) is not "
                       r"finite", r.stderr)
     assert said, r.stderr
     assert re.search(rf"qnash up: player({'|'.join(said)}) exited with code 2; every process "
