@@ -371,6 +371,8 @@ def sweep(cfg: Config | str | os.PathLike[str], grid: Mapping[str, Sequence[Any]
         found = sw.local(ts, max(1, min(workers or os.cpu_count() or 1, len(ts))))
     try:
         rows = sorted(found, key=lambda r: (r["point"], r.get("seed") or 0))
+    except sw.WorkerDied as e:  # its line names the CLI's flag: here it is an argument
+        raise sw.WorkerDied(str(e).replace("--workers 1", "workers=1")) from None
     finally:
         found.close()  # type: ignore[attr-defined]  # a generator: the pool, now
     cols = sw.columns(grids)

@@ -301,7 +301,7 @@ def local(ts: Sequence[Task], workers: int) -> Iterator[dict[str, Any]]:
         pool = ctx.Pool(workers, initializer=_quiet, initargs=(started,))
     except OSError as e:
         raise WorkerDied(f"could not start {workers} worker processes ({e.strerror or e}); "
-                         "--workers 1 (workers=1 in qnash.sweep) runs the points in this process") from None
+                         "--workers 1 runs the points in this process") from None
     # its workers, to watch (the pool's own list; typeshed leaves out the private _pool)
     procs = list(pool._pool)  # type: ignore[attr-defined]
     try:
@@ -318,7 +318,7 @@ def local(ts: Sequence[Task], workers: int) -> Iterator[dict[str, Any]]:
                 if dead is not None and not started.is_set():
                     raise WorkerDied(f"the worker processes could not start (one exited with "
                                      f"code {dead.exitcode} before it took a point); --workers "
-                                     "1 (workers=1 in qnash.sweep) runs the points in this process") from None
+                                     "1 runs the points in this process") from None
                 if dead is not None:
                     raise WorkerDied(f"a worker process ended (exit code {dead.exitcode}) "
                                      "while it ran a point; stopped the sweep (a python "

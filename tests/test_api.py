@@ -339,3 +339,19 @@ def test_a_run_says_itself_in_one_line_and_states_say_none_yet_as_na(tmp_path):
     first = st[st["round"] == 0]
     assert first["q_x_min"].isna().all() and first["q_y_max"].isna().all()  # none delivered
     assert st["q_x_min"].dtype == "Int64" and not st[st["round"] == 5]["q_x_min"].isna().any()
+
+
+def test_a_sweep_whose_workers_cannot_start_names_the_argument(tmp_path):
+    """As the CLI's line names --workers 1, the API's names workers=1."""
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(
+        "import os, sys\nif '--multiprocessing-fork' in sys.argv:\n    os._exit(3)\n")
+    code = ("import qnash\n"
+            "try:\n"
+            f"    qnash.sweep({str(PAPER)!r}, {{'algorithm.h': [0.3, 0.2]}}, workers=2, rounds=50)\n"
+            "except qnash.QnashError as e:\n"
+            "    print(e)\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
+                       env={**os.environ, "PYTHONPATH": str(site)}, timeout=120)
+    assert p.stdout.strip().endswith("workers=1 runs the points in this process"), p
