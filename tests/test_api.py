@@ -156,9 +156,12 @@ def test_the_figures_draw_into_given_axes(tmp_path):
     a, b = fig.subplots(2)
     assert qnash.plot.fig1(run, ax=a, theta_ax=b) is a
     n = run.config.n
-    assert len(a.lines) == n + n + 1  # x_i, x*_i, x*'s legend entry
-    assert a.lines[0].get_xydata()[-1].tolist() == [run.t[-1], run.x[-1, 0]]
-    assert len(b.lines) == 1 and b.get_yscale() == "log"
+    curves = [ln for ln in a.lines if ln.get_marker() != "|"]  # not the delivered ticks
+    assert len(curves) == n + n + 1  # x_i, x*_i, x*'s legend entry
+    assert curves[0].get_xydata()[-1].tolist() == [run.t[-1], run.x[-1, 0]]
+    assert [ln.get_marker() for ln in a.lines].count("|") == 1  # the delivered stretches
+    assert len([ln for ln in b.lines if ln.get_marker() != "|"]) == 1
+    assert b.get_yscale() == "log"
     ax = Figure().subplots()
     assert qnash.plot.fig4(run, ax=ax) is ax
     assert [ln.get_label() for ln in ax.lines] == ["without quantization", "under quantization"]
