@@ -905,7 +905,10 @@ def test_a_game_edited_during_a_sweep_stops_it(tmp_path, workers):
         while not (out.exists() and len(out.read_text().splitlines()) >= 3):
             assert p.poll() is None and time.monotonic() < deadline, p.communicate()
             time.sleep(0.05)
-        game.write_text(SLOW_GAME + "\n# edited\n")
+        # saved as an editor does, whole at once: a worker that read it half-written would
+        # fail to load it (a row with its error, and no digest) rather than see it edited
+        (edited := tmp_path / "g.py.new").write_text(SLOW_GAME + "\n# edited\n")
+        os.replace(edited, game)
         _, err = p.communicate(timeout=120)
     finally:
         p.kill()
