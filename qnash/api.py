@@ -276,8 +276,12 @@ class Recording:
         from qnash.traces.report import Series
 
         s = Series(self._trace)
-        return Run(self.config, self.summary, np.arange(s.K + 1, dtype=np.int64), s.x,
-                   s.theta, s.decisions, self.path)
+        run = Run(self.config, self.summary, np.arange(s.K + 1, dtype=np.int64), s.x,
+                  s.theta, s.decisions, self.path)
+        # the Series re-ran the unquantized algorithm already (Fig. 4's other curve): its
+        # result is the Run's cached property, not a second run of it
+        run.__dict__["error_unquantized"] = s.error_unquantized
+        return run
 
     def messages(self, topic: str | None = None, kind: str | None = None) -> Iterator[Message]:
         """Every message in recorded order, decoded as it is read; only those on `topic`,
