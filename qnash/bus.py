@@ -95,6 +95,10 @@ def open_session(connect: list[str] | None = None, listen: list[str] | None = No
                                   "user/password in the --zenoh-config file") from None
             else:
                 refused = 0
+            if listen and "already in use" in str(e):
+                raise BusError(f"{', '.join(listen)} is taken (another router, or another "
+                               "run's?): listen on another, e.g. --listen "
+                               "tcp/127.0.0.1:7448") from None
             if time.monotonic() > deadline:
                 where = ", ".join(connect or listen or [str(user_config or DEFAULT_ENDPOINT)])
                 raise BusError(f"cannot open a Zenoh session on {where} within {wait_s:g} s "

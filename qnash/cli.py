@@ -545,7 +545,8 @@ def up(
             output.emit_json(res)
         else:
             _print_summary(f"emulation of {config} ({cfg.n} players, trace: {res['mcap']})", res,
-                           (("exit codes", _exit_codes(res["exit_codes"])),))
+                           (("exit codes", _exit_codes(res["exit_codes"])),
+                            ("cpu (s)", _cpu(res["cpu_s"]))))
     if rc:
         fail(f"qnash up: {why}", rc)
 
@@ -637,6 +638,14 @@ def _exit_codes(codes: dict[str, int | None]) -> str:
     return ", ".join(bad) + f"; the other {len(codes) - len(bad)} 0"
 
 
+def _cpu(cpu_s: dict[str, float]) -> str:
+    """The processes' CPU seconds in a few words: the total, and who took the most."""
+    if not cpu_s:
+        return "unknown"
+    top = max(cpu_s, key=lambda who: cpu_s[who])
+    return f"{sum(cpu_s.values()):.1f} in all ({top} {cpu_s[top]:.1f}, the most)"
+
+
 def _print_summary(title: str, res: Summary,
                    more: tuple[tuple[str, object], ...] = ()) -> None:
     output.emit_table(title, [
@@ -646,7 +655,7 @@ def _print_summary(title: str, res: Summary,
         ("max |Q| for y", res["max_abs_q_y"]), ("saturations", res["saturations"]),
         ("bits per round", res["bits_per_round"]), ("wall (s)", res["wall_s"]),
         ("rounds/s", res["rounds_per_s"]),
-    ] + [(k, res[k]) for k in ("decisions", "tick_lateness_ms", "late_rounds", "late_share",
+    ] + ([("DoS seed", res["seed"])] if res["seed"] is not None else []) + [(k, res[k]) for k in ("decisions", "tick_lateness_ms", "late_rounds", "late_share",
                                "repaired", "lost") if k in res] + list(more),
         res.get("warnings", []))
 

@@ -272,19 +272,18 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.slow
-def test_the_readmes_python_block_runs_as_written(tmp_path):
-    """README's "Python API" example, in a folder holding configs/ and runs/paper.mcap (the
-    quick start's recording; here from the simulator, 20,000 rounds)."""
+def test_the_docs_python_block_runs_as_written(tmp_path):
+    """docs/api.md's example, in a folder holding configs/ and runs/paper.mcap (the quick
+    start's recording; here from the simulator, 20,000 rounds)."""
     import re
     import shutil
 
-    text = (ROOT / "README.md").read_text()
-    section = text.split("## Python API", 1)[1].split("\n## ", 1)[0]
-    (block,) = re.findall(r"```python\n(.*?)```", section, re.S)
+    text = (ROOT / "docs" / "api.md").read_text()
+    (block,) = re.findall(r"```python\n(.*?)```", text, re.S)
     shutil.copytree(CONFIGS, tmp_path / "configs")
     (tmp_path / "runs").mkdir()
     qnash.simulate(PAPER, rounds=20000).save(tmp_path / "runs" / "paper.mcap")
-    # as README says to run it in a script: under the main guard (sweep's workers import it)
+    # as docs/api.md says to run it in a script: under the main guard (sweep's workers import it)
     script = tmp_path / "example.py"
     script.write_text("import matplotlib\nmatplotlib.use('Agg')\n\n\ndef main():\n"
                       + textwrap.indent(block, "    ") + "\n\nif __name__ == '__main__':\n"

@@ -313,6 +313,10 @@ def test_up_at_a_terminal(tmp_path):
     (dec,) = [ln for ln in text.lines if ln.strip().startswith("decisions")]
     assert dec.split()[1:] == ["delivered", "1500,", "jammed", "0,", "incomplete", "0"], dec
     assert dec.find("delivered") == codes[0].find("0 (all"), text  # one column of values
+    # the CPU the processes took, as README says the summary shows it
+    (cpu,) = [ln for ln in text.lines if ln.strip().startswith("cpu (s)")]
+    assert re.fullmatch(r"\s*cpu \(s\)\s+[\d.]+ in all \((coordinator|jammer|router|player\d) "
+                        r"[\d.]+, the most\)", cpu), cpu
     table = text.lines[next(i for i, ln in enumerate(text.lines) if ln.startswith("emulation of")):]
     assert not [ln for ln in table if "{" in ln or "'" in ln], text
     assert_verifies(out, 1500)
@@ -387,6 +391,22 @@ def test_coordinator_with_progress_at_a_terminal(tmp_path):
     assert_verifies(out, 1500)
 
 
+def test_a_router_on_a_taken_port_says_so_in_one_line():
+    """`qnash router` where another listens (another run's router, here a socket of ours):
+    one line naming the endpoint and what to do, exit code 1, no Zenoh internals."""
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.listen()
+    ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    try:
+        rc, text = at_terminal(qnash("router", "--listen", ep), 60)
+    finally:
+        s.close()
+    assert_clean(rc, text, want=1)
+    assert text.lines == [f"qnash: {ep} is taken (another router, or another run's?): listen "
+                          "on another, e.g. --listen tcp/127.0.0.1:7448"], text
+
+
 def test_simulate_at_a_terminal():
     """20,000 rounds: long enough for the progress bar."""
     rc, text = at_terminal(qnash("simulate", CONFIG), 300)
@@ -397,6 +417,17 @@ def test_simulate_at_a_terminal():
     assert re.search(r"\b\d+/20000 rounds ·( [\d.]+( k| M| G)?/s ·)? \S+ left", text), text
     assert not any("/20000" in ln for ln in text.lines), text.lines  # and erased at the end
     assert re.fullmatch(r"simulate \S*paper-nodos\.toml", text.lines[0]), text.lines
+
+
+def test_the_summary_names_the_dos_seed():
+    """A random schedule's seed is in the table (a run is a function of its config and
+    seed); a run with no random schedule shows none."""
+    rc, text = at_terminal(qnash("simulate", CONFIGS / "paper.toml", "--rounds", 2000), 300)
+    assert_clean(rc, text)
+    assert [ln.split() for ln in text.lines if "seed" in ln] == [["DoS", "seed", "2023"]], text
+    rc, text = at_terminal(qnash("simulate", CONFIG, "--rounds", 2000), 300)
+    assert_clean(rc, text)
+    assert not [ln for ln in text.lines if "seed" in ln], text
 
 
 # -- commands on a recording ----------------------------------------------------------------
