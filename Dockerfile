@@ -21,7 +21,7 @@ COPY pyproject.toml wheel[s] /app/wheels/
 RUN python3 -c 'import tomllib; print("\n".join(tomllib.load(open("/app/wheels/pyproject.toml", "rb"))["project"]["dependencies"]))' > /app/wheels/requirements.txt \
  && pip install -q ${PIP_ARGS} -r /app/wheels/requirements.txt
 
-# games/ (python games' modules, README "Games") comes with the rest; compose also mounts it
+# games/ (python games' modules, docs/games.md) comes with the rest; compose also mounts it
 COPY . /app
 RUN pip install -q ${PIP_ARGS} . && rm -rf build *.egg-info && qnash --help > /dev/null
 CMD ["qnash", "--help"]

@@ -1,5 +1,5 @@
 # Access control for docker-compose.yml: the coordinator (the router) authenticates every
-# container and enforces a per-run access-control policy (see README, "Access control").
+# container and enforces a per-run access-control policy (see docs/deployment.md, "Access control").
 # Generate fresh credentials first, OUTSIDE the repository (the repository is the image's
 # build context), then overlay this file:
 #

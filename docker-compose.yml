@@ -16,7 +16,7 @@
 # for the router, default 7447), BASE_IMAGE and PIP_ARGS (build args; see Dockerfile and
 # .ci/docker.sh for an offline build).
 #
-# Python games ([game] kind = "python", README "Games"): every container mounts the host's
+# Python games ([game] kind = "python", docs/games.md): every container mounts the host's
 # ./games read-only at /app/games, where the image has its own copy, so every process runs
 # the same module (each checks the digest the coordinator serves) and an edited game needs
 # no rebuild. A config of your own goes into ./configs (mounted into the coordinator):

@@ -1,6 +1,6 @@
 """Sweep speed: runs/s of qnash sweep's local pool at 1 worker and at this machine's cores.
 
-The README's sweep of configs/paper.toml (150,000 rounds a run): dos.duration_s =
+docs/sweeps.md's sweep of configs/paper.toml (150,000 rounds a run): dos.duration_s =
 1300:1490:10 x dos.transitions = 50,500,1000,2000,4000 x 2 seeds = 200 runs, through the
 library (simulator.sweep.sweep, what `qnash sweep` calls), once on 1 worker (in this
 process) and once on a pool of os.cpu_count() workers; and one simulate of the same config

@@ -77,7 +77,7 @@ def design(game: Game | PythonGame, graph: Graph, algo: Algorithm) -> Design:
     hy = N * G_norm / (2 * g1) + h * A0_norm * N / (2 * g1) + h * S_norm * C  # (37)
 
     rcl = rho_closed_loop(lin, graph, algo) if N <= CLOSED_LOOP_MAX_N else None
-    # rho(A) decides where the paper's sufficient conditions say nothing (README: design)
+    # rho(A) decides where the paper's sufficient conditions say nothing (docs/commands.md: qnash design)
     w = _python_warnings(game) if isinstance(game, PythonGame) else []
     if h >= h_bound:
         head = f"h = {h:g} exceeds Lemma 2's sufficient bound {_frac(h_bound)}"

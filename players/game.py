@@ -1,5 +1,5 @@
 """Games (Section II): an affine pseudo-gradient P(x) = M x + b (`Game`), or the user's own
-Python (`PythonGame`, README "Games")."""
+Python (`PythonGame`, docs/games.md)."""
 
 from __future__ import annotations
 
@@ -90,7 +90,7 @@ class Estimate:
 
 
 class PythonGame:
-    """A game whose pseudo-gradient is the user's own Python (README "Games").
+    """A game whose pseudo-gradient is the user's own Python (docs/games.md).
 
     gradient(i, z, **params) -> float: df_i/dx_i at z (z[i] = x_i, z[j] = y_ij), i 0-based;
     gradient_batch(i, Z, **params) -> P floats: the same for rows Z[p] of players i[p]

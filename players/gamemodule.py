@@ -1,6 +1,6 @@
 """Where a python game's code comes from: a module importable here, or a file named relative
 to the config's folder; and the digest of its source, which every process of a run compares
-(README "Security": the bus carries the name and the digest, never code)."""
+(docs/deployment.md, "Security": the bus carries the name and the digest, never code)."""
 
 from __future__ import annotations
 

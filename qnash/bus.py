@@ -136,7 +136,7 @@ def _reachable(cfg: zenoh.Config) -> str | None:
 
 def warn_if_open(listen: list[str] | None, user_config: Path | None) -> None:
     """A router on a non-loopback address without access control: anyone who reaches it
-    can publish as any player or stop the run. Say so (README: Access control)."""
+    can publish as any player or stop the run. Say so (docs/deployment.md: Access control)."""
     import ipaddress
 
     if not listen:
@@ -157,7 +157,7 @@ def warn_if_open(listen: list[str] | None, user_config: Path | None) -> None:
         if not loop:
             sys.stderr.write(f"qnash: warning: listening on {ep} without access control: "
                              "anyone who can reach it can publish as any player or stop the "
-                             "run (see `qnash secure` and README's Access control)\n")
+                             "run (see `qnash secure` and docs/deployment.md, Access control)\n")
             sys.stderr.flush()
 
 

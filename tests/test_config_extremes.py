@@ -1,4 +1,4 @@
-"""Configs that TOML allows (issue 11): every number finite and within README's bounds, or one
+"""Configs that TOML allows (issue 11): every number finite and within docs/config.md's bounds, or one
 line naming the key and exit code 2; a valid config whose run diverges stops with one line
 naming the round and the player. Never a traceback, never garbage with exit code 0."""
 

@@ -1,5 +1,5 @@
-"""configs/paper-reconstructed.toml: Section V's every claim at once (README "What the
-reproduction shows"), and the search that found it (bench/reconstruct.py) is simulate's bits."""
+"""configs/paper-reconstructed.toml: Section V's every claim at once (docs/reproduction.md),
+and the search that found it (bench/reconstruct.py) is simulate's bits."""
 
 from __future__ import annotations
 

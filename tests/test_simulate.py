@@ -48,7 +48,7 @@ def test_paper_r1_still_converges():
 
 def test_half_quantizer_saturates(write_config):
     """The variant of Section V's last paragraph: its range is +-1/2, so it saturates. (In this
-    reproduction it still converges; README says so.)"""
+    reproduction it still converges; docs/reproduction.md says so.)"""
     cfg = load(write_config({'quantizer = "uniform"': 'quantizer = "half"'}))
     r = simulate(cfg, 5000)
     assert sum(r["saturations"]) > 0

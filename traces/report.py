@@ -392,7 +392,7 @@ def _bands(ax: Axes, s: Curves) -> None:
     if len(first) and (s.decisions != wire.DELIVERED).any():
         ax.plot(first * s.Delta, np.ones(len(first)), ls="", marker="|", ms=5, mew=0.8,
                 color="0.25", transform=ax.get_xaxis_transform(), clip_on=False,
-                label="_delivered", zorder=3)  # (not in the legend: README says)
+                label="_delivered", zorder=3)  # (not in the legend: docs/figures.md says)
 
 
 def report_files(ext: str) -> list[str]:
