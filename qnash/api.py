@@ -26,10 +26,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from qnash import wire
-from qnash.config import MAX_ROUNDS, Config, ConfigError, load, parse_set
+from qnash.config import MAX_ROUNDS, Config, load
 from qnash.coordinator.summary import Summary, error
-from qnash.errors import QnashError
+from qnash.errors import ConfigError, QnashError
 from qnash.jammer.delivery import decision
+from qnash.overrides import parse_set
 from qnash.traces.records import TraceError
 
 if TYPE_CHECKING:

@@ -27,8 +27,8 @@ from .cli_common import (
     one_line,
     take_out,
 )
-from .config import MAX_ROUNDS, Config, ConfigError, load
-from .errors import INTERRUPTED, QnashError
+from .config import MAX_ROUNDS, Config, load
+from .errors import INTERRUPTED, ConfigError, QnashError
 from .stderr import say
 
 if TYPE_CHECKING:  # the commands import their modules when run (startup time)

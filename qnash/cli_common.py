@@ -22,8 +22,8 @@ from typing import Annotated, BinaryIO, NoReturn, Optional, TypeVar
 import typer
 
 from . import outfile
-from .config import ConfigError, parse_set
-from .errors import BAD_INPUT, QnashError
+from .errors import BAD_INPUT, ConfigError, QnashError
+from .overrides import parse_set
 from .stderr import say
 from .wire import Mode as Mode  # re-export: a mode travels in the config reply; its home: wire
 

@@ -121,8 +121,7 @@ def _too_large(cmd: str, path: Path | None) -> NoReturn:
 
 def _or_fail(cmd: str, fn: Callable[[], T], file: Path | None = None) -> T:
     """A recording that lacks what the command needs is bad input: one line, exit 2."""
-    from qnash.config import ConfigError
-    from qnash.errors import Diverged
+    from qnash.errors import ConfigError, Diverged
     from qnash.traces.records import TraceError
 
     try:
@@ -318,7 +317,7 @@ def replay(
 
 
 def _verify(trace: Trace, file: Path, json: bool) -> None:
-    from qnash.config import ConfigError
+    from qnash.errors import ConfigError
     from qnash.progress import Progress
     from qnash.traces.records import TraceError
     from qnash.traces.verify import NotVerified, verify

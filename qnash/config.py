@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-import copy
 import math
 import os
-import re
-import shlex
 import stat
 import tomllib
 from collections.abc import Sequence
@@ -15,19 +12,14 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 import numpy as np
-import tomli_w
 from numpy.typing import NDArray
 
-from qnash.errors import BAD_INPUT, QnashError
+from qnash.errors import ConfigError
 from qnash.jammer.budget import Budget, attacker, rounds_before
 from qnash.jammer.dos import BUDGET_KEYS, DOS_KEYS, Schedule
+from qnash.overrides import Override, SetKeys, effective, set_note
 from qnash.players import Algorithm, Game, Graph, gamemodule
 from qnash.players.game import GameEnded, GameError, PythonGame
-
-
-class ConfigError(QnashError, ValueError, exit_code=BAD_INPUT):
-    """A bad config: str() is one line naming the key and the problem."""
-
 
 # The bounds of README "Config format". Every number is finite and within them, so that the
 # schedule, the design and the run's arithmetic stay finite (only a diverging iteration can
@@ -169,7 +161,7 @@ def _too_large(where: str, size: int | None, sets: str = "") -> NoReturn:
 def parse(text: str, where: str = "config", sets: Sequence[str | Override] = (),
           base: str | Path | None = None, elsewhere: bool = False) -> Config:
     """The config of the TOML text (where: its name in errors). sets: overrides, each a
-    `--set` string SECTION.KEY=VALUE (parse_set) or an Override, applied in order (the last
+    `--set` string SECTION.KEY=VALUE (qnash.overrides.parse_set) or an Override, applied in order (the last
     of one key wins) and validated as the file's own keys are; an error on a key that was
     set says so (`(from --set KEY=VALUE)`). Without sets, Config.text is text byte for byte;
     with them, the effective config as TOML (written by tomli_w, a comment line first
@@ -185,113 +177,10 @@ def parse(text: str, where: str = "config", sets: Sequence[str | Override] = (),
     folder = Path.cwd() if base is None else Path(base)
     if not sets:
         return _config(raw, where, text, {}, folder, elsewhere)
-    overrides = [o if isinstance(o, Override) else parse_set(o) for o in sets]
-    effective = (f"# {_printable(where)} with "
-                 f"{' '.join(f'--set {_quoted(o.given)}' for o in overrides)}\n"
-                 + tomli_w.dumps(apply(raw, overrides, where)))
-    if len(effective.encode()) > MAX_CONFIG:  # what would be served and recorded
-        _too_large(where, len(effective.encode()), " with its --set overrides")
-    given = {o.path[:2]: o.given for o in overrides}
-    return _config(_toml(effective, where), where, effective, given, folder, elsewhere)
-
-
-@dataclass(frozen=True)
-class Override:
-    """One `--set SECTION.KEY=VALUE`: the key's path through the config's tables, say
-    ("algorithm", "R"), and its value (a TOML value: int, float, str, bool, list, ...)."""
-
-    path: tuple[str, ...]
-    value: Any
-    given: str  # as typed, SECTION.KEY=VALUE: what errors quote
-
-    @property
-    def key(self) -> str:
-        return ".".join(self.path)
-
-
-# A bare VALUE that is not TOML but a word (periodic, half) is that string.
-_WORD = re.compile(r"[A-Za-z_][A-Za-z0-9_.+-]*")
-
-
-def parse_set(given: str) -> Override:
-    """One `--set` string, SECTION.KEY=VALUE (deeper KEY.KEY where the config has deeper
-    tables), as an Override; else a ConfigError, one line, quoting it. VALUE is a TOML value
-    (1, 0.4, "half", [[0, 5]], true); a bare word that is not TOML (periodic) is that string.
-    Only the syntax is checked here: whether the key exists and the value fits, parse says."""
-    shown = _quoted(given)
-    try:  # an argument's byte that is no UTF-8 (Python keeps it as a lone surrogate)
-        given.encode()
-    except UnicodeEncodeError:
-        raise ConfigError(f"--set {shown}: not UTF-8 text (a config is UTF-8)") from None
-    key, eq, value = given.partition("=")
-    if not eq:
-        raise ConfigError(f"--set {shown}: expected SECTION.KEY=VALUE (no '='), "
-                          f"e.g. --set algorithm.R=1")
-    if not key.strip():
-        raise ConfigError(f"--set {shown}: empty key before '=' (expected SECTION.KEY=VALUE)")
-    path = tuple(part.strip() for part in key.split("."))
-    if len(path) < 2 or not all(path):
-        raise ConfigError(f"--set {shown}: expected SECTION.KEY before '=', e.g. algorithm.R, "
-                          f"got {_printable(key.strip())!r}")
-    value, string = value.strip(), _quoted(key.strip() + '="text"')
-    if not value:
-        raise ConfigError(f"--set {shown}: no value after '=' (a string is quoted: {string})")
-    try:
-        doc = tomllib.loads(f"value = {value}")
-    except tomllib.TOMLDecodeError as e:
-        if _WORD.fullmatch(value):
-            return Override(path, value, given)
-        why = re.sub(r"at line 1, column (\d+)",  # where in VALUE, not in our `value = `
-                     lambda m: f"at column {int(m[1]) - len('value = ')}", str(e))
-        raise ConfigError(f"--set {shown}: the value is not a TOML value ({why}); a string "
-                          f"that is not one word is quoted: {string}") from None
-    if list(doc) != ["value"]:  # a newline, and more after it
-        raise ConfigError(f"--set {shown}: expected one TOML value after '='")
-    return Override(path, doc["value"], given)
-
-
-def apply(raw: dict[str, Any], overrides: Sequence[Override], where: str = "config"
-          ) -> dict[str, Any]:
-    """A copy of raw (a parsed TOML document) with each override set in turn; raw is left as
-    it is. A table on the way that is absent is made (e.g. [dos] for --set dos.kind=...), a
-    key inside a value that is not a table is a ConfigError. Nothing else is checked: parse
-    validates the result as it does a file."""
-    out = copy.deepcopy(raw)
-    for o in overrides:
-        node = out
-        for depth, part in enumerate(o.path[:-1]):
-            node = node.setdefault(part, {})
-            if not isinstance(node, dict):
-                raise ConfigError(f"{where}: {_key_name(o.path[:depth + 1])} is not a table: "
-                                  f"--set {_quoted(o.given)} cannot set a key inside it")
-        node[o.path[-1]] = o.value
-    return out
-
-
-def _key_name(path: Sequence[str]) -> str:
-    """("dos", "period_s") as errors name it: [dos].period_s."""
-    return f"[{path[0]}]" + "".join(f".{p}" for p in path[1:])
-
-
-def _printable(s: str) -> str:
-    """s on one line: control characters as escapes."""
-    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode() for c in s)
-
-
-def _quoted(given: str) -> str:
-    """A --set argument as a shell would take it back, on one line."""
-    return shlex.quote(_printable(given))
-
-
-def _from(given: dict[tuple[str, ...], str], section: str, key: str | None = None) -> str:
-    """What an error on [section].key adds when overrides made it: ` (from --set ...)` if
-    that key (or section, key None) was set, ` (with --set ...)` naming the section's
-    overrides if others were, else nothing."""
-    mine = [g for p, g in given.items() if p[0] == section and (key is None or p[1] == key)]
-    if mine:
-        return f" (from --set {_quoted(mine[-1])})"
-    near = [g for p, g in given.items() if p[0] == section]
-    return f" (with {' '.join(f'--set {_quoted(g)}' for g in near)})" if near else ""
+    text, given = effective(raw, sets, where)
+    if len(text.encode()) > MAX_CONFIG:  # what would be served and recorded
+        _too_large(where, len(text.encode()), " with its --set overrides")
+    return _config(_toml(text, where), where, text, given, folder, elsewhere)
 
 
 def _toml(text: str, where: str) -> dict[str, Any]:
@@ -302,13 +191,13 @@ def _toml(text: str, where: str) -> dict[str, Any]:
 
 
 def _config(raw: dict[str, Any], where: str, text: str,
-            given: dict[tuple[str, ...], str], base: Path, elsewhere: bool = False) -> Config:
+            given: SetKeys, base: Path, elsewhere: bool = False) -> Config:
     """The Config of the TOML document raw, whose text is text; given: the overrides in it
     (a --set string by (section, key)), which errors name."""
     for k in raw:
         if k not in SECTIONS:
             raise ConfigError(f"{where}: unknown section [{k}] (expected one of "
-                              f"{', '.join(SECTIONS)}){_from(given, k)}")
+                              f"{', '.join(SECTIONS)}){set_note(given, k)}")
     t = {s: _Table(raw.get(s), s, where, given) for s in SECTIONS}
     for tab in t.values():
         tab.check_keys()
@@ -327,7 +216,7 @@ class _Table:
     data: dict[str, Any]  # the TOML table, {} if absent
 
     def __init__(self, data: object, name: str, where: str,
-                 given: dict[tuple[str, ...], str] | None = None) -> None:
+                 given: SetKeys | None = None) -> None:
         if data is not None and not isinstance(data, dict):
             raise ConfigError(f"{where}: [{name}] must be a table")
         self.data, self.name, self.where = data or {}, name, where
@@ -336,7 +225,7 @@ class _Table:
     def err(self, key: str, msg: str) -> ConfigError:
         # key may be an element's, M[0][1]: the override is M's
         return ConfigError(f"{self.where}: [{self.name}].{key}: {msg}"
-                           f"{_from(self.given, self.name, key.split('[', 1)[0])}")
+                           f"{set_note(self.given, self.name, key.split('[', 1)[0])}")
 
     def check_keys(self) -> None:
         for k in self.data:
@@ -661,7 +550,7 @@ class _BudgetTable(_Table):
 
     def err(self, key: str, msg: str) -> ConfigError:
         return ConfigError(f"{self.where}: [dos.budget].{key}: {msg}"
-                           f"{_from(self.given, 'dos', 'budget')}")
+                           f"{set_note(self.given, 'dos', 'budget')}")
 
     def check_keys(self) -> None:
         for k in self.data:

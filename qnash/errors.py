@@ -5,9 +5,7 @@ is a `QnashError`: str() is one line saying what is wrong, and `exit_code` is th
 command line exits with when it reaches it (qnash.cli_common turns it into one line on
 stderr, `qnash: ...`). Anything else that escapes is a bug, and shows as one (a traceback).
 
-A subclass sets its code on its class line, so that it stays one line:
-
-    class ConfigError(QnashError, ValueError, exit_code=BAD_INPUT): ...
+A subclass sets its code on its class line, so that it stays one line (ConfigError below).
 
 This module imports nothing of qnash: any module can import it.
 """
@@ -41,6 +39,11 @@ def brief(e: BaseException, limit: int = 200) -> str:
     most `limit` characters."""
     s = " ".join(str(e).split())
     return s if len(s) <= limit else s[:limit - 3] + "..."
+
+
+class ConfigError(QnashError, ValueError, exit_code=BAD_INPUT):
+    """A bad config: str() is one line naming the key and the problem. Here, not in
+    qnash.config, because qnash.overrides raises it too, and qnash.config imports that."""
 
 
 class Diverged(QnashError, exit_code=BAD_INPUT):

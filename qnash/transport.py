@@ -26,8 +26,8 @@ from dataclasses import dataclass
 from typing import Callable, Protocol
 
 from . import wire
-from .config import Config, ConfigError, GameModuleError, game_origin, parse
-from .errors import BAD_INPUT, QnashError
+from .config import Config, GameModuleError, game_origin, parse
+from .errors import BAD_INPUT, ConfigError, QnashError
 
 
 class Publisher(Protocol):

@@ -1,6 +1,6 @@
 """Sweeps: `simulate` over a grid of overrides, on this machine's cores or a Dask cluster.
 
-A point is a set of overrides of one config (the `--set` machinery of qnash.config, so a
+A point is a set of overrides of one config (the `--set` machinery of qnash.overrides, so a
 point is validated exactly like a file); each point is one simulate (never the emulation)
 and one row: its index, the swept values, the seed, every summary field but the timings
 (a row is a pure function of the config, so a local and a Dask sweep give the same rows),
@@ -24,18 +24,11 @@ from decimal import Decimal, InvalidOperation
 from pathlib import Path
 from typing import Any
 
-from qnash.config import (
-    Config,
-    ConfigError,
-    EndedOnLoad,
-    Override,
-    game_origin,
-    parse,
-    parse_set,
-)
+from qnash.config import Config, EndedOnLoad, game_origin, parse
 from qnash.coordinator.summary import Summary
-from qnash.errors import Diverged, QnashError
+from qnash.errors import ConfigError, Diverged, QnashError
 from qnash.outfile import take
+from qnash.overrides import Override, parse_set
 from qnash.players.game import GameEnded, GameError, PythonGame
 
 # the summary fields of a row, in order (wall_s and rounds_per_s are left out: timings)

@@ -13,7 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from qnash import wire
-from qnash.config import ConfigError, parse
+from qnash.config import parse
+from qnash.errors import ConfigError
 from qnash.jammer.budget import Budget, attacker, needed
 from qnash.jammer.dos import Schedule
 from qnash.simulator.inprocess import run_in_process

@@ -13,8 +13,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from qnash import output
-from qnash.config import MAX_PLAYERS, MAX_ROUNDS, ConfigError, load, parse
-from qnash.errors import Diverged
+from qnash.config import MAX_PLAYERS, MAX_ROUNDS, load, parse
+from qnash.errors import ConfigError, Diverged
 from qnash.jammer.dos import stats
 from qnash.players import Players
 from qnash.players import design as design_mod
@@ -433,7 +433,8 @@ def test_the_effective_config_of_overrides_is_held_to_the_same_limit():
     """With --set (or a sweep's point) what is served and recorded is the effective config:
     it is held to the limit too (in process: one argument of a command line is at most
     128 KiB here)."""
-    from qnash.config import MAX_CONFIG, Override
+    from qnash.config import MAX_CONFIG
+    from qnash.overrides import Override
 
     text = (CONFIGS / "paper-nodos.toml").read_text()
     many = [[0.5 + q, 0.25] for q in range(60000)]

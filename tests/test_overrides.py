@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 
 from qnash.cli import main
-from qnash.config import Config, ConfigError, Override, apply, load, parse, parse_set
+from qnash.config import Config, load, parse
+from qnash.errors import ConfigError
+from qnash.overrides import Override, apply, parse_set
 from tests.conftest import CONFIGS, cli_json, one_line_exit_2, run_cli
 
 NODOS = CONFIGS / "paper-nodos.toml"

@@ -18,7 +18,8 @@ import pytest
 import scipy.optimize
 
 from qnash import wire
-from qnash.config import ConfigError, load
+from qnash.config import load
+from qnash.errors import ConfigError
 from qnash.memory import MemoryNet
 from qnash.players.design import design
 from qnash.players.game import GameError, PythonGame

@@ -24,7 +24,8 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from qnash.config import ConfigError, load, parse
+from qnash.config import load, parse
+from qnash.errors import ConfigError
 from qnash.jammer.dos import stats
 from qnash.simulator import sweep as sw
 from qnash.simulator.simulate import simulate

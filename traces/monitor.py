@@ -17,8 +17,9 @@ import zenoh
 from rich.table import Table
 
 from qnash import wire
-from qnash.config import Config, ConfigError, parse
+from qnash.config import Config, parse
 from qnash.coordinator import summary as run_summary
+from qnash.errors import ConfigError
 from qnash.wire import BATCH
 
 

@@ -37,7 +37,8 @@ from mcap.writer import MCAP0_MAGIC as MAGIC  # the format's own
 from numpy.typing import NDArray
 
 from qnash import wire
-from qnash.config import MAX_CONFIG, Config, ConfigError, game_origin, parse
+from qnash.config import MAX_CONFIG, Config, game_origin, parse
+from qnash.errors import ConfigError
 from qnash.recording import CONFIG, DOS, SUMMARY
 from qnash.wire import topic_kind
 
