@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import os
 import re
 import sys
@@ -29,6 +28,7 @@ from .cli_common import (
 )
 from .config import MAX_ROUNDS, Config, load
 from .errors import INTERRUPTED, ConfigError, QnashError
+from .jammer.report import schedule_ends
 from .stderr import say
 
 if TYPE_CHECKING:  # the commands import their modules when run (startup time)
@@ -72,18 +72,8 @@ def _load(path: Path, sets: Optional[list[str]] = None) -> Config:
     return load(path, sets or ())
 
 
-def _schedule_ends(cfg: Config, rounds: int) -> Optional[str]:
-    """Where [dos].horizon_s ends the schedule before the run ends (None: it does not)."""
-    h = cfg.horizon_end(rounds)
-    if h is None:
-        return None
-    first = math.ceil(h / cfg.Delta - 1e-9)
-    return (f"[dos].horizon_s = {h:g} s ends the DoS schedule at round {first} of {rounds}: "
-            "no later round is jammed")
-
-
 def _say_schedule_ends(cfg: Config, rounds: int) -> None:
-    if (note := _schedule_ends(cfg, rounds)) is not None:
+    if (note := schedule_ends(cfg, rounds)) is not None:
         say(f"qnash: note: {note}")
 
 
@@ -130,54 +120,13 @@ def schedule(config: ConfigArg, json: JsonOpt = False, rounds: RoundsOpt = None,
     """The DoS schedule of CONFIG: n(0,t), |Xi(0,t)|, tau_D, T, eta, kappa, resilience; with a
     budget ([dos.budget], or kind = "budget"'s own), whether the schedule keeps to it over
     every window and Lemma 1's floor on the successful rounds."""
-    from qnash.jammer.budget import needed
-    from qnash.jammer.dos import stats
+    from qnash.jammer.report import schedule_report
 
     cfg = _load(config, sets)
-    k = rounds or cfg.rounds
-    jammed = cfg.jammed(k)
-    s = stats(cfg.schedule_for(k), k * cfg.Delta, cfg.Delta)
-    ok = k - int(jammed.sum())
-    out: dict[str, Any]  # JSON: the summary, with budget and lemma1_bound filled in below
-    out = {"rounds": k, "jammed_rounds": k - ok, "transitions": s.transitions,
-           "dos_duration_s": s.dos_duration_s, "tau_D": s.tau_D, "inv_T": s.inv_T, "eta": s.eta,
-           "kappa": s.kappa, "resilience": s.resilience, "within_bound": s.within_bound,
-           "horizon_s": s.horizon_s, "seed": cfg.dos.get("seed"), "successful_rounds": ok,
-           "budget": None, "lemma1_bound": None, "schedule_ends": _schedule_ends(cfg, k)}
-    rows: list[tuple[str, object]] = []
-    if out["schedule_ends"]:
-        rows.append(("note", out["schedule_ends"]))
-    b = cfg.budget
-    if b is not None:
-        need = needed(cfg.schedule_for(k), k * cfg.Delta, b.tau_D, b.T, cfg.Delta)
-        sat = need.satisfies(b)
-        out["budget"] = {"eta": b.eta, "kappa": b.kappa, "tau_D": b.tau_D, "T": b.T,
-                         "satisfied": sat, "eta_needed": float(need.eta),
-                         "kappa_needed": float(need.kappa), "resilience": b.resilience(cfg.Delta)}
-        out["lemma1_bound"] = bound = b.lemma1_bound(k, cfg.Delta)
-        rows += [
-            ("budget eta, kappa, tau_D, T", f"{b.eta:g}, {b.kappa:g} s, {b.tau_D:g} s, {b.T:g}"),
-            ("over every window", "satisfied" if sat else "violated"),
-            ("  needs eta, kappa at its tau_D, T",
-             f"{float(need.eta):.6g}, {float(need.kappa):.6g} s"),
-            ("  its 1/T + Delta/tau_D", b.resilience(cfg.Delta)),
-            (f"Lemma 1 floor at k = {k}", bound),
-            ("successful rounds", f"{ok} (floor + {ok - bound:.6g})"),
-        ]
+    report = schedule_report(cfg, rounds or cfg.rounds)
     if json:
-        return output.emit_json(out)
-    output.emit_table(f"DoS schedule of {config} ({cfg.dos.get('kind', 'none')}) over "
-                      f"{k} rounds = {s.horizon_s:g} s", [
-        ("jammed rounds", f"{out['jammed_rounds']} ({out['jammed_rounds'] / k:.1%})"),
-        ("n(0,t) transitions", s.transitions), ("|Xi(0,t)| (s)", s.dos_duration_s),
-        # the schedule's own averages over [0, t], and the least eta and kappa that every
-        # window [tau, t] needs at them (Assumptions 3, 4); a budget's are below, at its own
-        ("tau_D = t / n(0,t) (s)", s.tau_D), ("1/T = |Xi(0,t)| / t", s.inv_T),
-        ("eta, kappa at that tau_D, T", f"{s.eta:.6g}, {s.kappa:.6g} s"),
-        ("1/T + Delta/tau_D", s.resilience),
-        ("Theorem 1 (< 1)", "holds" if s.within_bound else "violated: convergence not guaranteed"),
-        *rows,
-    ])
+        return output.emit_json(report.json)
+    output.emit_table(f"DoS schedule of {config} {report.title}", report.rows)
 
 
 @app.command()
