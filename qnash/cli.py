@@ -223,8 +223,7 @@ def sweep(config: ConfigArg,
         _plot_dir(plot_dir)
     take_out("sweep", out, config, force, what="the rows", example="rows.csv")
     t0 = time.monotonic()
-    # no more workers than runs: the others would only start, import and wait
-    n = max(1, min(workers or os.cpu_count() or 1, len(ts)))
+    n = sw.local_workers(workers, len(ts))
     try:
         with Progress("sweep", len(ts), min_total=1) as bar:
             rows = sw.sweep(ts, out, sw.columns(grids), n, dask, progress=bar.update)
@@ -239,23 +238,19 @@ def sweep(config: ConfigArg,
         fail(f"qnash sweep: {e}", 1)
     finally:
         outfile.let_go(out)
-    failed = [r for r in rows if r.get("error")]
     try:
         drawn = sw.plot(rows, grids, plot_dir) if plot_dir else []
     except OSError as e:  # checked before the runs; gone or full since
         fail(f"qnash sweep: --plot {plot_dir}: cannot write the plot ({e.strerror or e}); "
              f"the rows are in {out}", 1)
-    res = {"points": len(pts), "runs": len(ts), "rows": len(rows), "failed": len(failed),
-           "diverged": sum(1 for r in rows if r.get("diverged")), "out": str(out),
-           "plot": [str(p) for p in drawn], "wall_s": time.monotonic() - t0,
-           "where": dask or f"{n} local worker(s)"}
+    res = sw.result(rows, len(pts), len(ts), out, drawn, time.monotonic() - t0,
+                    dask or f"{n} local worker(s)")
     if json:
         output.emit_json(res)
     else:
         output.emit_table(f"sweep {config}", [(k, v) for k, v in res.items()])
-    if failed:
-        sys.stderr.write(f"qnash sweep: {len(failed)} of {len(ts)} run(s) failed (their "
-                         f"`error` column says why; first: {failed[0]['error']})\n")
+    if (failed := sw.failures(rows, len(ts))) is not None:
+        sys.stderr.write(f"qnash sweep: {failed}\n")
         raise typer.Exit(1)
 
 def _plot_dir(where: Path) -> None:
@@ -502,33 +497,20 @@ def up(
 def _up(config: Path, cfg: Config, out: Path, out_fd: int, realtime: bool,
         rounds: Optional[int], secure: bool, secure_dir: Optional[Path],
         sets: Optional[list[str]]) -> tuple[int, Optional[Summary], str]:
-    import shutil
-    import tempfile
-
     from qnash.up import free_port
     from qnash.up import up as run_up
 
     files, fds, endpoint = None, None, None
     if secure:
-        from .secure import in_memory, write
+        from .secure import CredentialsError, for_up
 
         endpoint = f"tcp/127.0.0.1:{free_port(7447)}"
-        where = secure_dir or Path(tempfile.mkdtemp(prefix="qnash-secure-"))
         try:
-            files = write(where, "default", cfg.n, connect=[endpoint], listen=[endpoint])
-            if not secure_dir:  # in memory only: nothing of it survives the run, however it ends
-                files, fds = in_memory(files)
-        except OSError as e:  # a --secure-dir we cannot write in is bad input; a temporary one not
-            if secure_dir:
-                fail(f"qnash up: --secure-dir {where}: cannot write the credentials there "
-                     f"({e.strerror or e})")
-            fail(f"qnash up: --secure: cannot write {where}: {e.strerror or e}", 1)
-        finally:
-            if not secure_dir:
-                shutil.rmtree(where, ignore_errors=True)
-        say("qnash up: --secure: credentials and access control "
-            + (f"in {where}" if secure_dir else "held in memory only (their temporary "
-                                                "files are removed before the run starts)"))
+            creds = for_up(cfg.n, endpoint, secure_dir)
+        except CredentialsError as e:
+            fail(f"qnash up: {e}", e.exit_code)
+        files, fds = creds.files, creds.fds
+        say(f"qnash up: --secure: credentials and access control {creds.where}")
     mode = Mode.realtime if realtime else Mode.lockstep
     return run_up(config, cfg.n, mode.value, rounds, out, zenoh_configs=files,
                   endpoint=endpoint, fds=fds, sets=sets or (), out_fd=out_fd)

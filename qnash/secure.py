@@ -27,11 +27,15 @@ from __future__ import annotations
 import json
 import os
 import secrets
+import shutil
+import tempfile
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from . import wire
+from .errors import BAD_INPUT, QnashError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ROUTER_FILE, DICTIONARY_FILE = "router.json5", "passwords.txt"
@@ -196,3 +200,46 @@ def in_memory(files: dict[str, Path]) -> tuple[dict[str, Path], dict[str, list[i
         fd = memfd(role, router if role == "router" else path.read_text())
         paths[role], fds[role] = Path(f"/proc/self/fd/{fd}"), [fd] + ([pw] if role == "router" else [])
     return paths, fds
+
+
+class CredentialsError(QnashError):
+    """`qnash up --secure` cannot write its credentials in a temporary directory of its own:
+    exit code 1 (not the user's input)."""
+
+
+class SecureDirError(CredentialsError, exit_code=BAD_INPUT):
+    """--secure-dir names a directory the credentials cannot be written in: bad input."""
+
+
+@dataclass(frozen=True)
+class RunCredentials:
+    """The credentials of one `qnash up --secure` run."""
+
+    files: dict[str, Path]  # each role's Zenoh config ("router", "coordinator", ...)
+    fds: dict[str, list[int]] | None  # held in memory: the descriptors each role inherits
+    where: str  # where they are, as up says it
+
+
+def for_up(n: int, endpoint: str, keep_in: Path | None = None) -> RunCredentials:
+    """Fresh credentials and the policy of run "default" with n players, the router
+    listening and the clients connecting at endpoint: written into keep_in and kept there
+    (--secure-dir), else held in memory only (in_memory), their temporary files removed
+    before this returns, so that nothing of them survives the run, however it ends. A
+    directory they cannot be written in: SecureDirError (keep_in) or CredentialsError."""
+    where = keep_in or Path(tempfile.mkdtemp(prefix="qnash-secure-"))
+    fds = None
+    try:
+        files = write(where, "default", n, connect=[endpoint], listen=[endpoint])
+        if keep_in is None:
+            files, fds = in_memory(files)
+    except OSError as e:
+        if keep_in is not None:
+            raise SecureDirError(f"--secure-dir {where}: cannot write the credentials there "
+                                 f"({e.strerror or e})") from None
+        raise CredentialsError(f"--secure: cannot write {where}: {e.strerror or e}") from None
+    finally:
+        if keep_in is None:
+            shutil.rmtree(where, ignore_errors=True)
+    return RunCredentials(files, fds, f"in {where}" if keep_in is not None else
+                          "held in memory only (their temporary files are removed before the "
+                          "run starts)")

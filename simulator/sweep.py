@@ -17,6 +17,7 @@ import itertools
 import json
 import logging
 import math
+import os
 import signal
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -499,6 +500,33 @@ def sweep(ts: Sequence[Task], out: Path, cols: list[str], workers: int,
         found.close()  # type: ignore[attr-defined]  # the pool or client, now (Ctrl-C)
         rows.close()
     return rows.rows
+
+
+def local_workers(asked: int | None, runs: int) -> int:
+    """The local worker processes of a sweep of runs runs: asked (--workers), default this
+    machine's cores; never more than the runs, as the others would only start, import and
+    wait."""
+    return max(1, min(asked or os.cpu_count() or 1, runs))
+
+
+def result(rows: Sequence[dict[str, Any]], points: int, runs: int, out: Path,
+           plots: Sequence[Path], wall_s: float, where: str) -> dict[str, Any]:
+    """What `qnash sweep` says at its end, in this order (its JSON, and its table's rows):
+    points and runs asked for, rows written, how many failed or diverged, where the rows
+    and plots are, the wall time, and where the runs ran."""
+    return {"points": points, "runs": runs, "rows": len(rows),
+            "failed": sum(1 for r in rows if r.get("error")),
+            "diverged": sum(1 for r in rows if r.get("diverged")), "out": str(out),
+            "plot": [str(p) for p in plots], "wall_s": wall_s, "where": where}
+
+
+def failures(rows: Sequence[dict[str, Any]], runs: int) -> str | None:
+    """The line a sweep whose runs failed ends with (exit code 1), else None."""
+    failed = [r for r in rows if r.get("error")]
+    if not failed:
+        return None
+    return (f"{len(failed)} of {runs} run(s) failed (their `error` column says why; first: "
+            f"{failed[0]['error']})")
 
 
 def plot(rows: Sequence[dict[str, Any]], grids: Sequence[Grid], where: Path) -> list[Path]:
