@@ -34,7 +34,7 @@ class ModuleLoadError(ValueError):
 # it. Its code runs between `running(True)` and `running(False)` on its thread; SystemExit
 # and a KeyboardInterrupt that no signal raised (interrupts.signals) are caught there, and
 # os._exit (posix._exit, the same function) is replaced, once a game is loaded, by one that
-# raises `Ended` on that thread (and exits as always on any other): `ending` says what the
+# raises `Ended` on that thread (and exits, as the real one does, on any other): `ending` says what the
 # game did, and the run fails in one line naming the player and the round.
 
 _EXIT = os._exit  # the real one

@@ -67,7 +67,8 @@ class Players:
           Then zhat - decoder, for all D + 1 terms of (6a), is one same-shape subtract.
       _diff = [y_hat_ij - y_hat_lj for each slot] + [y_hat_ij - x_hat_j], weighted by
           [a_il ...] + [a_ij] in one multiply, then summed in order, slot by slot: eq. (6a)'s
-          sum over neighbours, then its leader term, as it always was. (Chained adds of whole
+          sum over neighbours, then its leader term: one fixed order, so that the sum rounds
+          alike in every process and in the simulator (above). (Chained adds of whole
           slots rather than np.add.accumulate over axis 0, whose inner loop is that axis.)
     theta and the success count are the same in every row (they change only when all rows
     step), so they are Python scalars: the same float64 products. Operands are ordered as

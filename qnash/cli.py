@@ -320,7 +320,7 @@ def router(listen: Annotated[Optional[list[str]], typer.Option(
     listen = listen or _listen_of(zenoh_config) or [DEFAULT_ENDPOINT]
     warn_if_open(listen, zenoh_config)
     # a flag, not an Event: Event.set() in a handler can deadlock on the lock the main
-    # thread holds inside Event.wait() (seen: a router that outlived a killed `up`)
+    # thread holds inside Event.wait(), and the router would outlive a killed `up`
     stopped: list[int] = []
     signal.signal(signal.SIGTERM, lambda *a: stopped.append(1))
     signal.signal(signal.SIGINT, lambda *a: stopped.append(1))
@@ -342,8 +342,8 @@ def router(listen: Annotated[Optional[list[str]], typer.Option(
             finally:
                 if announce:
                     runfile.remove(announce, listen[0])
-                # closing a router session can wait on peers that are dying with us (seen
-                # when `up` was killed): a router holds no state, so a bounded exit
+                # closing a router session can wait on peers that are dying with us (when
+                # `up` is killed): a router holds no state, so a bounded exit
                 bound = threading.Timer(3.0, os._exit, (0,))
                 bound.daemon = True  # it must not keep a clean exit waiting
                 bound.start()
@@ -593,7 +593,7 @@ def main(argv: list[str] | None = None) -> None:
     returned, its recording, summary and session closed: zenoh's threads outlive the
     session's close, and one that enters Python while the interpreter is torn down aborts
     the process ("FATAL: exception not rethrown", -6) or crashes it (-11) after a run that
-    finished well. CI saw both, once each in about 30 runs of a few hundred processes."""
+    finished well. Either is rare, but a role that finished well must exit 0, every time."""
     if argv is not None or len(sys.argv) < 2 or sys.argv[1] not in ROLES:
         return _main(argv)
     try:
@@ -632,7 +632,7 @@ def _main(argv: list[str] | None) -> None:
 
 
 # Commands on recorded traces (info, cat, replay, report, recover, monitor) live in their own
-# module; registered last, so that --help lists them after the run commands, as always.
+# module; registered last, so that --help lists them after the run commands.
 for _command in cli_trace.COMMANDS:
     app.command()(_command)
 

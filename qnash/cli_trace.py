@@ -535,7 +535,7 @@ def monitor(
         return _serve_foxglove(connect, run, zenoh_config, wait, port)
 
     # the live view, with no --wait, waits for the run as `ros2 topic echo` does; a snapshot
-    # (--once, --json: scripts) gives up after --wait (5 s) as before
+    # (--once, --json: scripts) gives up after --wait (default 5 s)
     patient = wait is None and not (once or json)
 
     def watch(connect: list[str] | None) -> dict[str, Any] | None:

@@ -67,9 +67,9 @@ class Config:
     def schedule_for(self, rounds: int) -> Schedule:
         """The schedule of a run of rounds rounds (`--rounds`, which may exceed [run].rounds):
         a [dos] whose horizon_s follows [run].rounds (bernoulli, random, periodic and budget
-        without horizon_s) is made again over the run's own horizon, rounds * Delta; before,
-        `--rounds 40000` past 20000 of bernoulli p = 0.5 jammed 25 %, and the budget
-        attacker idled for the second half. An explicit horizon_s stays (horizon_end says
+        without horizon_s) is made again over the run's own horizon, rounds * Delta: else
+        `--rounds 40000` past 20000 of bernoulli p = 0.5 would jam 25 %, and the budget
+        attacker would idle for the second half. An explicit horizon_s stays (horizon_end says
         where it ends)."""
         if rounds <= self.rounds or "horizon_s" in self.dos or self.dos.get("kind") in (
                 None, "none", "intervals"):

@@ -1,7 +1,7 @@
 """Taking a file to write as one step: two qnash processes never write the same file.
 
-Refusing an existing --out and then opening it were two steps, so two commands started at
-once with the same --out both passed the check, both wrote the file and both exited 0 with
+Refusing an existing --out and then opening it, as two steps, would let two commands started
+at once with the same --out both pass the check, both write the file and both exit 0 with
 the file damaged. `take` is one step. Without --force the file is created with O_EXCL (the
 kernel refuses an existing one, however close the other writer came); with --force it is
 opened without truncating, locked (an exclusive `flock`, not waiting for it) and only then

@@ -209,7 +209,8 @@ MODES = tuple(m.value for m in Mode)
 def run_info(toml: str, rounds: int, mode: str, game: dict[str, str] | None = None) -> bytes:
     """The coordinator's config reply: the run's TOML text, its rounds and its mode; for a
     python game also `game`: {"base": the folder its path is relative to, "digest": its
-    source's sha256} (never its code). An affine game's reply is as it always was."""
+    source's sha256} (never its code). An affine game's reply has no `game`: its TOML is the
+    whole game."""
     m: dict[str, Any] = {"toml": toml, "rounds": int(rounds), "mode": str(mode)}
     if game is not None:
         m["game"] = {"base": str(game["base"]), "digest": str(game["digest"])}

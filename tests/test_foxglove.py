@@ -95,7 +95,7 @@ def test_foxglove_serves_the_run_as_recorded(tmp_path):
                 except subprocess.TimeoutExpired:
                     mon.kill()
                     raise
-    assert mon.returncode == 130, err  # Ctrl-C: 130, every time (it was 0 or 130)
+    assert mon.returncode == 130, err  # Ctrl-C: 130, wherever the interrupt lands
     assert "Traceback" not in err and f"at ws://127.0.0.1:{port}" in err, err
     assert "time stamps are t = k*Delta" in err, err
     assert info is not None and info["name"] == "qnash default"

@@ -1,6 +1,6 @@
 """Whatever a python game's gradient returns, the answer is its float or one line naming
 the player and the round (issue 22, case 12, over the whole space of return values:
-`"1.5"` and True had been taken as 1.5 and 1.0, None reported as "returned nan")."""
+`"1.5"` and True are not taken as 1.5 and 1.0, nor None reported as "returned nan")."""
 
 import math
 from decimal import Decimal

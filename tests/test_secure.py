@@ -321,7 +321,7 @@ def test_only_owners_declare_tokens_and_queryables(acl_router):
         wait_for(lambda: len(alive) == 2, 10, "the coordinator's token")
         time.sleep(0.3)
         # every reply, not one per key (the default keeps one: for player 2, its own or the
-        # coordinator's, whichever came first: CI saw its own once)
+        # coordinator's, whichever comes first, so either may be the one kept)
         for asker, want in ((obs, [b"cfg"]), (p3, [b"cfg"]),
                             (p2, [b"cfg", b"forged"])):  # its own answers it in its session
             got = asker.get(wire.key(RUN, "config"), timeout=2,

@@ -1,8 +1,8 @@
 """Lines of several processes on one stderr never mix (qnash/stderr.py).
 
-`qnash up`'s children share its stderr. CI's first run with PYTHONUNBUFFERED=1 showed
-"coordinator: player 3 left with round 52 openqnash: round 51: ..." — print() had written
-the coordinator's line and its newline in two write(2)s, and a player's line between them.
+`qnash up`'s children share its stderr. Unbuffered (PYTHONUNBUFFERED=1), print() writes a
+line and its newline in two write(2)s, and another process's line can land between them:
+"coordinator: player 3 left with round 52 openqnash: round 51: ...". A line is one write.
 """
 
 import ast

@@ -832,8 +832,8 @@ def test_out_a_directory_names_a_csv(tmp_path):
 
 @pytest.mark.slow
 def test_sigterm_before_the_first_row_leaves_the_header(tmp_path):
-    """Killed before any run finished: the file holds the header (it was 0 bytes: the header
-    sat in a buffer until the first row)."""
+    """Killed before any run finished: the file holds the header, not 0 bytes (a header
+    that sits in a buffer until the first row is lost)."""
     out = tmp_path / "rows.csv"
     p = subprocess.Popen([sys.executable, "-m", "qnash", "sweep", str(NODOS), "--grid",
                           "algorithm.h=0.2,0.44", "--rounds", "5000000", "--workers", "1",

@@ -619,7 +619,7 @@ def test_monitor_with_no_flags_finds_a_running_up(tmp_path):
 @pytest.mark.slow
 def test_ctrl_c_ends_the_live_monitor_with_130(tmp_path):
     """The live table of a running up, then Ctrl-C: exit 130 like every command a Ctrl-C
-    stops, no traceback (it was 0 when the interrupt landed in the table's loop, else 130)."""
+    stops, no traceback, and not 0 when the interrupt lands in the table's loop."""
     from tests.test_trace_monitor import router_endpoint
 
     up = subprocess.Popen([*QNASH, "up", str(CONFIGS / "paper-nodos.toml"), "--rounds", "100000",

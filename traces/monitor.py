@@ -207,8 +207,8 @@ class Watch:
         from rich.live import Live
 
         snap = self.view.snapshot()
-        # Ctrl-C ends the view and goes on up: the command exits 130, every time (it was 0
-        # here and 130 where the interrupt landed elsewhere)
+        # Ctrl-C ends the view and goes on up: the command exits 130, every time, wherever
+        # the interrupt lands (not 0 when it lands here)
         with Live(table(snap), refresh_per_second=4) as live:
             while not snap["finished"]:
                 time.sleep(0.25)

@@ -433,8 +433,8 @@ def _log_labels(ax: Axes, values: NDArray[np.float64]) -> None:
 
 
 def _time_axis(ax: Axes, s: Curves) -> None:
-    """t from 0 to the last round's end, K Delta, in every figure: Fig. 3 (which draws only
-    delivered rounds) no longer ends where the last delivered round does."""
+    """t from 0 to the last round's end, K Delta, in every figure: Fig. 3, which draws only
+    delivered rounds, ends where the run does, not where its last delivered round does."""
     ax.set_xlim(0.0, s.K * s.Delta)
 
 
@@ -483,7 +483,7 @@ def _steps(ax: Axes, t: np.ndarray, v: np.ndarray, breaks: np.ndarray, Delta: fl
     rounds would make them a solid block, hiding which integers occur), broken where rounds
     were not delivered (nothing travelled then); with lo, the band between lo and v.
     Rasterized in a PDF or SVG (at VECTOR_DPI; axes and text stay vectors): thousands of
-    steps as paths were 596 KB of the paper's fig3.pdf (now 266 KB)."""
+    steps as paths would more than double the paper's fig3.pdf (596 KB, against 266 KB)."""
     kw["rasterized"] = True
     tt = np.insert(np.column_stack([t, t + Delta]).ravel(), 2 * breaks, np.nan)
     flat = np.column_stack([t, t + Delta, np.full(len(t), np.nan)]).ravel()
