@@ -43,7 +43,7 @@ class ClosedRound:
     rx: list[bytes]  # per player 1..N
     bundle: bytes
     count: int = 1  # rounds k .. k+count-1 (a stretch of DoS)
-    again: bool = False  # sent before: for the players that may have missed it, not the recorder
+    resent: bool = False  # sent before: for the players that may have missed it, not the recorder
 
 
 @dataclass
@@ -79,7 +79,7 @@ class Medium:
             return None
         k, code, _, rx, count = wire.decode_bundle(last_bundle, self.n)
         self.k, self.last = k + count, ClosedRound(k, rx, last_bundle, count)
-        return replace(self.last, again=True)
+        return replace(self.last, resent=True)
 
     def kept_rounds(self, data: bytes) -> list[bytes]:
         """The recorder's request for rounds it lacks: the round messages of those kept."""
@@ -108,7 +108,7 @@ class Medium:
                     return None
                 if g <= self.ticked:
                     # a repeated tick: something may have been lost (a process came back)
-                    return [replace(self.last, again=True)] if self.last else []
+                    return [replace(self.last, resent=True)] if self.last else []
                 self.ticked = g
             else:
                 self._on_tx(topic, data)
@@ -178,22 +178,22 @@ def run_jammer(run: str = "default", connect: list[str] | None = None,
         inbox = b.subscribe(wire.key(run, "medium", "**"), 4096)
         last = query(b, wire.last_key(run), wait_s) or None
         try:
-            resent = medium.resume(last)
+            to_resend = medium.resume(last)
         except wire.WireError as e:
             raise JammerError(f"the coordinator's last round is unreadable ({e})") from None
-        if resent:
+        if to_resend:
             say(f"jammer: resuming run {run!r} at round {medium.k}")
 
         def publish(closed: list[ClosedRound]) -> None:
             for c in closed:
                 # the recorder first: it then holds every round any player has got (a round
                 # sent again is the players'; the recorder asks for what it lacks itself)
-                if not c.again:
+                if not c.resent:
                     to_coordinator.put(c.bundle)
                 for pub, data in zip(rx, c.rx):
                     pub.put(data)
 
-        publish([resent] if resent else [])
+        publish([to_resend] if to_resend else [])
         b.token(wire.key(run, "alive", "jammer"))
         drop_line = FewLines("jammer")
         watch_coordinator(b, run, "jammer")

@@ -60,7 +60,7 @@ class Players:
     positionally: at ~10^5 rounds/s, allocations, fancy indexing, broadcasting and keyword
     parsing would cost more than the arithmetic. The layout lets one call serve every row
     and several terms of Algorithm 1 at once:
-      _E = [zhat] * (D+1) + [Z[:, d] for each slot d] + [Xhat]: every decoder, updated by
+      _decoders = [zhat] * (D+1) + [Z[:, d] for each slot d] + [Xhat]: every decoder, updated by
           one gather, multiply and add (the copies of zhat get identical bits); Xhat[p, j]
           decodes entry j of the message Z[p, slot(j)] decodes: x_hat_j, bit for bit the same
           as Z[p, slot(j), j] in the action reading (in the separate one, that is y_hat_jj).
@@ -101,7 +101,7 @@ class Players:
             for s, j in enumerate(nb):
                 pin_slot[p, j] = s
                 self._weights[D, p, j] = graph.A[i, j]  # entry n (y_ii): a_ii = 0
-        # sender of the message each entry of _E decodes, and which of its entries: as a
+        # sender of the message each entry of _decoders decodes, and which of its entries: as a
         # flat index into the inbox
         sender = np.concatenate([np.broadcast_to(self.ids[None, :, None], (D + 1, P, m)),
                                  np.broadcast_to(nbr.T[:, :, None], (D, P, m)),
@@ -121,8 +121,8 @@ class Players:
         self._ymask = ymask
         self._mask = np.stack([ymask, 1.0 - ymask])  # y entries: eq. (6); x entries: eq. (5)
         # the pseudo-gradient: affine (fused below), or the user's Python (PythonGame.gradients)
-        self._py = game if isinstance(game, PythonGame) else None
-        if self._py is None:
+        self._python_game = game if isinstance(game, PythonGame) else None
+        if self._python_game is None:
             assert isinstance(game, Game)
             self._M = game.M[self.ids]
             self._b = game.b[self.ids]
@@ -131,8 +131,8 @@ class Players:
         self.s = np.zeros((P, m))  # y_ij(0) = 0 (and y_ii(0) = 0)
         self.s.flat[self._own] = game.x0[self.ids]
         self._xy = self.s[:, :n]  # x_i and y_ij (j != i): what P_i reads; all of s if m == n
-        self._z = self._xy.view()  # what the user's gradient reads: it may not write our state
-        self._z.flags.writeable = False
+        self._gradient_reads = self._xy.view()  # what the user's gradient reads: it may not write our state
+        self._gradient_reads.flags.writeable = False
         self._decoders = np.zeros((2 * D + 2, P, m))  # x_hat(0) = y_hat(0) = 0
         self.zhat = self._decoders[0]
         self.Z = self._decoders[D + 1 : 2 * D + 1].transpose(1, 0, 2)  # (P, D, N): slot d's decoder
@@ -152,7 +152,7 @@ class Players:
         self._whole = P == n and bool((self.ids == np.arange(n)).all())
 
         # scratch, overwritten every round; views made once
-        self._th = np.empty(())  # theta(k-1) as a 0-d array, then theta(k-1) * step
+        self._theta_0d = np.empty(())  # theta(k-1) as a 0-d array, then theta(k-1) * step
         self._bq = np.empty((P, m))  # (s - zhat) / theta
         self._q_float = np.empty((P, m))  # Q as floats
         self._qf_flat = self._q_float.ravel()
@@ -245,9 +245,9 @@ class Players:
             self._q = np.zeros_like(self._q)
             return self._q
         b, z, qf = self._bq, self._enc.z, self._q_float
-        self._th[()] = self._theta
+        self._theta_0d[()] = self._theta
         np.subtract(self.s, self.zhat, b)
-        np.divide(b, self._th, b)
+        np.divide(b, self._theta_0d, b)
         self._enc(b)
         # fmax skips a NaN |Q| as the integer max skipped abs(int64 min) < 0
         np.fmax(self._maxq, z, out=self._maxq)
@@ -308,18 +308,18 @@ class Players:
             np.maximum(self._qmax, q, out=self._qmax)
             # Decoders: zhat(k) = zhat(k-1) + theta(k-1) Q(k)   (eqs. (7a), (8a))
             msg = inbox.take(self._sources, 0, self._msg, "clip")
-            self._th[()] = self._theta * self.q_R.step
-            np.multiply(msg, self._th, msg)
+            self._theta_0d[()] = self._theta * self.q_R.step
+            np.multiply(msg, self._theta_0d, msg)
             np.add(E, msg, E)
             self._theta *= self._gamma1  # eq. (9), k not in H_q
         self._successes += 1
         # u_i = -delta df_i/dx_i(x_i, y_-i)  (eq. (5)); affine P_i: b_i + sum_j M_ij s_j.
-        if self._py is None:
+        if self._python_game is None:
             np.multiply(self._M, s, self._Ms)
             np.add.accumulate(self._Ms, 1, None, self._Psum)
             grad = np.add(self._b, Psum_n, self._grad)
         else:  # the user's df_i/dx_i at z = s[p], finite or a GameError naming round and player
-            grad = self._py.gradients(self.ids, self._z, self._grad, k)
+            grad = self._python_game.gradients(self.ids, self._gradient_reads, self._grad, k)
         np.multiply(self._delta, grad, grad)  # delta P_i
         # sum_l a_il (y_hat_ij - y_hat_lj) + a_ij (y_hat_ij - x_hat_j)   (eq. (6a); the l = j
         # term's y_hat_jj is x_hat_j or, separate, the decoded y_hat_jj)

@@ -6,7 +6,7 @@ variant the index is sign(b) and the step is 1/2.
 
 Both are z = sign(b) |z| with |z| a function of |b|. `encoder(shape)` returns a reusable
 `Encoder` that computes |b|, |z| and the saturation count of a whole array in place, as
-players.Players does every round; `index` and `saturated` are the same arithmetic.
+players.player.Players does every round; `index` and `saturated` are the same arithmetic.
 """
 
 from __future__ import annotations

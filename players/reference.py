@@ -1,6 +1,6 @@
 """Algorithm 1, equation by equation: all N players, plain numpy, the paper's symbols.
 
-players.Players (player.py) is this computation fused into buffers. The two agree bit for bit
+players.player.Players is this computation fused into buffers. The two agree bit for bit
 while the state is finite (tests/test_reference.py): every float operation here is one that
 Players performs, on the same operands, in the same order (IEEE + and * commute, but do not
 associate: where a sum has several terms, the order is Players' and is marked "ORDER").

@@ -23,7 +23,7 @@ def stepper(game: Game | PythonGame, graph: Graph, algo: Algorithm) -> Callable[
     """One delivered round (k not in H_q) of (5)-(6) with exact values: Y(k) -> Y(k+1).
 
     Y[i] is player i's vector: Y[i, i] = x_i, Y[i, j] = y_ij, and (self_estimate =
-    "separate") Y[i, N] = y_ii, the layout of players.Players.
+    "separate") Y[i, N] = y_ii, the layout of players.player.Players.
     For an affine game this is z(k+1) = A z(k) + c on z = Y.reshape(-1): players.design's
     closed_loop() builds A and c from these lines (tests/test_design.py checks they agree).
     """
@@ -55,7 +55,7 @@ def unquantized(game: Game | PythonGame, graph: Graph, algo: Algorithm, delivere
     the rounds run so far, every STEP rounds.
 
     Y[i] is player i's vector: Y[i, i] = x_i, Y[i, j] = y_ij (Y[i, N] = y_ii, separate), the
-    layout of players.Players.
+    layout of players.player.Players.
     """
     n = game.n
     own = np.eye(n, dtype=bool)

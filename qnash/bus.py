@@ -15,8 +15,7 @@ from typing import TypedDict
 import zenoh
 
 from .errors import BAD_INPUT
-from .transport import AlreadyPresent as AlreadyPresent  # (raised here, named there)
-from .transport import BusError as BusError
+from .transport import BusError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 

@@ -15,7 +15,6 @@ from . import cli_trace, interrupts, outfile, output
 from .cli_common import (
     ConnectOpt,
     JsonOpt,
-    Mode,
     OnMissing,
     RunOpt,
     SetOpt,
@@ -30,6 +29,7 @@ from .config import MAX_ROUNDS, Config, load
 from .errors import INTERRUPTED, ConfigError, QnashError
 from .jammer.report import schedule_ends
 from .stderr import say
+from .wire import Mode
 
 if TYPE_CHECKING:  # the commands import their modules when run (startup time)
     from .coordinator.summary import Summary
@@ -480,8 +480,8 @@ def up(
     taken = take_out("up", out, config, force)
     _say_schedule_ends(cfg, rounds or cfg.rounds)
     try:
-        rc, res, why = _up(config, cfg, out, taken.fileno(), realtime, rounds, secure,
-                           secure_dir, sets)
+        rc, res, why = _launch(config, cfg, out, taken.fileno(), realtime, rounds, secure,
+                               secure_dir, sets)
     finally:
         outfile.let_go(out)  # an empty file of ours (the run never started) is removed
     if res is not None:
@@ -494,9 +494,11 @@ def up(
         fail(f"qnash up: {why}", rc)
 
 
-def _up(config: Path, cfg: Config, out: Path, out_fd: int, realtime: bool,
+def _launch(config: Path, cfg: Config, out: Path, out_fd: int, realtime: bool,
         rounds: Optional[int], secure: bool, secure_dir: Optional[Path],
         sets: Optional[list[str]]) -> tuple[int, Optional[Summary], str]:
+    """The run of `qnash up`, with --secure's credentials: (exit code, the summary or None,
+    why it failed)."""
     from qnash.up import free_port
     from qnash.up import up as run_up
 

@@ -25,7 +25,6 @@ from . import outfile
 from .errors import BAD_INPUT, ConfigError, QnashError
 from .overrides import parse_set
 from .stderr import say
-from .wire import Mode as Mode  # re-export: a mode travels in the config reply; its home: wire
 
 T = TypeVar("T")
 

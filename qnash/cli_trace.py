@@ -58,7 +58,8 @@ def _find_run(cmd: str, run: str, connect: list[str] | None, zenoh_config: Path 
     line with a hint. patient: a run not there yet is waited for (one line says so, Ctrl-C
     stops), its run file looked for again at each try: a monitor started before the run."""
     from qnash import runfile
-    from qnash.bus import DEFAULT_ENDPOINT, BusError
+    from qnash.bus import DEFAULT_ENDPOINT
+    from qnash.transport import BusError
 
     if patient:
         told = False
@@ -244,9 +245,9 @@ def cat(
     except BrokenPipeError:  # `qnash cat F | head`: the reader has what it wanted
         os.dup2(os.open(os.devnull, os.O_WRONLY), out.fileno())  # (the exit's flush: quiet)
         sys.exit(0)
-    said = note(trace, done)
-    if said is not None:
-        say(f"qnash cat: {said}")
+    trailer = note(trace, done)
+    if trailer is not None:
+        say(f"qnash cat: {trailer}")
     if done.damage:
         sys.exit(1)
 
@@ -390,9 +391,9 @@ def report(
     if out.exists() and not out.is_dir():
         fail(f"qnash report: --out {out}: exists and is not a directory")
     # an earlier report is not written over unless asked, like every other --out
-    held = [f for f in report_files(format) if (out / f).exists()]
-    if held and not force:
-        fail(f"qnash report: --out {out} holds a report already ({held[0]}): give --force to "
+    existing = [f for f in report_files(format) if (out / f).exists()]
+    if existing and not force:
+        fail(f"qnash report: --out {out} holds a report already ({existing[0]}): give --force to "
              "write over it, or another folder")
     created = not out.exists()
     try:

@@ -18,8 +18,10 @@ from qnash.errors import ConfigError
 from qnash.jammer.budget import Budget, attacker, rounds_before
 from qnash.jammer.dos import BUDGET_KEYS, DOS_KEYS, Schedule
 from qnash.overrides import Override, SetKeys, effective, set_note
-from qnash.players import Algorithm, Game, Graph, gamemodule
-from qnash.players.game import GameEnded, GameError, PythonGame
+from qnash.players import gamemodule
+from qnash.players.game import Game, GameEnded, GameError, PythonGame
+from qnash.players.graph import Graph
+from qnash.players.player import Algorithm
 
 # The bounds of README "Config format". Every number is finite and within them, so that the
 # schedule, the design and the run's arithmetic stay finite (only a diverging iteration can
@@ -144,7 +146,7 @@ def _looks_like(p: Path) -> str:
                 "")
 
 
-def _up(x: float, digits: int = 3) -> float:
+def _round_up(x: float, digits: int = 3) -> float:
     """x rounded up to digits significant digits (a bound's hint: the value named meets it)."""
     if not x > 0 or not math.isfinite(x):
         return x
@@ -173,17 +175,17 @@ def parse(text: str, where: str = "config", sets: Sequence[str | Override] = (),
     is looked for under the current folder (players.gamemodule.find; the digest decides)."""
     if len(text) > MAX_CONFIG or len(text.encode()) > MAX_CONFIG:
         _too_large(where, len(text.encode()))
-    raw = _toml(text, where)
+    raw = _parsed_toml(text, where)
     folder = Path.cwd() if base is None else Path(base)
     if not sets:
         return _config(raw, where, text, {}, folder, elsewhere)
     text, given = effective(raw, sets, where)
     if len(text.encode()) > MAX_CONFIG:  # what would be served and recorded
         _too_large(where, len(text.encode()), " with its --set overrides")
-    return _config(_toml(text, where), where, text, given, folder, elsewhere)
+    return _config(_parsed_toml(text, where), where, text, given, folder, elsewhere)
 
 
-def _toml(text: str, where: str) -> dict[str, Any]:
+def _parsed_toml(text: str, where: str) -> dict[str, Any]:
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -512,7 +514,7 @@ def _schedule(t: _Table, rounds: int, Delta: float) -> Schedule:
             raise t.err("tau_D", f"{b.tau_D!r} s allows up to {most:,.0f} DoS intervals in "
                         f"horizon_s = {horizon:g} s (eta + horizon_s/tau_D); at most "
                         f"{MAX_INTERVALS:,}: tau_D >= "
-                        f"{_up(horizon / (MAX_INTERVALS - b.eta)):.3g}")
+                        f"{_round_up(horizon / (MAX_INTERVALS - b.eta)):.3g}")
         return attacker(b, Delta, horizon)
     if kind == "periodic":
         period = t.number("period_s", positive=True, **secs)

@@ -188,7 +188,7 @@ def unpack(data: bytes) -> Any:
         raise WireError(f"not msgpack ({type(e).__name__})") from None
 
 
-def _int(v: object) -> bool:
+def _is_int(v: object) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
@@ -219,7 +219,7 @@ def run_info(toml: str, rounds: int, mode: str, game: dict[str, str] | None = No
 
 def decode_run(data: bytes) -> tuple[str, int, str, dict[str, str] | None]:
     m = unpack(data)
-    if not (isinstance(m, dict) and isinstance(m.get("toml"), str) and _int(m.get("rounds"))
+    if not (isinstance(m, dict) and isinstance(m.get("toml"), str) and _is_int(m.get("rounds"))
             and m["rounds"] > 0 and m.get("mode") in MODES):
         raise WireError('config: expected {"toml": str, "rounds": int > 0, "mode": '
                         '"lockstep" | "realtime"}')
@@ -239,7 +239,7 @@ def decode_tx(data: bytes, n: int, R: int, width: int | None = None
     """width: integers in a message (Config.width: N, or N + 1 with Q_ii); default n."""
     w = n if width is None else width
     m = unpack(data)
-    if not (isinstance(m, list) and len(m) == 3 and _int(m[0]) and _int(m[1])
+    if not (isinstance(m, list) and len(m) == 3 and _is_int(m[0]) and _is_int(m[1])
             and isinstance(m[2], list)):
         raise WireError("tx: expected [id, k, [N integers]]")
     i, k, q = m
@@ -247,7 +247,7 @@ def decode_tx(data: bytes, n: int, R: int, width: int | None = None
         raise WireError(f"tx: id {i} outside 1..{n}", ID_MISMATCH)
     if k < 0:
         raise WireError(f"tx: round {k} < 0", STALE)
-    if len(q) != w or not all(_int(v) for v in q):
+    if len(q) != w or not all(_is_int(v) for v in q):
         raise WireError(f"tx: expected {w} integers")
     if not all(-R <= v <= R for v in q):
         raise WireError(f"tx: integers outside [-{R}, {R}]", OUT_OF_RANGE)
@@ -270,10 +270,10 @@ def decode_rx_range(data: bytes, n: int, R: int, width: int | None = None
     """(k, bundle or None, count of rounds it closes); width as decode_tx's."""
     w = n if width is None else width
     m = unpack(data)
-    if not (isinstance(m, list) and len(m) in (2, 3) and _int(m[0]) and m[0] >= 0):
+    if not (isinstance(m, list) and len(m) in (2, 3) and _is_int(m[0]) and m[0] >= 0):
         raise WireError("rx: expected [k, bundle or None] or [k, None, count]")
     if len(m) == 3:
-        if not (m[1] is None and _int(m[2]) and m[2] >= 1):
+        if not (m[1] is None and _is_int(m[2]) and m[2] >= 1):
             raise WireError("rx: expected [k, None, count >= 1]")
         return m[0], None, m[2]
     k, b = m
@@ -282,8 +282,8 @@ def decode_rx_range(data: bytes, n: int, R: int, width: int | None = None
     if not isinstance(b, list):
         raise WireError("rx: bundle must be a list of [l, [N integers]]")
     for e in b:
-        if not (isinstance(e, list) and len(e) == 2 and _int(e[0]) and 1 <= e[0] <= n
-                and isinstance(e[1], list) and len(e[1]) == w and all(_int(v) for v in e[1])):
+        if not (isinstance(e, list) and len(e) == 2 and _is_int(e[0]) and 1 <= e[0] <= n
+                and isinstance(e[1], list) and len(e[1]) == w and all(_is_int(v) for v in e[1])):
             raise WireError(f"rx: bundle entry must be [l in 1..{n}, {w} integers]")
         if not all(-R <= v <= R for v in e[1]):
             raise WireError(f"rx: integers outside [-{R}, {R}]", OUT_OF_RANGE)
@@ -297,7 +297,7 @@ def tick(k: int) -> bytes:
 def decode_tick(data: bytes, rounds: int | None = None) -> int:
     """k, or STOP; with `rounds`, a tick beyond `rounds` (real time's last deadline) is bad."""
     m = unpack(data)
-    if not (isinstance(m, list) and len(m) == 1 and _int(m[0]) and m[0] >= STOP):
+    if not (isinstance(m, list) and len(m) == 1 and _is_int(m[0]) and m[0] >= STOP):
         raise WireError("tick: expected [k]")
     if rounds is not None and m[0] > rounds:
         raise WireError(f"tick: round {m[0]} > {rounds}", OUT_OF_RANGE)
@@ -333,8 +333,8 @@ def round_span(data: bytes) -> tuple[int, int, int]:
     """(k, decision, count) of a round message: count > 1 for a lockstep bundle that closes
     the jammed rounds k .. k+count-1 at once, else 1."""
     m = unpack(data)
-    if not (isinstance(m, list) and len(m) in (2, 4, 5) and _int(m[0]) and m[0] >= 0
-            and _int(m[1]) and m[1] in DECISIONS):
+    if not (isinstance(m, list) and len(m) in (2, 4, 5) and _is_int(m[0]) and m[0] >= 0
+            and _is_int(m[1]) and m[1] in DECISIONS):
         raise WireError("round: expected [k, decision, ...]")
     return m[0], m[1], m[4] if len(m) == 5 else 1
 
@@ -403,13 +403,13 @@ def decode_bundle(data: bytes, n: int) -> tuple[int, int, list[bytes | None], li
     """(k, decision, tx bytes or None per player, rx bytes per player, count of rounds)."""
     m = unpack(data)
     if isinstance(m, list) and len(m) == 5:
-        if not (_int(m[4]) and m[4] >= 2 and m[1] == JAMMED):
+        if not (_is_int(m[4]) and m[4] >= 2 and m[1] == JAMMED):
             raise WireError("round: a stretch of rounds must be jammed, count >= 2")
         count = m.pop()
     else:
         count = 1
-    if not (isinstance(m, list) and len(m) == 4 and _int(m[0]) and m[0] >= 0
-            and _int(m[1]) and m[1] in DECISIONS and isinstance(m[2], list) and len(m[2]) == n
+    if not (isinstance(m, list) and len(m) == 4 and _is_int(m[0]) and m[0] >= 0
+            and _is_int(m[1]) and m[1] in DECISIONS and isinstance(m[2], list) and len(m[2]) == n
             and all(t is None or isinstance(t, bytes) for t in m[2])
             and isinstance(m[3], list) and len(m[3]) == n
             and all(isinstance(r, bytes) for r in m[3])):
@@ -464,7 +464,7 @@ def state(i: int, k: int, x: SupportsFloat, theta: SupportsFloat, *rest: Support
 
 def _is_state(m: object) -> TypeGuard[list[Any]]:
     return (isinstance(m, list) and len(m) == len(STATE_FIELDS)
-            and all(_int(m[j]) for j in _INTS)
+            and all(_is_int(m[j]) for j in _INTS)
             and all(isinstance(m[j], float) for j in _FLOATS))
 
 
@@ -604,7 +604,7 @@ def decode_state_record(data: bytes) -> dict[str, Any]:
     except ValueError:
         raise WireError("state: not JSON") from None
     if not (isinstance(st, dict) and all(f in st for f in STATE_FIELDS)
-            and _int(st["id"]) and _int(st["k"])):
+            and _is_int(st["id"]) and _is_int(st["k"])):
         raise WireError("state: expected a JSON object of " + ", ".join(STATE_FIELDS))
     return st
 
@@ -625,7 +625,7 @@ def decode_states(data: bytes) -> list[State]:
     m = unpack(data)
     if _is_state(m):
         return [cast(State, dict(zip(STATE_FIELDS, m)))]
-    if not (isinstance(m, list) and len(m) == 2 and _int(m[0]) and isinstance(m[1], list)):
+    if not (isinstance(m, list) and len(m) == 2 and _is_int(m[0]) and isinstance(m[1], list)):
         raise WireError("state: expected [id, [[k, x, theta, ...], ...]]")
     out: list[State] = []
     for e in m[1]:
@@ -644,7 +644,7 @@ def decode_drops(data: bytes) -> list[tuple[str, str, int]]:
     m = unpack(data)
     if not (isinstance(m, list) and all(
             isinstance(e, list) and len(e) == 3 and isinstance(e[0], str)
-            and isinstance(e[1], str) and _int(e[2]) and e[2] > 0 for e in m)):
+            and isinstance(e[1], str) and _is_int(e[2]) and e[2] > 0 for e in m)):
         raise WireError("drops: expected [[key, reason, count], ...]")
     return [tuple(e) for e in m]
 
@@ -657,7 +657,7 @@ def resend(ranges: list[list[int]]) -> bytes:
 def decode_resend(data: bytes, rounds: int) -> list[tuple[int, int]]:
     m = unpack(data)
     if not (isinstance(m, list) and m and all(
-            isinstance(e, list) and len(e) == 2 and _int(e[0]) and _int(e[1])
+            isinstance(e, list) and len(e) == 2 and _is_int(e[0]) and _is_int(e[1])
             and 0 <= e[0] <= e[1] < rounds for e in m)):
         raise WireError(f"resend: expected [[a, b], ...] with 0 <= a <= b < {rounds}")
     return [(a, b) for a, b in m]
@@ -671,8 +671,8 @@ def awaiting(k: int, ids: list[int]) -> bytes:
 
 def decode_awaiting(data: bytes, rounds: int, n: int) -> tuple[int, list[int]]:
     m = unpack(data)
-    if not (isinstance(m, list) and len(m) == 2 and _int(m[0]) and 0 <= m[0] < rounds
-            and isinstance(m[1], list) and all(_int(i) and 1 <= i <= n for i in m[1])):
+    if not (isinstance(m, list) and len(m) == 2 and _is_int(m[0]) and 0 <= m[0] < rounds
+            and isinstance(m[1], list) and all(_is_int(i) and 1 <= i <= n for i in m[1])):
         raise WireError(f"awaiting: expected [k, [ids]] with 0 <= k < {rounds}, ids in 1..{n}")
     return m[0], list(m[1])
 
@@ -685,7 +685,7 @@ def history(closed: int, state_k: int, rx_bytes: list[bytes | None]) -> bytes:
 
 def decode_history(data: bytes) -> tuple[int, int, list[bytes | None]]:
     m = unpack(data)
-    if not (isinstance(m, list) and len(m) == 3 and _int(m[0]) and _int(m[1])
+    if not (isinstance(m, list) and len(m) == 3 and _is_int(m[0]) and _is_int(m[1])
             and isinstance(m[2], list) and len(m[2]) == m[0] + 1
             and all(r is None or isinstance(r, bytes) for r in m[2])):
         raise WireError("history: expected [closed, state_k, [rx bytes or None, ...]]")

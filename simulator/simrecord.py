@@ -28,7 +28,7 @@ from qnash.coordinator.recorder import Recorder
 from qnash.coordinator.summary import Summary, first_below
 from qnash.jammer.delivery import decision, deliveries, stretch, stretch_ends
 from qnash.output import json_safe
-from qnash.players import Players
+from qnash.players.player import Players
 from qnash.recording import SUMMARY
 
 from .simulate import CHECK_EVERY, _diverged, team_summary

@@ -18,7 +18,7 @@ from qnash.config import Config
 from qnash.coordinator.summary import Summary, first_below, summary
 from qnash.errors import Diverged
 from qnash.jammer.delivery import decision
-from qnash.players import Players
+from qnash.players.player import Players
 from qnash.wire import DELIVERED
 
 CHECK_EVERY = 1024  # rounds between checks that the state is finite (Players.nonfinite: ~3 us)

@@ -209,7 +209,7 @@ def tasks(text: str, where: str, pts: Sequence[dict[str, Any]], seeds: int | Non
     return out
 
 
-def _toml(v: Any) -> str:
+def _toml_value(v: Any) -> str:
     """A value as --set would take it (for the one line that names a bad point)."""
     if isinstance(v, bool):
         return "true" if v else "false"
@@ -225,7 +225,7 @@ def run(task: Task) -> dict[str, Any]:
     from .simulate import simulate
 
     row: dict[str, Any] = {"point": task.index, **dict(task.point), "seed": task.seed}
-    sets = [Override(tuple(k.split(".")), v, f"{k}={_toml(v)}") for k, v in task.point]
+    sets = [Override(tuple(k.split(".")), v, f"{k}={_toml_value(v)}") for k, v in task.point]
     if task.seed is not None:
         sets.append(Override(("dos", "seed"), task.seed, f"dos.seed={task.seed}"))
     try:

@@ -10,7 +10,8 @@ import textwrap
 
 SCRIPT = textwrap.dedent("""
     import threading, time
-    from qnash.bus import BusError, ZenohBus, open_session
+    from qnash.bus import ZenohBus, open_session
+    from qnash.transport import BusError
     bus = ZenohBus(open_session(listen=["tcp/127.0.0.1:0"]))
     def spin():  # the watch, without its sleep: always inside zenoh
         while True:

@@ -16,9 +16,9 @@ from qnash import output
 from qnash.config import MAX_PLAYERS, MAX_ROUNDS, load, parse
 from qnash.errors import ConfigError, Diverged
 from qnash.jammer.dos import stats
-from qnash.players import Players
 from qnash.players import design as design_mod
 from qnash.players.design import design
+from qnash.players.player import Players
 from qnash.simulator.simulate import simulate
 from tests.conftest import CONFIGS, run_cli
 

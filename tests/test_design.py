@@ -8,8 +8,9 @@ import pytest
 
 from qnash.cli import main
 from qnash.config import Config, load, parse
-from qnash.players import Game, Graph
 from qnash.players.design import closed_loop, design, rho_closed_loop
+from qnash.players.game import Game
+from qnash.players.graph import Graph
 from qnash.players.player import Players
 from qnash.players.unquantized import stepper, unquantized
 from qnash.simulator.simulate import simulate

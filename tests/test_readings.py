@@ -14,8 +14,8 @@ import pytest
 from qnash import wire
 from qnash.config import load
 from qnash.errors import Diverged
-from qnash.players import Players
 from qnash.players.design import closed_loop, design, rho_closed_loop
+from qnash.players.player import Players
 from qnash.players.unquantized import stepper, unquantized
 from qnash.simulator.inprocess import run_in_process
 from qnash.simulator.simulate import simulate

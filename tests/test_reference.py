@@ -1,4 +1,4 @@
-"""players/reference.py (Algorithm 1 equation by equation) is players.Players bit for bit."""
+"""players/reference.py (Algorithm 1 equation by equation) is players.player.Players bit for bit."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from qnash.config import Config, load, parse
-from qnash.players import Players, reference
+from qnash.players import reference
+from qnash.players.player import Players
 from qnash.players.reference import Reference
 from qnash.simulator.simulate import simulate
 from tests.conftest import CONFIGS

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from qnash.config import load, parse
-from qnash.players import Players
+from qnash.players.player import Players
 from qnash.simulator.simulate import simulate
 from tests.conftest import CONFIGS, cli_json
 

@@ -22,7 +22,7 @@ from qnash.config import Config
 from qnash.coordinator.summary import REPRODUCED, bits_per_round, describe_lost, first_below
 from qnash.errors import QnashError
 from qnash.jammer.delivery import decision, deliveries
-from qnash.players import Players
+from qnash.players.player import Players
 from qnash.recording import CONFIG, DOS, REPAIR
 from qnash.simulator.simulate import team_summary
 from qnash.wire import BATCH, STRETCH
