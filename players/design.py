@@ -48,6 +48,33 @@ class Design:
                 "half_range_y", "R", "x_star_residual")
         return {k: getattr(self, k) for k in keys} | {"gamma1_range": list(self.gamma1_range)}
 
+    def rows(self, h: float) -> list[tuple[str, object]]:
+        """The table of `qnash design`, h the config's [algorithm].h."""
+        rcl, na = self.rho_closed_loop, f"not computed (N > {CLOSED_LOOP_MAX_N})"
+        residual = self.x_star_residual
+        # Theorem 1 gives no finite range when gamma >= 1 (C_gamma infinite)
+        no_range = "none (gamma >= 1: Theorem 1 gives no finite range)"
+        return [
+            ("Lemma 2 bound on h", self.h_bound), ("h", h), ("||H||", self.H_norm),
+            ("mu (Assumption 2)", self.mu), ("l (Assumption 1)", self.l),
+            *([("x* residual ||P(x*)||", residual)] if residual is not None else []),
+            ("rho(Hbar): Lemma 3's bound", self.rho_Hbar),
+            ("admissible gamma1 (Lemma 3)", f"({self.rho_Hbar:.6f}, 1)" if self.rho_Hbar < 1
+             else f"none (rho(Hbar) = {self.rho_Hbar:.6f} >= 1)"),
+            ("rho(A): the closed loop itself", na if rcl is None else rcl),
+            ("reading of y_jj (self_estimate)", self.self_estimate),
+            ("gamma1 the closed loop needs", na if rcl is None else "none (rho(A) >= 1)"
+             if rcl >= 1 else f"({rcl:.6f}, 1): theta shrinks no faster than x - x*"),
+            ("gamma1", self.gamma1),
+            ("gamma = rho(Hbar)/gamma1", self.gamma), ("C_gamma", self.C_gamma),
+            ("C (eq. 44)", self.C),
+            ("(2R+1)/2 for x >= (36)", self.half_range_x),
+            ("(2R+1)/2 for y >= (37)", self.half_range_y),
+            ("smallest R for x", no_range if self.R_x_bound is None else self.R_x_bound),
+            ("smallest R for y", no_range if self.R_y_bound is None else self.R_y_bound),
+            ("R", self.R),
+        ]
+
 
 def design(game: Game | PythonGame, graph: Graph, algo: Algorithm) -> Design:
     N, A, h, delta, g1 = game.n, graph.A, algo.h, algo.delta, algo.gamma1

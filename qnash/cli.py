@@ -81,37 +81,13 @@ def _say_schedule_ends(cfg: Config, rounds: int) -> None:
 def design(config: ConfigArg, json: JsonOpt = False, sets: SetOpt = None) -> None:
     """Lemma 2, Lemma 3 and Theorem 1 for CONFIG: h bound, ||H||, rho(Hbar), C, R bounds;
     and rho(A), the rate of the unquantized closed loop (5)-(6), which gamma1 must exceed."""
-    from qnash.players.design import CLOSED_LOOP_MAX_N
     from qnash.players.design import design as run
 
     cfg = _load(config, sets)
     d = run(cfg.game, cfg.graph, cfg.algo)
     if json:
         return output.emit_json(d.json())
-    rcl, na = d.rho_closed_loop, f"not computed (N > {CLOSED_LOOP_MAX_N})"
-    output.emit_table(f"design of {config} (N = {d.n})", [
-        ("Lemma 2 bound on h", d.h_bound), ("h", cfg.algo.h), ("||H||", d.H_norm),
-        ("mu (Assumption 2)", d.mu), ("l (Assumption 1)", d.l),
-        *([("x* residual ||P(x*)||", d.x_star_residual)] if d.x_star_residual is not None else []),
-        ("rho(Hbar): Lemma 3's bound", d.rho_Hbar),
-        ("admissible gamma1 (Lemma 3)", f"({d.rho_Hbar:.6f}, 1)" if d.rho_Hbar < 1 else
-         f"none (rho(Hbar) = {d.rho_Hbar:.6f} >= 1)"),
-        ("rho(A): the closed loop itself", na if rcl is None else rcl),
-        ("reading of y_jj (self_estimate)", d.self_estimate),
-        ("gamma1 the closed loop needs", na if rcl is None else "none (rho(A) >= 1)"
-         if rcl >= 1 else f"({rcl:.6f}, 1): theta shrinks no faster than x - x*"),
-        ("gamma1", d.gamma1),
-        ("gamma = rho(Hbar)/gamma1", d.gamma), ("C_gamma", d.C_gamma), ("C (eq. 44)", d.C),
-        ("(2R+1)/2 for x >= (36)", d.half_range_x), ("(2R+1)/2 for y >= (37)", d.half_range_y),
-        # Theorem 1 gives no finite range when gamma >= 1 (C_gamma infinite)
-        ("smallest R for x", _or_none(d.R_x_bound, "(gamma >= 1: Theorem 1 gives no finite range)")),
-        ("smallest R for y", _or_none(d.R_y_bound, "(gamma >= 1: Theorem 1 gives no finite range)")),
-        ("R", d.R),
-    ], d.warnings)
-
-
-def _or_none(v: object, why: str) -> object:
-    return f"none {why}" if v is None else v
+    output.emit_table(f"design of {config} (N = {d.n})", d.rows(cfg.algo.h), d.warnings)
 
 
 @app.command()
