@@ -145,3 +145,25 @@ def describe_lost(lost: Mapping[str, Mapping[str, Gap]]) -> str:
             parts.append(f"{g['count']} {what} of {who.replace('player', 'player ')} "
                          f"(first: {first})")
     return "; ".join(parts)
+
+
+def table_rows(res: Summary) -> list[tuple[str, object]]:
+    """The table a run's command prints of its summary (simulate, coordinator, up): the
+    figures every run has, then those of an emulation that it has."""
+    return [
+        ("rounds", res["rounds"]), ("successful rounds", res["successful_rounds"]),
+        ("x_final", res["x_final"]), ("x*", res["x_star"]), ("||x - x*||", res["error_final"]),
+        ("theta_final", res["theta_final"]), ("max |Q| for x", res["max_abs_q_x"]),
+        ("max |Q| for y", res["max_abs_q_y"]), ("saturations", res["saturations"]),
+        ("bits per round", res["bits_per_round"]), ("wall (s)", res["wall_s"]),
+        ("rounds/s", res["rounds_per_s"]),
+    ] + [(k, res[k]) for k in ("decisions", "tick_lateness_ms", "late_rounds", "late_share",
+                               "repaired", "lost") if k in res]
+
+
+def exit_codes_line(codes: Mapping[str, int | None]) -> str:
+    """Every process's exit code in a few words: '0 (all 8 processes)', or the others'."""
+    if set(codes.values()) == {0}:
+        return f"0 (all {len(codes)} processes)"
+    bad = [f"{who} {rc}" for who, rc in codes.items() if rc != 0]
+    return ", ".join(bad) + f"; the other {len(codes) - len(bad)} 0"

@@ -464,8 +464,10 @@ def up(
         if json:
             output.emit_json(res)
         else:
+            from qnash.coordinator.summary import exit_codes_line
+
             _print_summary(f"emulation of {config} ({cfg.n} players, trace: {res['mcap']})", res,
-                           (("exit codes", _exit_codes(res["exit_codes"])),))
+                           (("exit codes", exit_codes_line(res["exit_codes"])),))
     if rc:
         fail(f"qnash up: {why}", rc)
 
@@ -538,26 +540,11 @@ def secure_files(
           f"     qnash player --id 1 --run {run} --zenoh-config {files['player1']}")
 
 
-def _exit_codes(codes: dict[str, int | None]) -> str:
-    """Every process's exit code in a few words: '0 (all 8 processes)', or the others'."""
-    if set(codes.values()) == {0}:
-        return f"0 (all {len(codes)} processes)"
-    bad = [f"{who} {rc}" for who, rc in codes.items() if rc != 0]
-    return ", ".join(bad) + f"; the other {len(codes) - len(bad)} 0"
-
-
 def _print_summary(title: str, res: Summary,
                    more: tuple[tuple[str, object], ...] = ()) -> None:
-    output.emit_table(title, [
-        ("rounds", res["rounds"]), ("successful rounds", res["successful_rounds"]),
-        ("x_final", res["x_final"]), ("x*", res["x_star"]), ("||x - x*||", res["error_final"]),
-        ("theta_final", res["theta_final"]), ("max |Q| for x", res["max_abs_q_x"]),
-        ("max |Q| for y", res["max_abs_q_y"]), ("saturations", res["saturations"]),
-        ("bits per round", res["bits_per_round"]), ("wall (s)", res["wall_s"]),
-        ("rounds/s", res["rounds_per_s"]),
-    ] + [(k, res[k]) for k in ("decisions", "tick_lateness_ms", "late_rounds", "late_share",
-                               "repaired", "lost") if k in res] + list(more),
-        res.get("warnings", []))
+    from qnash.coordinator.summary import table_rows
+
+    output.emit_table(title, table_rows(res) + list(more), res.get("warnings", []))
 
 
 # The roles of a run: a Zenoh session's threads live in them until the end
