@@ -473,8 +473,8 @@ def up(
 
 
 def _launch(config: Path, cfg: Config, out: Path, out_fd: int, realtime: bool,
-        rounds: Optional[int], secure: bool, secure_dir: Optional[Path],
-        sets: Optional[list[str]]) -> tuple[int, Optional[Summary], str]:
+            rounds: Optional[int], secure: bool, secure_dir: Optional[Path],
+            sets: Optional[list[str]]) -> tuple[int, Optional[Summary], str]:
     """The run of `qnash up`, with --secure's credentials: (exit code, the summary or None,
     why it failed)."""
     from qnash.up import free_port
