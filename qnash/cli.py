@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import os
 import re
 import sys
@@ -16,7 +15,6 @@ from . import cli_trace, interrupts, outfile, output
 from .cli_common import (
     ConnectOpt,
     JsonOpt,
-    Mode,
     OnMissing,
     RunOpt,
     SetOpt,
@@ -27,9 +25,11 @@ from .cli_common import (
     one_line,
     take_out,
 )
-from .config import MAX_ROUNDS, Config, ConfigError, load
-from .errors import INTERRUPTED, QnashError
+from .config import MAX_ROUNDS, Config, load
+from .errors import INTERRUPTED, ConfigError, QnashError
+from .jammer.report import schedule_ends
 from .stderr import say
+from .wire import Mode
 
 if TYPE_CHECKING:  # the commands import their modules when run (startup time)
     from .coordinator.summary import Summary
@@ -72,18 +72,8 @@ def _load(path: Path, sets: Optional[list[str]] = None) -> Config:
     return load(path, sets or ())
 
 
-def _schedule_ends(cfg: Config, rounds: int) -> Optional[str]:
-    """Where [dos].horizon_s ends the schedule before the run ends (None: it does not)."""
-    h = cfg.horizon_end(rounds)
-    if h is None:
-        return None
-    first = math.ceil(h / cfg.Delta - 1e-9)
-    return (f"[dos].horizon_s = {h:g} s ends the DoS schedule at round {first} of {rounds}: "
-            "no later round is jammed")
-
-
 def _say_schedule_ends(cfg: Config, rounds: int) -> None:
-    if (note := _schedule_ends(cfg, rounds)) is not None:
+    if (note := schedule_ends(cfg, rounds)) is not None:
         say(f"qnash: note: {note}")
 
 
@@ -91,37 +81,13 @@ def _say_schedule_ends(cfg: Config, rounds: int) -> None:
 def design(config: ConfigArg, json: JsonOpt = False, sets: SetOpt = None) -> None:
     """Lemma 2, Lemma 3 and Theorem 1 for CONFIG: h bound, ||H||, rho(Hbar), C, R bounds;
     and rho(A), the rate of the unquantized closed loop (5)-(6), which gamma1 must exceed."""
-    from qnash.players.design import CLOSED_LOOP_MAX_N
     from qnash.players.design import design as run
 
     cfg = _load(config, sets)
     d = run(cfg.game, cfg.graph, cfg.algo)
     if json:
         return output.emit_json(d.json())
-    rcl, na = d.rho_closed_loop, f"not computed (N > {CLOSED_LOOP_MAX_N})"
-    output.emit_table(f"design of {config} (N = {d.n})", [
-        ("Lemma 2 bound on h", d.h_bound), ("h", cfg.algo.h), ("||H||", d.H_norm),
-        ("mu (Assumption 2)", d.mu), ("l (Assumption 1)", d.l),
-        *([("x* residual ||P(x*)||", d.x_star_residual)] if d.x_star_residual is not None else []),
-        ("rho(Hbar): Lemma 3's bound", d.rho_Hbar),
-        ("admissible gamma1 (Lemma 3)", f"({d.rho_Hbar:.6f}, 1)" if d.rho_Hbar < 1 else
-         f"none (rho(Hbar) = {d.rho_Hbar:.6f} >= 1)"),
-        ("rho(A): the closed loop itself", na if rcl is None else rcl),
-        ("reading of y_jj (self_estimate)", d.self_estimate),
-        ("gamma1 the closed loop needs", na if rcl is None else "none (rho(A) >= 1)"
-         if rcl >= 1 else f"({rcl:.6f}, 1): theta shrinks no faster than x - x*"),
-        ("gamma1", d.gamma1),
-        ("gamma = rho(Hbar)/gamma1", d.gamma), ("C_gamma", d.C_gamma), ("C (eq. 44)", d.C),
-        ("(2R+1)/2 for x >= (36)", d.half_range_x), ("(2R+1)/2 for y >= (37)", d.half_range_y),
-        # Theorem 1 gives no finite range when gamma >= 1 (C_gamma infinite)
-        ("smallest R for x", _or_none(d.R_x_bound, "(gamma >= 1: Theorem 1 gives no finite range)")),
-        ("smallest R for y", _or_none(d.R_y_bound, "(gamma >= 1: Theorem 1 gives no finite range)")),
-        ("R", d.R),
-    ], d.warnings)
-
-
-def _or_none(v: object, why: str) -> object:
-    return f"none {why}" if v is None else v
+    output.emit_table(f"design of {config} (N = {d.n})", d.rows(cfg.algo.h), d.warnings)
 
 
 @app.command()
@@ -130,54 +96,13 @@ def schedule(config: ConfigArg, json: JsonOpt = False, rounds: RoundsOpt = None,
     """The DoS schedule of CONFIG: n(0,t), |Xi(0,t)|, tau_D, T, eta, kappa, resilience; with a
     budget ([dos.budget], or kind = "budget"'s own), whether the schedule keeps to it over
     every window and Lemma 1's floor on the successful rounds."""
-    from qnash.jammer.budget import needed
-    from qnash.jammer.dos import stats
+    from qnash.jammer.report import schedule_report
 
     cfg = _load(config, sets)
-    k = rounds or cfg.rounds
-    jammed = cfg.jammed(k)
-    s = stats(cfg.schedule_for(k), k * cfg.Delta, cfg.Delta)
-    ok = k - int(jammed.sum())
-    out: dict[str, Any]  # JSON: the summary, with budget and lemma1_bound filled in below
-    out = {"rounds": k, "jammed_rounds": k - ok, "transitions": s.transitions,
-           "dos_duration_s": s.dos_duration_s, "tau_D": s.tau_D, "inv_T": s.inv_T, "eta": s.eta,
-           "kappa": s.kappa, "resilience": s.resilience, "within_bound": s.within_bound,
-           "horizon_s": s.horizon_s, "seed": cfg.dos.get("seed"), "successful_rounds": ok,
-           "budget": None, "lemma1_bound": None, "schedule_ends": _schedule_ends(cfg, k)}
-    rows: list[tuple[str, object]] = []
-    if out["schedule_ends"]:
-        rows.append(("note", out["schedule_ends"]))
-    b = cfg.budget
-    if b is not None:
-        need = needed(cfg.schedule_for(k), k * cfg.Delta, b.tau_D, b.T, cfg.Delta)
-        sat = need.satisfies(b)
-        out["budget"] = {"eta": b.eta, "kappa": b.kappa, "tau_D": b.tau_D, "T": b.T,
-                         "satisfied": sat, "eta_needed": float(need.eta),
-                         "kappa_needed": float(need.kappa), "resilience": b.resilience(cfg.Delta)}
-        out["lemma1_bound"] = bound = b.lemma1_bound(k, cfg.Delta)
-        rows += [
-            ("budget eta, kappa, tau_D, T", f"{b.eta:g}, {b.kappa:g} s, {b.tau_D:g} s, {b.T:g}"),
-            ("over every window", "satisfied" if sat else "violated"),
-            ("  needs eta, kappa at its tau_D, T",
-             f"{float(need.eta):.6g}, {float(need.kappa):.6g} s"),
-            ("  its 1/T + Delta/tau_D", b.resilience(cfg.Delta)),
-            (f"Lemma 1 floor at k = {k}", bound),
-            ("successful rounds", f"{ok} (floor + {ok - bound:.6g})"),
-        ]
+    report = schedule_report(cfg, rounds or cfg.rounds)
     if json:
-        return output.emit_json(out)
-    output.emit_table(f"DoS schedule of {config} ({cfg.dos.get('kind', 'none')}) over "
-                      f"{k} rounds = {s.horizon_s:g} s", [
-        ("jammed rounds", f"{out['jammed_rounds']} ({out['jammed_rounds'] / k:.1%})"),
-        ("n(0,t) transitions", s.transitions), ("|Xi(0,t)| (s)", s.dos_duration_s),
-        # the schedule's own averages over [0, t], and the least eta and kappa that every
-        # window [tau, t] needs at them (Assumptions 3, 4); a budget's are below, at its own
-        ("tau_D = t / n(0,t) (s)", s.tau_D), ("1/T = |Xi(0,t)| / t", s.inv_T),
-        ("eta, kappa at that tau_D, T", f"{s.eta:.6g}, {s.kappa:.6g} s"),
-        ("1/T + Delta/tau_D", s.resilience),
-        ("Theorem 1 (< 1)", "holds" if s.within_bound else "violated: convergence not guaranteed"),
-        *rows,
-    ])
+        return output.emit_json(report.json)
+    output.emit_table(f"DoS schedule of {config} {report.title}", report.rows)
 
 
 @app.command()
@@ -274,8 +199,7 @@ def sweep(config: ConfigArg,
         _plot_dir(plot_dir)
     take_out("sweep", out, config, force, what="the rows", example="rows.csv")
     t0 = time.monotonic()
-    # no more workers than runs: the others would only start, import and wait
-    n = max(1, min(workers or os.cpu_count() or 1, len(ts)))
+    n = sw.local_workers(workers, len(ts))
     try:
         with Progress("sweep", len(ts), min_total=1) as bar:
             rows = sw.sweep(ts, out, sw.columns(grids), n, dask, progress=bar.update)
@@ -290,23 +214,19 @@ def sweep(config: ConfigArg,
         fail(f"qnash sweep: {e}", 1)
     finally:
         outfile.let_go(out)
-    failed = [r for r in rows if r.get("error")]
     try:
         drawn = sw.plot(rows, grids, plot_dir) if plot_dir else []
     except OSError as e:  # checked before the runs; gone or full since
         fail(f"qnash sweep: --plot {plot_dir}: cannot write the plot ({e.strerror or e}); "
              f"the rows are in {out}", 1)
-    res = {"points": len(pts), "runs": len(ts), "rows": len(rows), "failed": len(failed),
-           "diverged": sum(1 for r in rows if r.get("diverged")), "out": str(out),
-           "plot": [str(p) for p in drawn], "wall_s": time.monotonic() - t0,
-           "where": dask or f"{n} local worker(s)"}
+    res = sw.result(rows, len(pts), len(ts), out, drawn, time.monotonic() - t0,
+                    dask or f"{n} local worker(s)")
     if json:
         output.emit_json(res)
     else:
         output.emit_table(f"sweep {config}", [(k, v) for k, v in res.items()])
-    if failed:
-        sys.stderr.write(f"qnash sweep: {len(failed)} of {len(ts)} run(s) failed (their "
-                         f"`error` column says why; first: {failed[0]['error']})\n")
+    if (failed := sw.failures(rows, len(ts))) is not None:
+        sys.stderr.write(f"qnash sweep: {failed}\n")
         raise typer.Exit(1)
 
 def _plot_dir(where: Path) -> None:
@@ -376,7 +296,7 @@ def router(listen: Annotated[Optional[list[str]], typer.Option(
     listen = listen or _listen_of(zenoh_config) or [DEFAULT_ENDPOINT]
     warn_if_open(listen, zenoh_config)
     # a flag, not an Event: Event.set() in a handler can deadlock on the lock the main
-    # thread holds inside Event.wait() (seen: a router that outlived a killed `up`)
+    # thread holds inside Event.wait(), and the router would outlive a killed `up`
     stopped: list[int] = []
     signal.signal(signal.SIGTERM, lambda *a: stopped.append(1))
     signal.signal(signal.SIGINT, lambda *a: stopped.append(1))
@@ -398,8 +318,8 @@ def router(listen: Annotated[Optional[list[str]], typer.Option(
             finally:
                 if announce:
                     runfile.remove(announce, listen[0])
-                # closing a router session can wait on peers that are dying with us (seen
-                # when `up` was killed): a router holds no state, so a bounded exit
+                # closing a router session can wait on peers that are dying with us (when
+                # `up` is killed): a router holds no state, so a bounded exit
                 bound = threading.Timer(3.0, os._exit, (0,))
                 bound.daemon = True  # it must not keep a clean exit waiting
                 bound.start()
@@ -536,51 +456,42 @@ def up(
     taken = take_out("up", out, config, force)
     _say_schedule_ends(cfg, rounds or cfg.rounds)
     try:
-        rc, res, why = _up(config, cfg, out, taken.fileno(), realtime, rounds, secure,
-                           secure_dir, sets)
+        rc, res, why = _launch(config, cfg, out, taken.fileno(), realtime, rounds, secure,
+                               secure_dir, sets)
     finally:
         outfile.let_go(out)  # an empty file of ours (the run never started) is removed
     if res is not None:
         if json:
             output.emit_json(res)
         else:
+            from qnash.coordinator.summary import cpu_line, exit_codes_line
+
             _print_summary(f"emulation of {config} ({cfg.n} players, trace: {res['mcap']})", res,
-                           (("exit codes", _exit_codes(res["exit_codes"])),
-                            ("cpu (s)", _cpu(res["cpu_s"]))))
+                           (("exit codes", exit_codes_line(res["exit_codes"])),
+                            ("cpu (s)", cpu_line(res["cpu_s"]))))
     if rc:
         fail(f"qnash up: {why}", rc)
 
 
-def _up(config: Path, cfg: Config, out: Path, out_fd: int, realtime: bool,
-        rounds: Optional[int], secure: bool, secure_dir: Optional[Path],
-        sets: Optional[list[str]]) -> tuple[int, Optional[Summary], str]:
-    import shutil
-    import tempfile
-
+def _launch(config: Path, cfg: Config, out: Path, out_fd: int, realtime: bool,
+            rounds: Optional[int], secure: bool, secure_dir: Optional[Path],
+            sets: Optional[list[str]]) -> tuple[int, Optional[Summary], str]:
+    """The run of `qnash up`, with --secure's credentials: (exit code, the summary or None,
+    why it failed)."""
     from qnash.up import free_port
     from qnash.up import up as run_up
 
     files, fds, endpoint = None, None, None
     if secure:
-        from .secure import in_memory, write
+        from .secure import CredentialsError, for_up
 
         endpoint = f"tcp/127.0.0.1:{free_port(7447)}"
-        where = secure_dir or Path(tempfile.mkdtemp(prefix="qnash-secure-"))
         try:
-            files = write(where, "default", cfg.n, connect=[endpoint], listen=[endpoint])
-            if not secure_dir:  # in memory only: nothing of it survives the run, however it ends
-                files, fds = in_memory(files)
-        except OSError as e:  # a --secure-dir we cannot write in is bad input; a temporary one not
-            if secure_dir:
-                fail(f"qnash up: --secure-dir {where}: cannot write the credentials there "
-                     f"({e.strerror or e})")
-            fail(f"qnash up: --secure: cannot write {where}: {e.strerror or e}", 1)
-        finally:
-            if not secure_dir:
-                shutil.rmtree(where, ignore_errors=True)
-        say("qnash up: --secure: credentials and access control "
-            + (f"in {where}" if secure_dir else "held in memory only (their temporary "
-                                                "files are removed before the run starts)"))
+            creds = for_up(cfg.n, endpoint, secure_dir)
+        except CredentialsError as e:
+            fail(f"qnash up: {e}", e.exit_code)
+        files, fds = creds.files, creds.fds
+        say(f"qnash up: --secure: credentials and access control {creds.where}")
     mode = Mode.realtime if realtime else Mode.lockstep
     return run_up(config, cfg.n, mode.value, rounds, out, zenoh_configs=files,
                   endpoint=endpoint, fds=fds, sets=sets or (), out_fd=out_fd)
@@ -630,34 +541,11 @@ def secure_files(
           f"     qnash player --id 1 --run {run} --zenoh-config {files['player1']}")
 
 
-def _exit_codes(codes: dict[str, int | None]) -> str:
-    """Every process's exit code in a few words: '0 (all 8 processes)', or the others'."""
-    if set(codes.values()) == {0}:
-        return f"0 (all {len(codes)} processes)"
-    bad = [f"{who} {rc}" for who, rc in codes.items() if rc != 0]
-    return ", ".join(bad) + f"; the other {len(codes) - len(bad)} 0"
-
-
-def _cpu(cpu_s: dict[str, float]) -> str:
-    """The processes' CPU seconds in a few words: the total, and who took the most."""
-    if not cpu_s:
-        return "unknown"
-    top = max(cpu_s, key=lambda who: cpu_s[who])
-    return f"{sum(cpu_s.values()):.1f} in all ({top} {cpu_s[top]:.1f}, the most)"
-
-
 def _print_summary(title: str, res: Summary,
                    more: tuple[tuple[str, object], ...] = ()) -> None:
-    output.emit_table(title, [
-        ("rounds", res["rounds"]), ("successful rounds", res["successful_rounds"]),
-        ("x_final", res["x_final"]), ("x*", res["x_star"]), ("||x - x*||", res["error_final"]),
-        ("theta_final", res["theta_final"]), ("max |Q| for x", res["max_abs_q_x"]),
-        ("max |Q| for y", res["max_abs_q_y"]), ("saturations", res["saturations"]),
-        ("bits per round", res["bits_per_round"]), ("wall (s)", res["wall_s"]),
-        ("rounds/s", res["rounds_per_s"]),
-    ] + ([("DoS seed", res["seed"])] if res["seed"] is not None else []) + [(k, res[k]) for k in ("decisions", "tick_lateness_ms", "late_rounds", "late_share",
-                               "repaired", "lost") if k in res] + list(more),
-        res.get("warnings", []))
+    from qnash.coordinator.summary import table_rows
+
+    output.emit_table(title, table_rows(res) + list(more), res.get("warnings", []))
 
 
 # The roles of a run: a Zenoh session's threads live in them until the end
@@ -671,7 +559,7 @@ def main(argv: list[str] | None = None) -> None:
     returned, its recording, summary and session closed: zenoh's threads outlive the
     session's close, and one that enters Python while the interpreter is torn down aborts
     the process ("FATAL: exception not rethrown", -6) or crashes it (-11) after a run that
-    finished well. CI saw both, once each in about 30 runs of a few hundred processes."""
+    finished well. Either is rare, but a role that finished well must exit 0, every time."""
     if argv is not None or len(sys.argv) < 2 or sys.argv[1] not in ROLES:
         return _main(argv)
     try:
@@ -710,7 +598,7 @@ def _main(argv: list[str] | None) -> None:
 
 
 # Commands on recorded traces (info, cat, replay, report, recover, monitor) live in their own
-# module; registered last, so that --help lists them after the run commands, as always.
+# module; registered last, so that --help lists them after the run commands.
 for _command in cli_trace.COMMANDS:
     app.command()(_command)
 

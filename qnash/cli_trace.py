@@ -58,7 +58,8 @@ def _find_run(cmd: str, run: str, connect: list[str] | None, zenoh_config: Path 
     line with a hint. patient: a run not there yet is waited for (one line says so, Ctrl-C
     stops), its run file looked for again at each try: a monitor started before the run."""
     from qnash import runfile
-    from qnash.bus import DEFAULT_ENDPOINT, BusError
+    from qnash.bus import DEFAULT_ENDPOINT
+    from qnash.transport import BusError
 
     if patient:
         told = False
@@ -121,8 +122,7 @@ def _too_large(cmd: str, path: Path | None) -> NoReturn:
 
 def _or_fail(cmd: str, fn: Callable[[], T], file: Path | None = None) -> T:
     """A recording that lacks what the command needs is bad input: one line, exit 2."""
-    from qnash.config import ConfigError
-    from qnash.errors import Diverged
+    from qnash.errors import ConfigError, Diverged
     from qnash.traces.records import TraceError
 
     try:
@@ -245,9 +245,9 @@ def cat(
     except BrokenPipeError:  # `qnash cat F | head`: the reader has what it wanted
         os.dup2(os.open(os.devnull, os.O_WRONLY), out.fileno())  # (the exit's flush: quiet)
         sys.exit(0)
-    said = note(trace, done)
-    if said is not None:
-        say(f"qnash cat: {said}")
+    trailer = note(trace, done)
+    if trailer is not None:
+        say(f"qnash cat: {trailer}")
     if done.damage:
         sys.exit(1)
 
@@ -318,7 +318,7 @@ def replay(
 
 
 def _verify(trace: Trace, file: Path, json: bool) -> None:
-    from qnash.config import ConfigError
+    from qnash.errors import ConfigError
     from qnash.progress import Progress
     from qnash.traces.records import TraceError
     from qnash.traces.verify import NotVerified, verify
@@ -391,9 +391,9 @@ def report(
     if out.exists() and not out.is_dir():
         fail(f"qnash report: --out {out}: exists and is not a directory")
     # an earlier report is not written over unless asked, like every other --out
-    held = [f for f in report_files(format) if (out / f).exists()]
-    if held and not force:
-        fail(f"qnash report: --out {out} holds a report already ({held[0]}): give --force to "
+    existing = [f for f in report_files(format) if (out / f).exists()]
+    if existing and not force:
+        fail(f"qnash report: --out {out} holds a report already ({existing[0]}): give --force to "
              "write over it, or another folder")
     created = not out.exists()
     try:
@@ -536,7 +536,7 @@ def monitor(
         return _serve_foxglove(connect, run, zenoh_config, wait, port)
 
     # the live view, with no --wait, waits for the run as `ros2 topic echo` does; a snapshot
-    # (--once, --json: scripts) gives up after --wait (5 s) as before
+    # (--once, --json: scripts) gives up after --wait (default 5 s)
     patient = wait is None and not (once or json)
 
     def watch(connect: list[str] | None) -> dict[str, Any] | None:

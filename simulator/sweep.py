@@ -1,6 +1,6 @@
 """Sweeps: `simulate` over a grid of overrides, on this machine's cores or a Dask cluster.
 
-A point is a set of overrides of one config (the `--set` machinery of qnash.config, so a
+A point is a set of overrides of one config (the `--set` machinery of qnash.overrides, so a
 point is validated exactly like a file); each point is one simulate (never the emulation)
 and one row: its index, the swept values, the seed, every summary field but the timings
 (a row is a pure function of the config, so a local and a Dask sweep give the same rows),
@@ -17,6 +17,7 @@ import itertools
 import json
 import logging
 import math
+import os
 import signal
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -24,18 +25,11 @@ from decimal import Decimal, InvalidOperation
 from pathlib import Path
 from typing import Any
 
-from qnash.config import (
-    Config,
-    ConfigError,
-    EndedOnLoad,
-    Override,
-    game_origin,
-    parse,
-    parse_set,
-)
+from qnash.config import Config, EndedOnLoad, game_origin, parse
 from qnash.coordinator.summary import Summary
-from qnash.errors import Diverged, QnashError
+from qnash.errors import ConfigError, Diverged, QnashError
 from qnash.outfile import take
+from qnash.overrides import Override, parse_set
 from qnash.players.game import GameEnded, GameError, PythonGame
 
 # the summary fields of a row, in order (wall_s and rounds_per_s are left out: timings)
@@ -215,7 +209,7 @@ def tasks(text: str, where: str, pts: Sequence[dict[str, Any]], seeds: int | Non
     return out
 
 
-def _toml(v: Any) -> str:
+def _toml_value(v: Any) -> str:
     """A value as --set would take it (for the one line that names a bad point)."""
     if isinstance(v, bool):
         return "true" if v else "false"
@@ -231,7 +225,7 @@ def run(task: Task) -> dict[str, Any]:
     from .simulate import simulate
 
     row: dict[str, Any] = {"point": task.index, **dict(task.point), "seed": task.seed}
-    sets = [Override(tuple(k.split(".")), v, f"{k}={_toml(v)}") for k, v in task.point]
+    sets = [Override(tuple(k.split(".")), v, f"{k}={_toml_value(v)}") for k, v in task.point]
     if task.seed is not None:
         sets.append(Override(("dos", "seed"), task.seed, f"dos.seed={task.seed}"))
     try:
@@ -506,6 +500,33 @@ def sweep(ts: Sequence[Task], out: Path, cols: list[str], workers: int,
         found.close()  # type: ignore[attr-defined]  # the pool or client, now (Ctrl-C)
         rows.close()
     return rows.rows
+
+
+def local_workers(asked: int | None, runs: int) -> int:
+    """The local worker processes of a sweep of runs runs: asked (--workers), default this
+    machine's cores; never more than the runs, as the others would only start, import and
+    wait."""
+    return max(1, min(asked or os.cpu_count() or 1, runs))
+
+
+def result(rows: Sequence[dict[str, Any]], points: int, runs: int, out: Path,
+           plots: Sequence[Path], wall_s: float, where: str) -> dict[str, Any]:
+    """What `qnash sweep` says at its end, in this order (its JSON, and its table's rows):
+    points and runs asked for, rows written, how many failed or diverged, where the rows
+    and plots are, the wall time, and where the runs ran."""
+    return {"points": points, "runs": runs, "rows": len(rows),
+            "failed": sum(1 for r in rows if r.get("error")),
+            "diverged": sum(1 for r in rows if r.get("diverged")), "out": str(out),
+            "plot": [str(p) for p in plots], "wall_s": wall_s, "where": where}
+
+
+def failures(rows: Sequence[dict[str, Any]], runs: int) -> str | None:
+    """The line a sweep whose runs failed ends with (exit code 1), else None."""
+    failed = [r for r in rows if r.get("error")]
+    if not failed:
+        return None
+    return (f"{len(failed)} of {runs} run(s) failed (their `error` column says why; first: "
+            f"{failed[0]['error']})")
 
 
 def plot(rows: Sequence[dict[str, Any]], grids: Sequence[Grid], where: Path) -> list[Path]:
