@@ -201,7 +201,7 @@ def sweep(config: ConfigArg,
     t0 = time.monotonic()
     n = sw.local_workers(workers, len(ts))
     try:
-        with Progress("sweep", len(ts), min_total=1) as bar:
+        with Progress("sweep", len(ts), min_total=1, unit="runs") as bar:
             rows = sw.sweep(ts, out, sw.columns(grids), n, dask, progress=bar.update)
     except KeyboardInterrupt:
         outfile.let_go(out)  # not one row written: no file

@@ -38,7 +38,7 @@ if TYPE_CHECKING:
 T = TypeVar("T")
 
 McapArg = Annotated[Path, typer.Argument(
-    metavar="FILE", help="A recording written by `qnash up` or `qnash coordinator`.",
+    metavar="FILE", help="A recording (by `qnash up`, `qnash coordinator` or `qnash simulate --out`).",
     exists=True, dir_okay=False, show_default=False)]
 
 
@@ -411,6 +411,8 @@ def report(
             res = _or_fail("report", lambda: write(trace, out, style, bar), file)
         except OSError as e:
             fail(f"qnash report: --out {out}: {e.strerror}")
+    if created:  # once it holds the report, before the list of what it holds
+        say(f"qnash report: created the folder {out}")
     if json:
         output.emit_json(res)
     else:
@@ -420,8 +422,6 @@ def report(
             print(f"  {name:<8}  {p}")
         if res["stops"]:
             print(f"  warning: {res['stops']}")
-    if created:  # last, after what it holds
-        say(f"qnash report: created the folder {out}")
 
 
 def export(

@@ -25,6 +25,7 @@ def _columns() -> list[rich.progress.ProgressColumn]:
     """`what ━━━━╸━━━ 33017/150000 rounds · 2.1 k/s · 0:01:00 left`."""
     import rich.progress
     from rich import filesize
+    from rich.table import Column
     from rich.text import Text
 
     class Count(rich.progress.ProgressColumn):
@@ -46,9 +47,15 @@ def _columns() -> list[rich.progress.ProgressColumn]:
                                                          1000)
             return Text(f"· {speed / unit:.1f}{suffix}/s ·")
 
-    return [rich.progress.TextColumn("{task.description}"), rich.progress.BarColumn(), Count(),
-            rich.progress.TextColumn("{task.fields[unit]}"), Rate(),
-            rich.progress.TimeRemainingColumn(), rich.progress.TextColumn("left")]
+    # the words never wrap: on a narrow terminal the bar gives up its width (at most 40)
+    whole = Column(no_wrap=True)
+    return [rich.progress.TextColumn("{task.description}", table_column=whole),
+            rich.progress.BarColumn(bar_width=None,
+                                    table_column=Column(ratio=1, max_width=40, min_width=5)),
+            Count(table_column=whole), rich.progress.TextColumn("{task.fields[unit]}",
+                                                                table_column=whole),
+            Rate(table_column=whole), rich.progress.TimeRemainingColumn(table_column=whole),
+            rich.progress.TextColumn("left", table_column=whole)]
 
 
 class Progress:

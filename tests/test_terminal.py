@@ -407,6 +407,15 @@ def test_a_router_on_a_taken_port_says_so_in_one_line():
                           "on another, e.g. --listen tcp/127.0.0.1:7448"], text
 
 
+def test_sweeps_bar_counts_runs(tmp_path):
+    """A sweep's bar counts what it runs: `3/8 runs`, not rounds."""
+    rc, text = at_terminal(qnash("sweep", CONFIG, "--grid", "algorithm.gamma1=0.99:0.997:0.001",
+                                 "--rounds", 3000, "--workers", 1, "--out", tmp_path / "s.csv"), 300)
+    assert_clean(rc, text)
+    assert re.search(r"sweep .*\b\d/8 runs\b", text), text
+    assert not re.search(r"\d+/8 rounds", text), text
+
+
 def test_simulate_at_a_terminal():
     """20,000 rounds: long enough for the progress bar."""
     rc, text = at_terminal(qnash("simulate", CONFIG), 300)
@@ -486,6 +495,14 @@ def _bar(unit: str, total: int | str = r"\d+") -> str:
     return rf"\b\d+/{total} {unit} · [\d.]+( k| M)?/s · \d+:\d\d:\d\d left"
 
 
+def _one_line_each(text: Screen, starts: str) -> None:
+    """Every bar drawn fits the terminal's width: its rate and time left on the line of its
+    name (a row too long for 80 columns wrapped its tail onto a line of its own)."""
+    for line in text.splitlines():
+        if re.search(r"\bleft\b|^\s*·|/s\b", line):
+            assert line.lstrip().startswith(starts), (line, text)
+
+
 def _erased(text: Screen) -> None:
     left = [ln for ln in text.lines if re.search(r"\d+/\d+ (MB|messages|rounds|figures)\b", ln)]
     assert not left, text.lines
@@ -503,8 +520,11 @@ def test_report_shows_its_progress_at_a_terminal(long_recording, tmp_path):
     assert re.search(r"report: decoding .*" + _bar("messages"), text), text
     assert re.search(r"report: unquantized .*\b\d+/30000 rounds\b", text), text
     assert re.search(r"report: drawing .*\b[0-3]/3 figures\b", text), text
+    _one_line_each(text, "report: ")
     _erased(text)
-    assert text.lines[0].startswith(f"report of {src}: 30000 rounds, "), text.lines
+    # the folder it made said first, then what it holds
+    assert text.lines[0] == f"qnash report: created the folder {tmp_path / 'a'}", text.lines
+    assert text.lines[1].startswith(f"report of {src}: 30000 rounds, "), text.lines
     p = run_cli("report", src, "--out", tmp_path / "b")
     assert p.returncode == 0, p.stderr
     assert p.stderr == f"qnash report: created the folder {tmp_path / 'b'}\n", p.stderr

@@ -410,3 +410,77 @@ def test_each_stretch_of_delivered_rounds_has_a_tick_whatever_the_resolution(sim
     (ticks,) = [ln for ln in top.lines if ln.get_marker() == "|"]
     assert ticks.get_xdata().tolist() == first.tolist() and len(first) > 1
     assert ticks.get_label() == "_delivered"  # the figure's legend keeps its entries
+
+
+@pytest.fixture(scope="module")
+def paper_whole(tmp_path_factory):
+    """paper.toml's 150,000 rounds, simulated: its integers for y reach +-3 (Fig. 3)."""
+    out = tmp_path_factory.mktemp("whole") / "paper.mcap"
+    record(load(CONFIGS / "paper.toml"), 150000, out)
+    return out
+
+
+@pytest.mark.parametrize("size", [None, "column", "page"])
+def test_fig3s_tick_labels_never_overlap(paper_whole, size):
+    """A reviewer's look at Fig. 3 at each size: within every panel, no two tick labels
+    overlap (seven levels -3..3 in a 0.6 in panel did at --size page)."""
+    import matplotlib
+
+    from qnash.traces.report import PAPER_RC, size_of
+
+    style = Style("png", 100, True, None if size is None else size_of(size))
+    s = Series(Trace(paper_whole))
+    with matplotlib.rc_context(PAPER_RC if size else None):
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+        canvas = FigureCanvasAgg(_fig3(s, style))
+        canvas.draw()
+        fig, r = canvas.figure, canvas.get_renderer()
+        for ax in fig.axes:
+            labels = [t for t in ax.get_yticklabels() + ax.get_yticklabels(which="minor")
+                      if t.get_visible() and t.get_text().strip()]
+            ylo, yhi = ax.get_ylim()
+            labels = [t for t in labels if ylo <= t.get_position()[1] <= yhi]
+            assert len(labels) >= 2, [t.get_text() for t in labels]
+            boxes = sorted((t.get_window_extent(r) for t in labels), key=lambda b: b.y0)
+            for below, above in zip(boxes, boxes[1:]):
+                assert below.y1 <= above.y0, (size, [t.get_text() for t in labels])
+
+
+@pytest.mark.parametrize("size", ["column", "page"])
+def test_at_a_papers_size_every_text_is_inside_the_figure_and_apart(paper_whole, size):
+    """Titles, labels and legends at a column's (and a page's) width: inside the figure
+    (a title longer than the figure wraps), and no two of them on top of each other."""
+    import matplotlib
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.text import Text
+
+    from qnash.traces.report import PAPER_RC, _fig4, size_of
+
+    style = Style("png", 100, True, size_of(size))
+    s = Series(Trace(paper_whole))
+    with matplotlib.rc_context(PAPER_RC):
+        for make in (_fig1, _fig3, _fig4):
+            canvas = FigureCanvasAgg(make(s, style))
+            canvas.draw()
+            fig, r = canvas.figure, canvas.get_renderer()
+            whole = fig.bbox
+            unseen = set()  # tick labels past an axis's limits: made, never drawn
+            for ax in fig.axes:
+                for axis in (ax.xaxis, ax.yaxis):
+                    lo, hi = sorted(axis.get_view_interval())
+                    for tick in axis.get_major_ticks() + axis.get_minor_ticks():
+                        if not lo - 1e-9 <= tick.get_loc() <= hi + 1e-9:
+                            unseen |= {id(tick.label1), id(tick.label2)}
+            texts = [t for t in fig.findobj(Text) if t.get_visible() and t.get_text().strip()
+                     and id(t) not in unseen and t.get_window_extent(r).width > 0]
+            for t in texts:
+                b = t.get_window_extent(r)
+                assert (b.x0 >= whole.x0 - 1 and b.x1 <= whole.x1 + 1 and b.y0 >= whole.y0 - 1
+                        and b.y1 <= whole.y1 + 1), (make.__name__, t.get_text(), b, whole)
+            titles = [fig._suptitle] + [ax.title for ax in fig.axes]  # type: ignore[attr-defined]
+            boxes = [(t.get_text(), t.get_window_extent(r)) for t in titles
+                     if t is not None and t.get_text().strip()]
+            for i, (a, ba) in enumerate(boxes):
+                for b, bb in boxes[i + 1:]:
+                    assert not ba.overlaps(bb), (make.__name__, a, b)

@@ -467,7 +467,7 @@ def _fig1(s: Curves, style: Style) -> Figure:
     _legend(fig, top, s.cfg.n + 2)
     draw_theta(bottom, s, _lw(style))
     if style.titles:
-        fig.suptitle("Fig. 1: time responses of x(k) (top) and $\\theta$(k) (bottom)")
+        fig.suptitle("Fig. 1: time responses of x(k) (top) and $\\theta$(k) (bottom)", wrap=True)
     return fig
 
 
@@ -502,18 +502,28 @@ def _steps(ax: Axes, t: np.ndarray, v: np.ndarray, breaks: np.ndarray, Delta: fl
         ax.fill_between(tt, holding(lo), holding(v), color=kw["color"], alpha=0.2, lw=0)
 
 
-def _integer_axis(ax: Axes) -> None:
-    """Integer ticks only: every integer when there are a few levels, else integer steps."""
-    from matplotlib.ticker import MaxNLocator
+def _integer_axis(ax: Axes, height_in: float | None = None) -> None:
+    """Integer ticks only: every integer when there are a few levels and their labels fit
+    the panel's height (8 pt labels need ~10.4 pt each), else a labelled integer step
+    with an unlabelled tick at every level."""
+    from matplotlib.ticker import MaxNLocator, MultipleLocator
 
     lo, hi = ax.get_ylim()
     a, b = int(np.ceil(lo)), int(np.floor(hi))
-    if b - a <= 6:
-        ax.set_yticks(range(a, b + 1))
+    fit = 7 if height_in is None else max(2, int(height_in * 72 / (LABEL_PT * 1.3)))
+    if b - a <= 12:
         ax.set_ylim(a - 0.5, b + 0.5)
+    if b - a + 1 <= fit and b - a <= 6:
+        ax.set_yticks(range(a, b + 1))
     else:
-        ax.yaxis.set_major_locator(MaxNLocator(integer=True, nbins=6))
-    ax.tick_params(axis="y", labelsize=8)
+        ax.yaxis.set_major_locator(MaxNLocator(nbins=max(1, fit - 1), integer=True,
+                                               min_n_ticks=2))
+        if b - a <= 12:
+            ax.yaxis.set_minor_locator(MultipleLocator(1))
+    ax.tick_params(axis="y", labelsize=LABEL_PT)
+
+
+LABEL_PT = 8  # Fig. 3's tick labels, at every size
 
 
 def _q_y(s: Series, k: np.ndarray) -> np.ndarray:
@@ -565,18 +575,23 @@ def _fig3(s: Series, style: Style) -> Figure:
             right.set_ylabel(f"$Q_{{{i + 1}j}}$", rotation=0, ha="left", va="center")
             right.yaxis.set_label_position("right")
             right.yaxis.tick_right()
+        # a panel's height: the figure's less its titles and time axis (~1 in), per row
+        panel_in = (size[1] - 1.0) / n
         for ax in axes.ravel():
-            _integer_axis(ax)
+            _integer_axis(ax, panel_in)
             _time_axis(ax, s)
             ax.grid(axis="y", lw=0.3, color="0.85")
         axes[0, 0].set_title("for x: $Q_i$", fontsize="medium")
-        axes[0, 1].set_title("for y: $Q_{ij}$, from the smallest to the largest over j"
-                             + (" (j = i too)" if s.Q_self is not None else " $\\neq$ i"),
+        # at a paper's size the shorter words fit above a half-width panel
+        over = "j (j = i too)" if s.Q_self is not None else "j $\\neq$ i"
+        axes[0, 1].set_title(f"for y: $Q_{{ij}}$, from the smallest to the largest over {over}"
+                             if style.size is None else f"for y: $Q_{{ij}}$ over {over}",
                              fontsize="medium")
         for ax in axes[-1]:
             ax.set_xlabel("t = k $\\Delta$ (s)")
     if style.titles:
-        fig.suptitle("Fig. 3: the values of $Q_R(\\cdot)$ for x and y (delivered rounds)")
+        fig.suptitle("Fig. 3: the values of $Q_R(\\cdot)$ for x and y (delivered rounds)",
+                     wrap=True)
     return fig
 
 
@@ -584,7 +599,8 @@ def _fig4(s: Curves, style: Style) -> Figure:
     fig = Figure(figsize=_size(style), dpi=DPI, layout="constrained")
     draw_error(fig.add_subplot(), s, _lw(style, 1.5))
     if style.titles:
-        fig.suptitle("Fig. 4: dynamics of $\\|x(k) - x^*\\|$ without and under quantization")
+        fig.suptitle("Fig. 4: dynamics of $\\|x(k) - x^*\\|$ without and under quantization",
+                     wrap=True)
     return fig
 
 
