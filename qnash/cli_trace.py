@@ -311,6 +311,12 @@ def replay(
                     served.undeclare()  # type: ignore[no-untyped-call]  # zenoh stub
     res = _find_run("replay", trace.run, connect, zenoh_config,
                     lambda c: _or_fail("replay", lambda: run(c)))
+    if res["behind_s"] > max(1.0, 0.1 * res["span_s"]):
+        # the timing was not kept: say by how much, and the rate this machine can keep
+        pace = res["rate"] * res["span_s"] / max(res["span_s"] + res["behind_s"], 1e-9)
+        say(f"qnash replay: fell {res['behind_s']:.3g} s behind the recording's timing at "
+            f"--rate {res['rate']:g} (publishing {res['messages'] / res['wall_s'] / 1e3:.3g} k "
+            f"messages/s here); about --rate {pace:.2g} keeps it")
     if json:
         return output.emit_json(res)
     print(f"replayed {res['messages']} messages in {res['wall_s']:.3g} s "

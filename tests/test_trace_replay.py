@@ -10,7 +10,7 @@ import pytest
 from qnash import wire
 from qnash.bus import open_session
 from qnash.up import free_port
-from tests.conftest import cli_json, run_cli
+from tests.conftest import CONFIGS, cli_json, run_cli
 from tests.emulation import start, stop, wait_for
 from tests.trace_recordings import messages, recording
 
@@ -140,3 +140,22 @@ def test_replay_needs_a_router(realtime):
     assert p.returncode == 1 and "cannot open a Zenoh session" in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr
     assert f"`qnash router --listen {ep}` starts one there" in p.stderr
+
+
+def test_a_rate_this_machine_cannot_keep_says_so(router, tmp_path):
+    """--rate 1000 on 40,000 simulated rounds (~0.5 s of messages at that rate, far more to
+    publish): one line on stderr saying how far behind it fell and a rate that keeps up;
+    every message still sent."""
+    path = tmp_path / "sim.mcap"
+    p = run_cli("simulate", CONFIGS / "paper-nodos.toml", "--rounds", 40000, "--out", path)
+    assert p.returncode == 0, p.stderr
+    p = run_cli("replay", path, "--rate", 1000, "--connect", router, "--json")
+    assert p.returncode == 0, p.stderr
+    res = json.loads(p.stdout)
+    assert res["behind_s"] > 1.0 and res["messages"] == 640000, res
+    (line,) = [ln for ln in p.stderr.splitlines() if "behind" in ln]
+    assert line.startswith("qnash replay: fell ") and "about --rate " in line, p.stderr
+    # at a rate it can keep, nothing said
+    p = run_cli("replay", path, "--rate", 1, "--topics", "**/round", "--start-offset", 390,
+                "--connect", router)
+    assert p.returncode == 0 and "behind" not in p.stderr, p.stderr

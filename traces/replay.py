@@ -62,7 +62,10 @@ def on_the_wire(m: Msg) -> bytes:
 def replay(trace: Trace, session: zenoh.Session, rate: float = 1.0, loop: bool = False,
            start_offset: float = 0.0, topics: list[zenoh.KeyExpr] | None = None
            ) -> dict[str, Any]:
-    """Publish the recording; returns {"messages", "passes", "wall_s", "rate"}, all passes.
+    """Publish the recording; returns {"messages", "passes", "wall_s", "rate", "behind_s",
+    "span_s"}, all passes: behind_s, how far the publishing fell behind the recording's
+    timing at most (this machine's pace, or the link's, caps the rate); span_s, what one
+    pass takes at that rate.
 
     Timing is kept against the pass's start, so a late message does not delay the rest.
     With loop, it repeats until interrupted (KeyboardInterrupt then ends it cleanly).
@@ -71,6 +74,7 @@ def replay(trace: Trace, session: zenoh.Session, rate: float = 1.0, loop: bool =
     wanted: dict[str, bool] = {}
     start = (trace.start_ns or 0) + int(start_offset * 1e9)
     sent, passes, t_begin = 0, 0, time.perf_counter()
+    behind = span = 0.0
     try:
         while True:
             t0 = time.perf_counter()
@@ -83,9 +87,13 @@ def replay(trace: Trace, session: zenoh.Session, rate: float = 1.0, loop: bool =
                     ok = wanted[m.topic] = topics is None or any(p.intersects(ke) for p in topics)
                 if not ok:
                     continue
-                wait = t0 + (m.log_time - start) / 1e9 / rate - time.perf_counter()
+                at = (m.log_time - start) / 1e9 / rate
+                wait = t0 + at - time.perf_counter()
                 if wait > 0:
                     time.sleep(wait)
+                elif -wait > behind:
+                    behind = -wait
+                span = max(span, at)
                 pub = pubs.get(m.topic)
                 if pub is None:  # block rather than drop when the link is busy: all must arrive
                     pub = pubs[m.topic] = session.declare_publisher(
@@ -102,4 +110,4 @@ def replay(trace: Trace, session: zenoh.Session, rate: float = 1.0, loop: bool =
         for p in pubs.values():
             p.undeclare()  # type: ignore[no-untyped-call]  # unannotated in zenoh's stub
     return {"messages": sent, "passes": passes, "wall_s": time.perf_counter() - t_begin,
-            "rate": rate}
+            "rate": rate, "behind_s": behind, "span_s": span}
