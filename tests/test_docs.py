@@ -95,3 +95,14 @@ def test_the_summary_table_names_every_key_of_the_summary():
     named = set(re.findall(r"^\| ((?:`\w+`(?:, )?)+) \|", table, re.M))
     keys = {k for cell in named for k in re.findall(r"`(\w+)`", cell)}
     assert keys == set(Summary.__annotations__), keys ^ set(Summary.__annotations__)
+
+
+def test_the_state_records_table_names_every_field():
+    """docs/trace.md's table of a recorded state, against wire.STATE_FIELDS (and t)."""
+    from qnash import wire
+
+    text = (ROOT / "docs" / "trace.md").read_text()
+    table = text.split("## A state record", 1)[1]
+    keys = {k for cell in re.findall(r"^\| ((?:`\w+`(?:, )?)+) \|", table, re.M)
+            for k in re.findall(r"`(\w+)`", cell)}
+    assert keys == {*wire.STATE_FIELDS, "t"}, keys ^ {*wire.STATE_FIELDS, "t"}
