@@ -51,10 +51,12 @@ class FewLines:
     unsaid, so that a flood cannot bury the terminal (the counts are in the summary)."""
 
     def __init__(self, who: str, every: float = 0.2,
-                 write: Callable[[str], None] | None = None) -> None:
+                 write: Callable[[str], None] | None = None,
+                 clock: Callable[[], float] | None = None) -> None:
+        """clock: monotonic s (a sans-I/O node's, passed in with its events)."""
         import time
 
-        self.who, self.every, self._clock = who, every, time.monotonic
+        self.who, self.every, self._clock = who, every, clock or time.monotonic
         self._write = write or say
         self._said, self._unsaid = -1e9, 0
 
