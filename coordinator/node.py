@@ -1,10 +1,15 @@
-"""The coordinator with no network: the clock and the recorder's rule, as messages in and out.
+"""The coordinator with no network: the clock and the recorder's rule, as events in, effects out.
 
 `CoordinatorNode` takes what arrives (`on_message`), presence changes (`on_presence`), the
 real-time ticker's ticks (`on_ticked`) and the passing of time (`on_clock(now)`), and
-returns what to publish as (key, bytes); it writes what it records into its Recorder. Every
-time is passed in, so it can be driven by a test clock. `coordinator.process` is the loop
-that puts it on a bus: one thread calls the node, others only enqueue for it.
+returns what to do as typed effects (h11's style), in the order they are to be done:
+`Publish` on the bus, `Record`/`RecordMany`/`Records` into the MCAP, `Metadata`, `Remember`
+(an entry of the history restarted players are served from) and `Say` (a line for the log).
+It holds no recorder, file, bus or clock: every time is passed in, so a test drives it on
+a fake clock and reads its effects. It counts what it had recorded (`counts`, `sequence`:
+the summary's `messages`, the REPAIR mark) as the recorder will once they are carried out.
+`coordinator.process` is the loop that puts it on a bus and carries its effects out: one
+thread calls the node, others only enqueue for it.
 
 A run goes through phases:
   WAITING    until every player and the jammer holds its liveliness token;
@@ -20,10 +25,9 @@ A run goes through phases:
 from __future__ import annotations
 
 import math
-import time
-from collections.abc import Callable
+from collections.abc import Sequence
 from enum import Enum
-from typing import Any, TypedDict, cast
+from typing import Any, NamedTuple, TypedDict, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,15 +38,72 @@ from qnash.errors import QnashError
 from qnash.output import FewLines
 from qnash.recording import REPAIR
 
-from .history import History
-from .recorder import Recorder
 from .summary import EPSILONS, Summary, describe_lost, error, summary
 
 LATE_WARN = 0.01  # real time: a warning when more rounds than this share are late
 FINAL_WAIT = 5.0  # s: every round closed but a final state missing: ask for it after this
 ASK_EVERY = 5.0  # s between two requests to a player for the states the recording lacks
 
-Out = list[tuple[str, bytes]]
+
+
+# -- effects: what the node asks its loop to do (NamedTuples: ~2x cheaper to make than frozen
+# dataclasses; a round's records are one effect, not one each)
+class Publish(NamedTuple):
+    """Put `data` on `key`."""
+
+    key: str
+    data: bytes
+
+
+class Record(NamedTuple):
+    """One message into the recording; kind: tick | tx | rx | round | drops (msgpack wire
+    bytes) | state (JSON); at t_ns (ns since the epoch; None: when it is recorded)."""
+
+    key: str
+    kind: str
+    data: bytes
+    t_ns: int | None = None
+
+
+class RecordMany(NamedTuple):
+    """Messages on one key, in this order, at one time (a batch of states, a stretch)."""
+
+    key: str
+    kind: str
+    datas: Sequence[bytes]
+    t_ns: int | None = None
+
+
+class Records(NamedTuple):
+    """Messages (key, kind, data) on several keys, in this order, at one time (None: when
+    they are recorded, read once): a round's tx, rx and decision, a grant's ticks."""
+
+    entries: list[tuple[str, str, bytes]]
+    t_ns: int | None = None
+
+
+class Metadata(NamedTuple):
+    """A metadata record of the recording (REPAIR: where its out-of-order part starts)."""
+
+    name: str
+    data: dict[str, str]
+
+
+class Remember(NamedTuple):
+    """For the history: in round k the medium delivered rx[i - 1] to player i."""
+
+    k: int
+    rx: list[bytes]
+
+
+class Say(NamedTuple):
+    """A line for the log (stderr)."""
+
+    line: str
+
+
+Effect = Publish | Record | RecordMany | Records | Metadata | Remember | Say
+Out = list[Publish]
 
 
 class CoordinatorError(QnashError, RuntimeError):
@@ -67,16 +128,18 @@ class Phase(str, Enum):
 
 
 class CoordinatorNode:
-    def __init__(self, cfg: Config, rounds: int, mode: str, run: str, rec: Recorder,
-                 log: Callable[[str], None], on_missing: str = "wait", window: int = 256,
-                 wait_s: float = 60.0, idle_s: float = 30.0, repair_s: float = 15.0,
-                 wall_ns: Callable[[], int] = time.time_ns):
-        """wall_ns: the wall clock a tick's recorded time is read from (a fake one in
-        tests); every other time comes in with the event (`now`, monotonic s)."""
+    def __init__(self, cfg: Config, rounds: int, mode: str, run: str, on_missing: str = "wait",
+                 window: int = 256, wait_s: float = 60.0, idle_s: float = 30.0,
+                 repair_s: float = 15.0):
+        """Every time comes in with the event (`now`, monotonic s; a tick's `t_ns`)."""
         self.cfg, self.rounds, self.mode, self.run = cfg, rounds, mode, run
-        self._wall_ns = wall_ns
         self.realtime = mode == wire.Mode.realtime
-        self.rec, self.log, self.on_missing = rec, log, on_missing
+        self.on_missing = on_missing
+        self._fx: list[Effect] = []  # the effects of the call under way, in order
+        self._now = 0.0  # the last `now` of a message: the clock of the lines about drops
+        # what was recorded, as the recorder counts it: messages per kind, the last sequence
+        self.counts: dict[str, int] = {}
+        self.sequence = 0
         self.window, self.wait_s, self.idle_s, self.repair_s = window, wait_s, idle_s, repair_s
         n = self.n = cfg.n
         self.R = cfg.algo.R
@@ -94,9 +157,9 @@ class CoordinatorNode:
         self.medium_resend_key = wire.medium_resend_key(run)
         self.awaiting_key = wire.awaiting_key(run)
         self.drops_prefix = wire.drops_key(run, "")  # + who
+        self.my_drops_key = wire.drops_key(run, "coordinator")
         self.senders = {"coordinator", "jammer", *(f"player{i}" for i in range(1, n + 1))}
         # what was recorded
-        self.history = History(n, rounds)  # what the medium sent each player
         self.decisions: NDArray[np.int8] = np.full(rounds, -1, dtype=np.int8)
         self.state_seen: NDArray[np.bool_] = np.zeros((n, rounds), dtype=bool)
         self.finals: dict[int, wire.State] = {}
@@ -114,7 +177,8 @@ class CoordinatorNode:
         self.dropped: dict[str, dict[str, dict[str, int]]] = {}  # at -> key -> reason -> count
         self.late: dict[str, int] = {}  # real time: messages after their deadline, per sender
         self.lateness: list[float] = []  # real time: s each tick was late (the ticker's)
-        self._say = FewLines("coordinator", write=log)  # lines about drops: a few, then a count
+        # lines about drops: a few, then a count
+        self._say = FewLines("coordinator", write=self._log, clock=lambda: self._now)
         # presence and the clocks (when, not what)
         self.present: set[str] = set()
         self.missing_since: float | None = None
@@ -133,7 +197,8 @@ class CoordinatorNode:
     def start(self, now: float) -> None:
         self.t_wait, self.t_said = now, now - 2.0
 
-    def on_message(self, topic: str, data: bytes, now: float) -> Out:
+    def on_message(self, topic: str, data: bytes, now: float) -> list[Effect]:
+        self._now = now
         try:
             if topic == self.round_key:
                 self._on_round(data, now)
@@ -148,33 +213,67 @@ class CoordinatorNode:
         except wire.WireError as e:
             self._drop(topic, e.reason, str(e))
         if (d := self.drops.take()) is not None:
-            self.rec.record(wire.drops_key(self.run, "coordinator"), "drops", d)
-        return []
+            self._record(self.my_drops_key, "drops", d)
+        return self.take()
 
-    def on_presence(self, role: str, here: bool, now: float) -> Out:
+    def on_presence(self, role: str, here: bool, now: float) -> list[Effect]:
         (self.present.add if here else self.present.discard)(role)
         if self.phase is not Phase.WAITING and role in self.needed():
-            return self._changed(role, here, now)
-        return []
+            return self.take(self._changed(role, here, now))
+        return self.take()
 
-    def on_ticked(self, k: int, t_ns: int) -> None:
-        """Tick k was published at t_ns (the real-time ticker, or a grant of ours)."""
-        self.last_tick = max(self.last_tick, k)
-        data = wire.tick(k)
-        for key in self.tick_keys:
-            self.rec.record(key, "tick", data, t_ns)
+    def on_ticked(self, k: int, t_ns: int) -> list[Effect]:
+        """The real-time ticker published tick k at t_ns: it is recorded."""
+        self._ticked(k, t_ns)
+        return self.take()
 
-    def on_clock(self, now: float) -> Out:
+    def on_clock(self, now: float) -> list[Effect]:
         """What the passing of time asks for: the start, grants, asking again, watchdogs."""
         if self.phase is Phase.WAITING:
             if math.isnan(self.t_wait):
                 self.start(now)
-            return self._waiting(now)
+            return self.take(self._waiting(now))
         if self.phase is Phase.RUNNING:
-            return self._running(now)
+            return self.take(self._running(now))
         if self.phase is Phase.REPAIRING:
-            return self._repairing(now)
-        return []
+            return self.take(self._repairing(now))
+        return self.take()
+
+    def take(self, out: Out | None = None) -> list[Effect]:
+        """The effects made so far (then `out`'s publishes), taken. After a call that raised:
+        what it did before (lines, records; never a publish, which come last), for the loop
+        to carry out before the error goes on."""
+        fx, self._fx = self._fx, []
+        if out:
+            fx += out
+        return fx
+
+    # -- effects, counted as the recorder will count them -------------------------------
+    def _log(self, line: str) -> None:
+        self._fx.append(Say(line))
+
+    def _record(self, key: str, kind: str, data: bytes) -> None:
+        self.sequence += 1
+        self.counts[kind] = self.counts.get(kind, 0) + 1
+        self._fx.append(Record(key, kind, data))
+
+    def _record_many(self, key: str, kind: str, datas: Sequence[bytes]) -> None:
+        self.sequence += len(datas)
+        self.counts[kind] = self.counts.get(kind, 0) + len(datas)
+        self._fx.append(RecordMany(key, kind, datas))
+
+    def _counted(self, kind: str, c: int) -> None:
+        """c messages of `kind` in a Records (none: not counted, as by the recorder)."""
+        if c:
+            self.sequence += c
+            self.counts[kind] = self.counts.get(kind, 0) + c
+
+    def _ticked(self, k: int, t_ns: int | None) -> None:
+        """Tick k was published at t_ns (None: now; a grant of ours)."""
+        self.last_tick = max(self.last_tick, k)
+        data = wire.tick(k)
+        self._counted("tick", len(self.tick_keys))
+        self._fx.append(Records([(key, "tick", data) for key in self.tick_keys], t_ns))
 
     # -- answers --------------------------------------------------------------------------
     def last_answer(self) -> bytes:
@@ -184,7 +283,8 @@ class CoordinatorNode:
 
     def history_at(self, i: int) -> tuple[int, int]:
         """For player i: every round up to C is recorded, its states up to state_k (the
-        bytes are read from `history` off this thread: rounds <= C are written)."""
+        loop reads the bytes from its History off its thread: every Remember of rounds <= C
+        has been carried out)."""
         C = self.contiguous
         seen = self.state_seen[i - 1, :C + 1]
         return C, int(np.argmin(seen)) - 1 if not seen.all() else C
@@ -195,12 +295,9 @@ class CoordinatorNode:
     def missing(self) -> list[str]:
         return [r for r in self.needed() if r not in self.present]
 
-    def stop(self) -> Out:
+    def stop(self) -> list[Effect]:
         data = wire.tick(wire.STOP)
-        return [(k, data) for k in self.tick_keys]
-
-    def close(self) -> None:
-        self.history.close()
+        return self.take([Publish(k, data) for k in self.tick_keys])
 
     # -- messages -------------------------------------------------------------------------
     def _drop(self, topic: str, reason: str, why: str) -> None:
@@ -228,7 +325,7 @@ class CoordinatorNode:
             self._count(at, key[:200], reason, c)
             if reason != wire.LATE:
                 self._say(f"coordinator: {at} dropped {c} message(s) on {key[:200]} ({reason})")
-        self.rec.record(topic, "drops", data)
+        self._record(topic, "drops", data)
 
     def _on_round(self, data: bytes, now: float) -> None:
         k, code, tx, rx, count = wire.decode_bundle(data, self.n)
@@ -248,21 +345,24 @@ class CoordinatorNode:
             rk, b, c = wire.decode_rx_range(r, self.n, self.R, self.cfg.width)
             if rk != k or c != count or (b is None) != (code != wire.DELIVERED):
                 raise wire.WireError(f"round {k}: rx to player {i} does not match the decision")
-        for i in range(self.n):
-            if tx[i] is not None:
-                self.rec.record(self.tx_keys[i], "tx", cast(bytes, tx[i]))
+        records = [(key, "tx", t) for key, t in zip(self.tx_keys, tx) if t is not None]
+        self._counted("tx", len(records))
         # the trace keeps one rx per player and one decision per round, also in a stretch
         if count == 1:
-            for i, (key, r) in enumerate(zip(self.rx_keys, rx), start=1):
-                self.rec.record(key, "rx", r)
-                if code == wire.DELIVERED:  # the history keeps what carries integers
-                    self.history.add(i, k, r)
-            self.rec.record(self.round_key, "round", wire.round_(k, code))
+            records += [(key, "rx", r) for key, r in zip(self.rx_keys, rx)]
+            records.append((self.round_key, "round", wire.round_(k, code)))
+            self._counted("rx", self.n)
+            self._counted("round", 1)
+            self._fx.append(Records(records))  # one effect a round (~1 us each otherwise)
+            if code == wire.DELIVERED:  # the history keeps what carries integers
+                self._fx.append(Remember(k, rx))
         else:  # nothing delivered: each channel's rounds in one call
+            if records:
+                self._fx.append(Records(records))
             rxs, decided = wire.stretch_records(k, count, code)
             for key in self.rx_keys:
-                self.rec.record_many(key, "rx", rxs)
-            self.rec.record_many(self.round_key, "round", decided)
+                self._record_many(key, "rx", rxs)
+            self._record_many(self.round_key, "round", decided)
         self.recent[end - 1] = data
         self.decisions[k:end] = code
         self.closed = max(self.closed, end - 1)
@@ -276,8 +376,10 @@ class CoordinatorNode:
         try:
             self._take_states(i, topic, data, now, records)
         finally:
-            if records:
-                self.rec.record_many(topic, "state", records)
+            if records:  # (inline: the commonest effect)
+                self.sequence += len(records)
+                self.counts["state"] = self.counts.get("state", 0) + len(records)
+                self._fx.append(RecordMany(topic, "state", records))
 
     def _take_states(self, i: int, topic: str, data: bytes, now: float,
                      records: list[bytes]) -> None:
@@ -351,14 +453,14 @@ class CoordinatorNode:
     def _changed(self, role: str, here: bool, now: float) -> Out:
         who = role.replace("/", " ")
         if not here:
-            self.log(f"coordinator: {who} left with round {self.closed + 1} open")
+            self._log(f"coordinator: {who} left with round {self.closed + 1} open")
             if self.on_missing == "stop":
                 raise CoordinatorError(f"{who} left with round {self.closed + 1} open; stopped "
                                        f"(--on-missing stop); the MCAP is valid up to here")
             if self.missing_since is None:
                 self.missing_since = now
             return []
-        self.log(f"coordinator: {who} is here again; repeating tick {self.last_tick}")
+        self._log(f"coordinator: {who} is here again; repeating tick {self.last_tick}")
         if not self.missing():
             self.missing_since = None
             self.progress_t = now  # the wait is over: progress may resume
@@ -366,21 +468,21 @@ class CoordinatorNode:
         return self._tick(self.last_tick) if self.last_tick >= 0 else []
 
     def _tick(self, k: int) -> Out:
-        self.on_ticked(k, self._wall_ns())
+        self._ticked(k, None)  # recorded when it is carried out, just before it is sent
         data = wire.tick(k)
-        return [(key, data) for key in self.tick_keys]
+        return [Publish(key, data) for key in self.tick_keys]
 
     # -- the clock ------------------------------------------------------------------------
     def _waiting(self, now: float) -> Out:
         if missing := self.missing():
             if now - self.t_said >= 2.0:
-                self.log(f"coordinator: run {self.run!r} waiting for {', '.join(missing)}")
+                self._log(f"coordinator: run {self.run!r} waiting for {', '.join(missing)}")
                 self.t_said = now
             if now - self.t_wait > self.wait_s:
                 raise CoordinatorError(f"gave up after {self.wait_s:g} s; missing: "
                                        f"{', '.join(missing)}")
             return []
-        self.log(f"coordinator: run {self.run!r}: all {self.n} players and the jammer are "
+        self._log(f"coordinator: run {self.run!r}: all {self.n} players and the jammer are "
                  f"here; {self.rounds} rounds, {self.mode}")
         self.phase = Phase.RUNNING
         self.t0 = self.progress_t = self.state_t = now
@@ -443,7 +545,7 @@ class CoordinatorNode:
         else:
             return []
         self.asked_medium = now
-        return [(self.medium_resend_key, wire.resend(ranges(missing)[:256]))]
+        return [Publish(self.medium_resend_key, wire.resend(ranges(missing)[:256]))]
 
     def lacking_states(self) -> dict[int, NDArray[np.intp]]:
         return {i: ks for i in range(1, self.n + 1)
@@ -465,20 +567,21 @@ class CoordinatorNode:
         if not self.repairing:
             # what comes now is recorded out of round order: say from which message on, so
             # that `replay --verify` reads those first
-            self.rec.metadata(REPAIR, {"sequence": str(self.rec.sequence + 1)})
+            self._fx.append(Metadata(REPAIR, {"sequence": str(self.sequence + 1)}))
             self.repairing = True
         if now - self.asked_players >= ASK_EVERY:
             for i, ks in lacking.items():
-                self.log(f"coordinator: the recording lacks {ks.size} state(s) of player {i} "
+                self._log(f"coordinator: the recording lacks {ks.size} state(s) of player {i} "
                          f"from round {ks[0]}; asking for them again")
-                out.append((self.resend_keys[i - 1], wire.resend(ranges(ks)[:256])))
+                out.append(Publish(self.resend_keys[i - 1], wire.resend(ranges(ks)[:256])))
             self.asked_players = now
         return out
 
     # -- the end --------------------------------------------------------------------------
-    def result(self) -> Summary:
-        """The summary; `lost` in it when the recording lacks anything after asking again."""
-        return self._complete(self._summary(self.wall))
+    def result(self) -> tuple[Summary, list[Effect]]:
+        """The summary (`lost` in it when the recording lacks anything after asking again),
+        and its lines."""
+        return self._complete(self._summary(self.wall)), self.take()
 
     def _summary(self, wall: float) -> Summary:
         # a final state still missing after asking again: its figures are unknown (NaN,
@@ -502,7 +605,7 @@ class CoordinatorNode:
                       first_round_below=dict(self.first_round_below))
         res["mode"] = self.mode
         res["decisions"] = wire.tally(self.decisions)
-        res["messages"] = dict(self.rec.counts)
+        res["messages"] = dict(self.counts)
         res["dropped"] = self.dropped
         if self.realtime and self.lateness:
             lat = np.array(self.lateness) * 1e3
@@ -517,7 +620,7 @@ class CoordinatorNode:
                     f"were late and dropped whole: the run's DoS schedule is no longer the "
                     f"config's (Delta = {self.cfg.Delta:g} s is too short for this machine or "
                     "network; try --lockstep or a larger Delta)")
-                self.log(f"coordinator: warning: {res['warnings'][-1]}")
+                self._log(f"coordinator: warning: {res['warnings'][-1]}")
         return res
 
     def _complete(self, res: Summary) -> Summary:
@@ -534,11 +637,11 @@ class CoordinatorNode:
             res["repaired"] = {f"player{i}": c for i, c in sorted(self.repaired.items())}
         if self.late:
             res["late_messages"] = dict(self.late)
-            self.log(f"coordinator: {sum(self.late.values())} message(s) came after their "
+            self._log(f"coordinator: {sum(self.late.values())} message(s) came after their "
                      "round's deadline (real time: counted as late, their rounds dropped whole)")
         if lost:
             res["lost"] = lost
-            self.log(f"coordinator: the recording is incomplete: {describe_lost(lost)}")
+            self._log(f"coordinator: the recording is incomplete: {describe_lost(lost)}")
         return res
 
 

@@ -4,8 +4,10 @@ It serves the run's config, waits for all N players and the jammer, then lets ro
 in real time one tick every Delta; in lockstep a grant of `window` rounds ahead of the last
 round recorded, so the clock is never on a round's critical path (player -> medium ->
 player). It records every message into MCAP and, after the last round, tells everyone to
-stop and returns the summary. What it decides is coordinator/node.py's; this is the I/O
-(zenoh-python's example shape: a config, a session, declarations, a loop).
+stop and returns the summary. What it decides is coordinator/node.py's, which returns it
+as typed effects; this is the I/O that carries them out, in order, into the Recorder, the
+History, the bus and the log (zenoh-python's example shape: a config, a session,
+declarations, a loop).
 
 The medium sends it each round once, with the exact bytes it got and sent; players send
 their states in batches. What it recorded is also what a restarted player or jammer
@@ -34,7 +36,20 @@ from qnash.recording import SUMMARY
 from qnash.stderr import say
 from qnash.transport import Bus
 
-from .node import CoordinatorError, CoordinatorNode, Phase
+from .history import History
+from .node import (
+    CoordinatorError,
+    CoordinatorNode,
+    Effect,
+    Metadata,
+    Phase,
+    Publish,
+    Record,
+    RecordMany,
+    Records,
+    Remember,
+    Say,
+)
 from .recorder import Recorder, RecorderError
 from .summary import Summary
 
@@ -80,10 +95,9 @@ def run_coordinator(cfg: Config, rounds: int, options: CoordinatorOptions | None
     try:
         with bus or open_bus(connect=o.connect, listen=o.listen, user_config=o.zenoh_config,
                              wait_s=wait_s) as b:
-            node = CoordinatorNode(cfg, rounds, mode, run, rec, log, o.on_missing,
-                                   window=o.window, wait_s=wait_s, idle_s=o.idle_s,
-                                   repair_s=o.repair_s)
-            c = Loop(b, node, rounds, cfg.Delta)
+            node = CoordinatorNode(cfg, rounds, mode, run, o.on_missing, window=o.window,
+                                   wait_s=wait_s, idle_s=o.idle_s, repair_s=o.repair_s)
+            c = Loop(b, node, rec, log, rounds, cfg.Delta)
             try:
                 res = c.run(progress)
                 res["mcap"] = str(out)
@@ -115,13 +129,47 @@ def write_summary(path: Path, res: Summary) -> None:
     part.replace(path)  # whole or absent
 
 
-class Loop:
-    """The coordinator's I/O: a CoordinatorNode on a bus. This thread alone calls the node;
-    the liveliness callback, the heartbeat, the real-time ticker and the history server
-    only enqueue for it (and wake it with a put on its own wake key)."""
+class Carrier:
+    """Carries a CoordinatorNode's effects out, in their order: into the Recorder, the
+    History, the log and the bus (`publish`)."""
 
-    def __init__(self, bus: Bus, node: CoordinatorNode, rounds: int, Delta: float) -> None:
+    def __init__(self, rec: Recorder, history: History, log: Callable[[str], None],
+                 publish: Callable[[str, bytes], None]) -> None:
+        self.rec, self.history, self.log, self.publish = rec, history, log, publish
+
+    def __call__(self, fx: list[Effect]) -> None:
+        rec = self.rec
+        for e in fx:  # the commonest first (isinstance: cheaper than a match's patterns)
+            if isinstance(e, RecordMany):
+                rec.record_many(e.key, e.kind, e.datas, e.t_ns)
+            elif isinstance(e, Records):
+                rec.record_all(e.entries, e.t_ns)
+            elif isinstance(e, Remember):
+                for i, r in enumerate(e.rx, start=1):
+                    self.history.add(i, e.k, r)
+            elif isinstance(e, Record):
+                rec.record(e.key, e.kind, e.data, e.t_ns)
+            elif isinstance(e, Publish):
+                self.publish(e.key, e.data)
+            elif isinstance(e, Metadata):
+                rec.metadata(e.name, e.data)
+            elif isinstance(e, Say):
+                self.log(e.line)
+            else:
+                raise TypeError(f"not an effect: {e!r}")
+
+
+class Loop:
+    """The coordinator's I/O: a CoordinatorNode on a bus, its effects carried out into the
+    Recorder, the History (which this loop owns and serves) and the log. This thread alone
+    calls the node; the liveliness callback, the heartbeat, the real-time ticker and the
+    history server only enqueue for it (and wake it with a put on its own wake key)."""
+
+    def __init__(self, bus: Bus, node: CoordinatorNode, rec: Recorder,
+                 log: Callable[[str], None], rounds: int, Delta: float) -> None:
         self.bus, self.node, self.rounds, self.Delta = bus, node, rounds, Delta
+        self.history = History(node.n, rounds)  # what the medium sent each player
+        self._carry = Carrier(rec, self.history, log, self._put)
         run = node.run
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -207,26 +255,25 @@ class Loop:
             self._wake()
             if done.wait(1.0):
                 C, state_k = slot
-                q.reply(wire.history(C, state_k, self.node.history.rx(i, C)))
+                q.reply(wire.history(C, state_k, self.history.rx(i, C)))
             self._stop.wait(max(0.0, HISTORY_EVERY - (time.monotonic() - t0)))
 
     # -- the loop
-    def _publish(self, out: list[tuple[str, bytes]]) -> None:
-        for key, data in out:
-            pub = self.pubs.get(key)
-            if pub is None:
-                pub = self.pubs[key] = self.bus.publisher(key)
-            pub.put(data)
+    def _put(self, key: str, data: bytes) -> None:
+        pub = self.pubs.get(key)
+        if pub is None:
+            pub = self.pubs[key] = self.bus.publisher(key)
+        pub.put(data)
 
     def _handle(self, msg: tuple[str, bytes]) -> None:
-        node = self.node
         self._take_ticks()
-        self._publish(node.on_message(msg[0], msg[1], time.monotonic()))
+        if fx := self.node.on_message(msg[0], msg[1], time.monotonic()):
+            self._carry(fx)
 
     def _take_ticks(self) -> None:
         """The ticker's ticks so far, to the node (before anything they may have caused)."""
         while self._ticked:
-            self.node.on_ticked(*self._ticked.popleft())
+            self._carry(self.node.on_ticked(*self._ticked.popleft()))
 
     def _drain(self) -> None:
         """Take in everything that has arrived, so that an answer covers every round the
@@ -249,8 +296,9 @@ class Loop:
             q.reply(node.last_answer())
         now = time.monotonic()
         while self._presence:
-            self._publish(node.on_presence(*self._presence.popleft(), now))
-        self._publish(node.on_clock(now))
+            self._carry(node.on_presence(*self._presence.popleft(), now))
+        if fx := node.on_clock(now):  # mostly nothing: after every message
+            self._carry(fx)
 
     def run(self, progress: Callable[[int], None] | None = None) -> Summary:
         node = self.node
@@ -277,12 +325,22 @@ class Loop:
                 ticker.join()
             self._take_ticks()
             node.lateness = list(self.lateness)
-            return node.result()
+            res, fx = node.result()
+            self._carry(fx)
+            return res
+        except BaseException:
+            # what the node did before it raised (its lines, its records) is done, as when
+            # it wrote them itself; what it would have published is not
+            try:
+                self._carry(node.take())
+            except RecorderError:
+                pass  # already said
+            raise
         finally:
             self._stop.set()
             for t in self._threads:
                 t.join()  # no put may race the session's close
-            node.close()
+            self.history.close()
 
     def _spawn(self, target: Callable[[], None]) -> threading.Thread:
         self._threads.append(threading.Thread(target=target, daemon=True))
@@ -291,7 +349,7 @@ class Loop:
 
     def stop_everyone(self, timeout: float = 5.0) -> None:
         """Tell every process to stop, and wait until they have left (or timeout)."""
-        self._publish(self.node.stop())
+        self._carry(self.node.stop())
         deadline = time.monotonic() + timeout
         present = set(self.node.present)
         while present - {"coordinator"} and time.monotonic() < deadline:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from qnash.config import Config, game_origin
@@ -101,6 +101,22 @@ class Recorder:
                 self._w.add_messages(self._channel(topic, kind), t, datas, self._seq + 1)
                 self._seq += len(datas)
                 self.counts[kind] = self.counts.get(kind, 0) + len(datas)
+                self._maybe_flush()
+            except OSError as e:
+                raise self._failed(e) from None
+
+    def record_all(self, entries: Iterable[tuple[str, str, bytes]],
+                   t_ns: int | None = None) -> None:
+        """Messages (topic, kind, data) at one time, in this order: as many record() calls,
+        in one."""
+        t = time.time_ns() if t_ns is None else t_ns
+        with held:
+            try:
+                add, channel, counts = self._w.add_message, self._channel, self.counts
+                for topic, kind, data in entries:
+                    self._seq += 1
+                    add(channel(topic, kind), t, data, self._seq)
+                    counts[kind] = counts.get(kind, 0) + 1
                 self._maybe_flush()
             except OSError as e:
                 raise self._failed(e) from None

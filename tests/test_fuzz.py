@@ -26,7 +26,9 @@ from hypothesis import strategies as st
 
 from qnash import wire
 from qnash.config import load, parse
-from qnash.coordinator.node import CoordinatorNode
+from qnash.coordinator.history import History
+from qnash.coordinator.node import CoordinatorNode, Publish
+from qnash.coordinator.process import Carrier
 from qnash.coordinator.recorder import Recorder
 from qnash.jammer.medium import Medium
 from qnash.players.process import PlayerNode
@@ -657,8 +659,7 @@ def test_the_medium_tells_the_recorder_whom_its_open_round_waits_on(tmp_path):
     said = m.awaiting()
     assert said is not None and wire.decode_awaiting(said, ROUNDS, N) == (0, [3])
     assert Medium(NODOS, ROUNDS, RUN, realtime=True).awaiting() is None  # nobody waits there
-    c = CoordinatorNode(NODOS, ROUNDS, "lockstep", RUN, Recorder(tmp_path / "c.mcap", NODOS,
-                        ROUNDS, "lockstep", RUN), log=lambda s: None)
+    c = CoordinatorNode(NODOS, ROUNDS, "lockstep", RUN)
     for bad in (wire.pack([0, [N + 1]]), wire.pack([ROUNDS, [1]]), wire.pack("3"), b"\xc1"):
         c.on_message(wire.awaiting_key(RUN), bad, 0.0)
     assert c.awaited is None and c.drops.total == {("coordinator/awaiting", wire.MALFORMED): 4}
@@ -668,40 +669,53 @@ def test_the_medium_tells_the_recorder_whom_its_open_round_waits_on(tmp_path):
                           "may be in a loop)")
     c.present.discard("player/2")
     assert c._stuck() == "missing: player/2"
-    c.rec.close()
 
 
 # -- the coordinator --------------------------------------------------------------------------
 
 class Fed:
-    """A real CoordinatorNode and a real Recorder, fed by hand with the traffic of a Net's
-    run: the medium's bundles and one state batch per player and round, the clock moved
-    (on_ticked) as a lockstep grant would."""
+    """A real CoordinatorNode, its effects carried out into a real Recorder and History
+    (the loop's Carrier), fed by hand with the traffic of a Net's run: the medium's bundles
+    and one state batch per player and round, the clock moved (on_ticked) as the real-time
+    ticker would."""
 
     # what is not the run's state: presence, and the drop counters, which are checked on
-    # their own; and the clocks (when, not what)
+    # their own (the recorded counts too: a drop is recorded); and the clocks (when, not what)
     NOT_STATE = {"dropped", "drops", "present", "lateness", "state_t", "progress_t", "t_wait",
-                 "t_said", "t0", "asked_medium", "asked_players", "repair_deadline", "wall"}
+                 "t_said", "t0", "asked_medium", "asked_players", "repair_deadline", "wall",
+                 "counts", "sequence", "_now"}
 
     def __init__(self, path, cfg, net: Net):
         self.path = path
         self.rec = Recorder(path, cfg, net.rounds, "lockstep", RUN)
-        self.c = CoordinatorNode(cfg, net.rounds, "lockstep", RUN, self.rec,
-                                 log=lambda m: None, on_missing="wait")
+        self.history = History(cfg.n, net.rounds)
+        self.c = CoordinatorNode(cfg, net.rounds, "lockstep", RUN, on_missing="wait")
+        self.carry = Carrier(self.rec, self.history, lambda line: None, self.published)
         self.net = net
         self.starts = sorted(net.bundles)
         self.state_msgs = {k: [wire.states(i, [net.states[(i, k)]]) for i in range(1, N + 1)]
                            for k in range(net.rounds)}
 
+    @staticmethod
+    def published(key: str, data: bytes) -> None:
+        raise AssertionError(f"published {key}")  # it answers nothing to these
+
     def handle(self, key: str, data: bytes) -> None:
-        assert self.c.on_message(key, data, now=0.0) == []  # it answers nothing to these
+        fx = self.c.on_message(key, data, now=0.0)
+        assert not any(isinstance(e, Publish) for e in fx)
+        self.carry(fx)
+        # the node counts what it had recorded as the recorder does
+        assert (self.c.counts, self.c.sequence) == (self.rec.counts, self.rec.sequence)
+
+    def ticked(self, k: int) -> None:
+        self.carry(self.c.on_ticked(k, 0))
 
     def feed(self, start: int) -> int:
         """The bundle that starts at round `start`, then every player's states for its
         rounds; the end of its rounds."""
         k, _, count = span(self.net.bundles[start])
         if k + count - 1 > self.c.last_tick:
-            self.c.on_ticked(k + count - 1, 0)
+            self.ticked(k + count - 1)
         self.handle(wire.round_key(RUN), self.net.bundles[start])
         for j in range(k, k + count):
             for i, b in enumerate(self.state_msgs[j], start=1):
@@ -731,7 +745,7 @@ class Fed:
 
     def close(self) -> None:
         self.rec.close()
-        self.c.close()
+        self.history.close()
 
 
 def trace(path) -> dict[str, list]:
@@ -880,7 +894,7 @@ def test_coordinator_drops_bad_messages_and_records_the_run_unchanged(tmp_path):
         while H < 8:  # rounds 0..7 recorded before the junk
             H = f.feed(f.starts[[s >= H for s in f.starts].index(True)])
         G = H + 5  # rounds H..G started, not recorded: the DoS stretch too
-        f.c.on_ticked(G, 0)
+        f.ticked(G)
         assert G < ROUNDS - 1 and not f.c.dropped
         assert any(span(net.bundles[s])[2] > 1 for s in f.starts if H <= s <= G)
 
@@ -934,7 +948,7 @@ def test_coordinator_drops_bad_messages_and_records_the_run_unchanged(tmp_path):
                 f.feed(s)
         for s in ref.starts:
             if s == H:  # the same clock as the fuzzed coordinator's
-                ref.c.on_ticked(G, 0)
+                ref.ticked(G)
             ref.feed(s)
         c = f.c
         assert c.decisions.tolist() == codes_of(net.bundles)

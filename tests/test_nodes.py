@@ -1,6 +1,8 @@
 """The protocol, by example: the player and the medium as cores with no network (messages
 in, messages out) on a fake clock, and the coordinator's clock decisions. Read top to
 bottom, these say what each process does with each message (README's "The emulation").
+The coordinator's core returns its effects (what to publish, record, remember for restarted
+players, say): no recorder, file or bus is needed to read what it does.
 
 A round k in lockstep: the clock grants k (a tick), each player sends its integers Q_i(k)
 (tx), the medium closes the round once every tx is in (or, jammed, with nothing), each
@@ -13,10 +15,22 @@ import pytest
 
 from qnash import wire
 from qnash.config import load
-from qnash.coordinator.node import CoordinatorError, CoordinatorNode, Phase
-from qnash.coordinator.recorder import Recorder
+from qnash.coordinator.node import (
+    FINAL_WAIT,
+    CoordinatorError,
+    CoordinatorNode,
+    Metadata,
+    Phase,
+    Publish,
+    Record,
+    RecordMany,
+    Records,
+    Remember,
+    Say,
+)
 from qnash.jammer.medium import Medium
 from qnash.players.process import BATCH_S, PlayerNode
+from qnash.recording import REPAIR
 from qnash.simulator.simulate import simulate
 from qnash.wire import BATCH
 from tests.conftest import CONFIGS
@@ -192,35 +206,64 @@ def test_a_medium_and_n_players_wired_by_hand_are_the_simulator(cfg, rounds):
     assert x == simulate(cfg, rounds)["x_final"]
 
 
-# -- the coordinator's clock --------------------------------------------------------------
+# -- the coordinator: its clock, and what it records, as effects ---------------------------
 
 @pytest.fixture
-def coordinator(tmp_path):
-    """A coordinator of 10 lockstep rounds, its recorder a real MCAP file, its log a list,
-    its wall clock fixed: every time comes in with the event."""
-    rec = Recorder(tmp_path / "c.mcap", NODOS, 10, wire.Mode.lockstep.value, RUN)
-    said: list[str] = []
-    node = CoordinatorNode(NODOS, 10, wire.Mode.lockstep.value, RUN, rec, said.append,
-                           window=4, wait_s=5.0, wall_ns=lambda: 1_000_000_000)
-    node.said = said
-    yield node
-    rec.close()
+def coordinator():
+    """A coordinator of 10 lockstep rounds, granting 4 at a time. It holds no recorder, bus
+    or clock: every time comes in with the event (`now`), and what it does comes back as
+    effects, in the order its loop carries them out."""
+    return CoordinatorNode(NODOS, 10, wire.Mode.lockstep.value, RUN, window=4, wait_s=5.0)
+
+
+def puts(fx):
+    return [e for e in fx if isinstance(e, Publish)]
+
+
+def lines(fx):
+    return [e.line for e in fx if isinstance(e, Say)]
 
 
 def everyone(node, now=0.0):
     for role in node.needed():
-        node.on_presence(role, True, now)
+        assert node.on_presence(role, True, now) == []  # while waiting: nothing to do
+
+
+def ticks(k):
+    """The clock's tick k: recorded on each tick key, then sent on each (the medium first)."""
+    keys, data = wire.tick_keys(RUN, NODOS.n), wire.tick(k)
+    return [Records([(key, "tick", data) for key in keys])] + [Publish(key, data) for key in keys]
+
+
+def running(c):
+    everyone(c)
+    c.on_clock(0.0)
+    assert c.phase is Phase.RUNNING
+    return c
+
+
+def close_round(m, k, n=NODOS.n):
+    """Every player's round-k integers (player i sends [i] * n) into the medium m: the round
+    it closes."""
+    closed = [cl for i in range(1, n + 1) for cl in m.on_message(*tx(i, k, [i] * n))]
+    (cl,) = closed
+    return cl
 
 
 def test_the_coordinator_waits_for_everyone_then_grants_a_window(coordinator):
-    c = coordinator
-    assert c.on_clock(0.0) == [] and c.phase is Phase.WAITING
-    assert "waiting for player/1" in c.said[-1]
+    c, n = coordinator, NODOS.n
+    players = ", ".join(f"player/{i}" for i in range(1, n + 1))
+    assert c.on_clock(0.0) == [Say(f"coordinator: run 't' waiting for {players}, jammer")]
+    assert c.phase is Phase.WAITING
+    assert c.on_clock(1.0) == []  # a line every 2 s, not at each heartbeat
     everyone(c)
-    out = c.on_clock(0.1)
+    fx = c.on_clock(1.1)
     assert c.phase is Phase.RUNNING
-    # lockstep: rounds 0 .. window-1 granted at once, to the medium and every player
-    assert out == [(key, wire.tick(3)) for key in wire.tick_keys(RUN, NODOS.n)]
+    # lockstep: rounds 0 .. window-1 granted at once, to the medium and every player; the
+    # ticks are recorded (their time: when the loop records them) before they go out
+    assert fx == [Say(f"coordinator: run 't': all {n} players and the jammer are here; "
+                      "10 rounds, lockstep"), *ticks(3)]
+    assert (c.counts, c.sequence) == ({"tick": n + 1}, n + 1)  # what the recorder will hold
 
 
 def test_the_coordinator_gives_up_naming_who_never_came(coordinator):
@@ -231,27 +274,89 @@ def test_the_coordinator_gives_up_naming_who_never_came(coordinator):
         c.on_clock(5.1)
 
 
+def test_a_closed_round_is_recorded_in_one_effect_and_remembered(coordinator):
+    """The medium's bundle of round 0: each player's tx as the medium got it, each player's
+    rx as the medium sent it, the decision, recorded in this order (one effect: a round is
+    ~2n+1 messages); and what each player was sent, remembered for the history."""
+    c, n = running(coordinator), NODOS.n
+    cl = close_round(medium(rounds=10), 0)
+    fx = c.on_message(wire.round_key(RUN), cl.bundle, 0.1)
+    assert fx == [
+        Records([(wire.tx_key(RUN, i), "tx", wire.tx(i, 0, [i] * n)) for i in range(1, n + 1)]
+                + [(wire.rx_key(RUN, i), "rx", cl.rx[i - 1]) for i in range(1, n + 1)]
+                + [(wire.round_key(RUN), "round", wire.round_(0, wire.DELIVERED))]),
+        Remember(0, cl.rx),
+    ]
+    assert c.contiguous == 0 and c.decisions[0] == wire.DELIVERED
+    # a restarted player asking now is served rounds 0..0 (from the loop's History, which
+    # holds every Remember so far), and its states up to none: none is recorded yet
+    assert c.history_at(1) == (0, -1)
+    assert c.counts == {"tick": n + 1, "tx": n, "rx": n, "round": 1}
+
+
+def test_a_players_states_are_recorded_as_one_batch(coordinator):
+    c = running(coordinator)
+    c.on_message(wire.round_key(RUN), close_round(medium(rounds=10), 0).bundle, 0.1)
+    st = [0, 0.5, 1.0, 1, 0, 0, 0, 0, 0, 0, 0, 0]  # round 0's state: [k, x, theta, ...]
+    fx = c.on_message(wire.state_key(RUN, 1), wire.states(1, [st]), 0.2)
+    assert fx == [RecordMany(wire.state_key(RUN, 1), "state",
+                             wire.state_records(1, [st], NODOS.Delta))]
+    assert c.history_at(1) == (0, 0)  # round 0 and its state: a restart resumes after it
+
+
+def test_a_bad_message_is_dropped_and_the_drop_recorded(coordinator):
+    c = running(coordinator)
+    # a line (a few, then how many more: a flood cannot bury the terminal), and the drop in
+    # the recording, on the coordinator's drops channel: key, reason, count
+    assert c.on_message(wire.round_key(RUN), b"\xc1 not msgpack", 0.1) == [
+        Say("coordinator: dropped a message on qnash/t/coordinator/round (not msgpack "
+            "(FormatError))"),
+        Record(wire.drops_key(RUN, "coordinator"), "drops",
+               wire.pack([["coordinator/round", wire.MALFORMED, 1]]))]
+    assert c.decisions[0] == -1  # nothing of it recorded as the round
+
+
 def test_recorded_rounds_move_the_grant_on(coordinator):
     """Grants follow what is recorded: once half the window is, the next window goes out."""
-    c = coordinator
-    everyone(c)
-    c.on_clock(0.0)
-    m, n = medium(rounds=10), NODOS.n
+    c = running(coordinator)
+    m = medium(rounds=10)
     for k in range(3):
-        for i in range(1, n + 1):
-            for closed in m.on_message(*tx(i, k, [0] * n)):
-                assert c.on_message(wire.round_key(RUN), closed.bundle, 0.1) == []
+        assert puts(c.on_message(wire.round_key(RUN), close_round(m, k).bundle, 0.1)) == []
     assert c.contiguous == 2
-    assert c.on_clock(0.2) == [(key, wire.tick(6)) for key in wire.tick_keys(RUN, n)]
+    assert c.on_clock(0.2) == ticks(6)
 
 
 def test_a_round_recorded_twice_is_dropped_not_recorded_again(coordinator):
-    c = coordinator
-    everyone(c)
-    c.on_clock(0.0)
-    m, n = medium(rounds=10), NODOS.n
-    closed = [cl for i in range(1, n + 1) for cl in m.on_message(*tx(i, 0, [0] * n))]
-    c.on_message(wire.round_key(RUN), closed[0].bundle, 0.1)
-    c.on_message(wire.round_key(RUN), closed[0].bundle, 20.0)
+    c = running(coordinator)
+    cl = close_round(medium(rounds=10), 0)
+    c.on_message(wire.round_key(RUN), cl.bundle, 0.1)
+    fx = c.on_message(wire.round_key(RUN), cl.bundle, 20.0)
+    assert [type(e) for e in fx] == [Say, Record] and fx[-1].kind == "drops"
     assert c.dropped and wire.DUPLICATE in str(c.dropped)
     assert c.decisions[0] == wire.DELIVERED and (c.decisions[1:] == -1).all()
+
+
+def test_at_the_end_missing_states_are_asked_for_again_after_a_repair_mark(coordinator):
+    """Every round recorded, no player's states: after FINAL_WAIT the coordinator repairs.
+    What comes now is recorded out of round order, so first a REPAIR metadata record names
+    the sequence number it starts at (`replay --verify` reads from there apart); then each
+    player is asked for the rounds it lacks."""
+    c, n = running(coordinator), NODOS.n
+    m, t = medium(rounds=10), 0.0
+    for k in range(10):
+        t += 0.1
+        c.on_message(wire.round_key(RUN), close_round(m, k).bundle, t)
+        c.on_clock(t)  # the next grants, as the recording moves on
+    assert c.closed == 9 and c.phase is Phase.RUNNING
+    assert c.on_clock(t) == []  # the final states may be on their way
+    fx = c.on_clock(FINAL_WAIT + 1.0)
+    assert c.phase is Phase.REPAIRING
+    assert fx[0] == Metadata(REPAIR, {"sequence": str(c.sequence + 1)})
+    assert puts(fx) == [Publish(wire.resend_key(RUN, i), wire.resend([[0, 9]]))
+                        for i in range(1, n + 1)]
+    assert len(lines(fx)) == n and "lacks 10 state(s) of player 1" in lines(fx)[0]
+    # a state that comes now is the first message of the repaired part
+    st = [3, 0.5, 1.0, 1, 0, 0, 0, 0, 0, 0, 0, 0]
+    first = c.sequence + 1
+    (rec,) = c.on_message(wire.state_key(RUN, 2), wire.states(2, [st]), FINAL_WAIT + 1.5)
+    assert isinstance(rec, RecordMany) and c.sequence == first and c.repaired == {2: 1}
