@@ -360,3 +360,15 @@ def test_at_the_end_missing_states_are_asked_for_again_after_a_repair_mark(coord
     first = c.sequence + 1
     (rec,) = c.on_message(wire.state_key(RUN, 2), wire.states(2, [st]), FINAL_WAIT + 1.5)
     assert isinstance(rec, RecordMany) and c.sequence == first and c.repaired == {2: 1}
+
+
+def test_a_call_that_raises_leaves_what_it_did_before_for_the_loop():
+    """--on-missing stop: a player leaves mid-run and the run stops. The line the node had
+    said before it raised is left in take(), for the loop to carry out before the error
+    goes on (it publishes nothing of such a call)."""
+    c = running(CoordinatorNode(NODOS, 10, wire.Mode.lockstep.value, RUN, on_missing="stop",
+                                window=4))
+    with pytest.raises(CoordinatorError, match=r"player 2 left with round 0 open; stopped"):
+        c.on_presence("player/2", False, 1.0)
+    assert c.take() == [Say("coordinator: player 2 left with round 0 open")]
+    assert c.take() == []  # taken once
