@@ -1,6 +1,6 @@
 """The protocol, by example: the player and the medium as cores with no network (messages
 in, messages out) on a fake clock, and the coordinator's clock decisions. Read top to
-bottom, these say what each process does with each message (README's "The emulation").
+bottom, these say what each process does with each message (docs/emulation.md).
 The coordinator's core returns its effects (what to publish, record, remember for restarted
 players, say): no recorder, file or bus is needed to read what it does.
 

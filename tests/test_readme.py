@@ -7,9 +7,7 @@ from __future__ import annotations
 
 import os
 import re
-import select
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -17,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_terminal import Screen, _reap, assert_clean, at_terminal, spawn
+from tests.test_terminal import Screen, assert_clean, at_terminal, press_ctrl_c
 
 ROOT = Path(__file__).resolve().parent.parent
 README = (ROOT / "README.md").read_text()
@@ -38,36 +36,15 @@ def in_bash(block: str, cwd: Path, timeout: float) -> tuple[int, Screen]:
 
 
 def with_ctrl_c(block: str, cwd: Path, seen: bytes, within: float) -> tuple[int, Screen]:
-    """block at a terminal; Ctrl-C typed once the screen shows `seen`; then every process
-    the block left (its background jobs) is stopped, by the block's process group."""
-    pid, fd = spawn(["bash", "-c", block], cwd, shell_env())
-    raw, status, pressed = b"", None, False
-    try:
-        deadline = time.monotonic() + within
-        while time.monotonic() < deadline and status is None:
-            if select.select([fd], [], [], 0.1)[0]:
-                try:
-                    raw += os.read(fd, 65536)
-                except OSError:
-                    break
-            if not pressed and seen in raw:
-                os.write(fd, b"\x03")
-                pressed = True
-            status = _reap(pid, 0)
-        status = status if status is not None else _reap(pid, 30)
-    finally:
-        for sig in (signal.SIGTERM, signal.SIGKILL):  # the block's jobs: ours, by group
-            try:
-                os.killpg(pid, sig)
-            except ProcessLookupError:
-                break
-            time.sleep(1.0)
-        if status is None:
-            status = _reap(pid, 10)
-        os.close(fd)
-    assert pressed, f"the screen never showed {seen!r}:\n{Screen(raw.decode('utf-8', 'replace'))}"
-    assert status is not None
-    return os.waitstatus_to_exitcode(status), Screen(raw.decode("utf-8", "replace"))
+    """block at a terminal, Ctrl-C typed once the screen shows `seen`, then what README says
+    next (`kill %1 %2`: its background jobs); the exit code is the block's last command's."""
+    script = f"{block.rstrip()}\nrc=$?\nkill %1 %2 2>/dev/null\nwait\nexit $rc\n"
+    raw, status = press_ctrl_c(["bash", "-c", script], lambda got: seen in got, within,
+                               cwd, shell_env())
+    screen = Screen(raw.decode("utf-8", "replace"))
+    assert b"\x03" in raw, f"the screen never showed {seen!r}:\n{screen}"
+    assert status is not None, screen
+    return os.waitstatus_to_exitcode(status), screen
 
 
 @pytest.mark.slow

@@ -235,11 +235,13 @@ def ctrl_c_at_terminal(argv, when, within: float = 120, cwd=ROOT,
     return Pressed(os.waitstatus_to_exitcode(status), screen, after, pid)
 
 
-def press_ctrl_c(argv, ready, within: float) -> tuple[bytes, int | None]:
+def press_ctrl_c(argv, ready, within: float, cwd=ROOT,
+                 env: dict | None = None) -> tuple[bytes, int | None]:
     """argv at a terminal; Ctrl-C typed once ready(what the screen got so far) is true, then
     up to 30 s for it to end: (the raw screen, Ctrl-C as b"\\x03" where it was typed; the
-    wait status, None if it did not end: then it was killed, by pid)."""
-    pid, fd = spawn(argv)
+    wait status, None if it did not end: then it was killed, by pid). Whatever it left
+    running in its process group (a shell's background jobs) is killed at the end."""
+    pid, fd = spawn(argv, cwd, env)
     raw, status = b"", None
     try:
         deadline = time.monotonic() + within
@@ -258,6 +260,10 @@ def press_ctrl_c(argv, ready, within: float) -> tuple[bytes, int | None]:
         if status is None:
             os.kill(pid, signal.SIGKILL)
             _reap(pid, 10)
+        try:
+            os.killpg(pid, signal.SIGKILL)  # its group: ours, by the leader's pid
+        except ProcessLookupError:
+            pass
         os.close(fd)
     return raw, status
 
