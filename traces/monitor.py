@@ -20,7 +20,11 @@ from qnash import wire
 from qnash.config import Config, parse
 from qnash.coordinator import summary as run_summary
 from qnash.errors import ConfigError
-from qnash.wire import BATCH
+
+# each player's x of its last KEEP rounds: players report in batches of up to wire.BATCH
+# rounds and not in step (one may be ~1000 rounds ahead of another), and ||x - x*|| needs
+# every player's x of one round
+KEEP = 4096
 
 
 class View:
@@ -36,7 +40,8 @@ class View:
         self.decision: int | None = None
         self.seen = {name: 0 for name in wire.DECISIONS.values()}  # since the monitor joined
         self.states: dict[int, wire.State] = {}  # latest per player
-        self._x: dict[int, dict[int, float]] = {}  # k -> {player: x}, the last few rounds
+        self._x: dict[int, dict[int, float]] = {}  # player -> {k: x}, its last KEEP rounds
+        self._latest: dict[int, int] = {}  # player -> the latest round it reported
         self._pace: deque[tuple[float, int]] = deque()  # (time, k) over the last few seconds
         self.present: set[str] = set()
         self.coordinator_left = False
@@ -51,6 +56,8 @@ class View:
             self.seen[wire.DECISIONS[code]] += 1
             if k < self.k:  # the run started again (a looped replay)
                 self._pace.clear()
+                self._x.clear()
+                self._latest.clear()
             self.k, self.decision = k, code  # the medium decides rounds in order
             self._pace.append((now, k))
             while self._pace and now - self._pace[0][0] > 3.0:
@@ -60,11 +67,16 @@ class View:
         for st in wire.decode_states(data):  # a player's batch, or one state (a replay)
             with self._lock:
                 self.first_t = self.first_t or time.monotonic()
-                self.states[st["id"]] = st
-                self._x.setdefault(st["k"], {})[st["id"]] = st["x"]
-                # players report in batches of up to BATCH rounds, not in step
-                for old in [k for k in self._x if abs(k - st["k"]) > 4 * BATCH]:
-                    del self._x[old]
+                i, k = st["id"], st["k"]
+                self.states[i] = st
+                xs = self._x.setdefault(i, {})
+                if k < self._latest.get(i, k) - KEEP:  # the run started again (a replay)
+                    xs.clear()
+                    del self._latest[i]
+                xs[k] = st["x"]
+                while len(xs) > KEEP:  # a player's rounds come in order: the oldest first
+                    del xs[next(iter(xs))]
+                self._latest[i] = max(self._latest.get(i, k), k)
 
     def on_alive(self, sample: zenoh.Sample) -> None:
         role = str(sample.key_expr).split("/alive/", 1)[-1]
@@ -83,14 +95,28 @@ class View:
             self.cfg, self.rounds, self.mode = cfg, rounds, mode
 
     # -- read by the display
+    def _whole(self, n: int) -> int | None:
+        """The latest round of which every player's x is here (under the lock): at most the
+        earliest of the players' latest rounds."""
+        if not n or any(i not in self._latest for i in range(1, n + 1)):
+            return None
+        top = min(self._latest[i] for i in range(1, n + 1))
+        xs = [self._x[i] for i in range(1, n + 1)]
+        if all(top in by for by in xs):
+            return top
+        fewest = min(xs, key=len)
+        for k in sorted((k for k in fewest if k <= top), reverse=True):
+            if all(k in by for by in xs):
+                return k
+        return None
+
     def snapshot(self) -> dict[str, Any]:
         with self._lock:
             n = self.cfg.n if self.cfg else (max(self.states) if self.states else 0)
-            full = [k for k, by in self._x.items() if n and len(by) == n]
-            error = x = error_k = None
-            if full:
-                error_k = max(full)
-                x = [self._x[error_k][i] for i in range(1, n + 1)]
+            error = x = None
+            error_k = self._whole(n)
+            if error_k is not None:
+                x = [self._x[i][error_k] for i in range(1, n + 1)]
                 if self.cfg is not None:
                     error = run_summary.error(x, self.cfg.game.x_star)
             pace = None

@@ -1,0 +1,92 @@
+"""`qnash monitor`'s View fed as the bus feeds it (no bus here): players' batches out of step,
+the medium's bundles, a replay's one message per round and per state."""
+
+from __future__ import annotations
+
+from qnash import wire
+from qnash.coordinator.summary import error
+from qnash.traces.monitor import View
+from tests.conftest import CONFIGS
+
+N = 5
+TOML = (CONFIGS / "paper.toml").read_text()
+
+
+def view(rounds: int = 150000) -> View:
+    v = View("t")
+    v.on_config(TOML, rounds, "lockstep")
+    return v
+
+
+def x_of(i: int, k: int) -> float:
+    return 10.0 * i + 1.0 / (k + 1)
+
+
+def batch(i: int, ks: range | list[int]) -> bytes:
+    return wire.states(i, [wire.state_entry(k, x_of(i, k), 0.5, k, 1, 1, 0, 0, 0, 0, 0, 0)
+                           for k in ks])
+
+
+def feed_out_of_step(v: View, tops: dict[int, int], skip: dict[int, set[int]] | None = None
+                     ) -> None:
+    """Each player sends its rounds 0..tops[i] in batches of BATCH, round robin, a player
+    that is further ahead sending proportionally more batches each turn (as players out of
+    step do: one runs ~1000 rounds ahead of another)."""
+    skip = skip or {}
+    sent = {i: 0 for i in tops}
+    low = min(tops.values()) + 1
+    while any(sent[i] <= tops[i] for i in tops):
+        for i, top in tops.items():
+            for _ in range(max(1, round((top + 1) / low))):
+                if sent[i] > top:
+                    break
+                ks = [k for k in range(sent[i], min(sent[i] + wire.BATCH, top + 1))
+                      if k not in skip.get(i, set())]
+                v.on_state(batch(i, ks))
+                sent[i] += wire.BATCH
+
+
+def expected(v: View, k: int) -> float:
+    assert v.cfg is not None
+    return error([x_of(i, k) for i in range(1, N + 1)], v.cfg.game.x_star)
+
+
+def test_error_shown_with_players_out_of_step():
+    v = view()
+    tops = {1: 3007, 2: 2011, 3: 2100, 4: 2500, 5: 2700}  # player 1 ~1000 rounds ahead of 2
+    feed_out_of_step(v, tops)
+    s = v.snapshot()
+    assert s["error_round"] == 2011
+    assert s["error"] == expected(v, 2011)
+    assert s["x"] == [x_of(i, 2011) for i in range(1, N + 1)]
+
+
+def test_error_at_the_latest_round_all_have():
+    v = view()
+    # player 3 lost its states of rounds 2000..2011 (player 2's last is 2011)
+    feed_out_of_step(v, {1: 3007, 2: 2011, 3: 2100, 4: 2500, 5: 2700},
+                     skip={3: set(range(2000, 2012))})
+    s = v.snapshot()
+    assert s["error_round"] == 1999 and s["error"] == expected(v, 1999)
+
+
+def test_memory_stays_bounded():
+    v = view(200000)
+    feed_out_of_step(v, {i: 20000 + 64 * i for i in range(1, N + 1)})
+    assert all(len(xs) <= 4096 for xs in v._x.values())
+    assert v.snapshot()["error_round"] == 20064
+
+
+def test_a_replay_one_state_a_message():
+    """`qnash replay`: [k, decision] per round, then each state alone, a player's batch and
+    then the next player's."""
+    v = view(300)
+    for k0 in range(0, 300, wire.BATCH):
+        ks = range(k0, min(k0 + wire.BATCH, 300))
+        for k in ks:
+            v.on_round(wire.round_(k, wire.DELIVERED))
+        for i in range(1, N + 1):
+            for k in ks:
+                v.on_state(wire.state(i, k, x_of(i, k), 0.5, k, 1, 1, 0, 0, 0, 0, 0, 0))
+    s = v.snapshot()
+    assert s["error_round"] == 299 and s["error"] == expected(v, 299)
