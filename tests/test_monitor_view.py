@@ -90,3 +90,23 @@ def test_a_replay_one_state_a_message():
                 v.on_state(wire.state(i, k, x_of(i, k), 0.5, k, 1, 1, 0, 0, 0, 0, 0, 0))
     s = v.snapshot()
     assert s["error_round"] == 299 and s["error"] == expected(v, 299)
+
+
+def bundle(k: int, decision: int, count: int = 1) -> bytes:
+    """A round as the medium publishes it in lockstep (jammer/medium.py)."""
+    return wire.bundle(k, decision, [None] * N, [wire.rx(k, None, count)] * N, count)
+
+
+def test_seen_counts_the_rounds_a_bundle_closes():
+    v = view()
+    v.on_round(bundle(0, wire.DELIVERED))
+    v.on_round(bundle(1, wire.JAMMED, 1024))  # rounds 1..1024 jammed, closed at once
+    v.on_round(bundle(1025, wire.JAMMED, 7))
+    v.on_round(bundle(1032, wire.DELIVERED))
+    s = v.snapshot()
+    assert s["seen"] == {"delivered": 2, "jammed": 1031, "incomplete": 0}
+    assert s["round"] == 1032
+    v.on_round(bundle(1033, wire.JAMMED, 500))
+    s = v.snapshot()
+    assert s["round"] == 1532 and s["dos"] == "jammed" and s["seen"]["jammed"] == 1531
+    assert sum(s["seen"].values()) == s["round"] + 1

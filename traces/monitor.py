@@ -49,17 +49,19 @@ class View:
 
     # -- fed by the bus
     def on_round(self, data: bytes) -> None:
-        k, code = wire.decode_round(data)
+        # a lockstep bundle of count > 1 closes the jammed rounds k .. k+count-1 at once
+        k, code, count = wire.round_span(data)
         now = time.monotonic()
         with self._lock:
             self.first_t = self.first_t or now
-            self.seen[wire.DECISIONS[code]] += 1
+            self.seen[wire.DECISIONS[code]] += count
             if k < self.k:  # the run started again (a looped replay)
                 self._pace.clear()
                 self._x.clear()
                 self._latest.clear()
-            self.k, self.decision = k, code  # the medium decides rounds in order
-            self._pace.append((now, k))
+            # the medium decides rounds in order
+            self.k, self.decision = k + count - 1, code
+            self._pace.append((now, self.k))
             while self._pace and now - self._pace[0][0] > 3.0:
                 self._pace.popleft()
 
