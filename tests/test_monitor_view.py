@@ -110,3 +110,52 @@ def test_seen_counts_the_rounds_a_bundle_closes():
     s = v.snapshot()
     assert s["round"] == 1532 and s["dos"] == "jammed" and s["seen"]["jammed"] == 1531
     assert sum(s["seen"].values()) == s["round"] + 1
+
+
+def screen(s: dict) -> str:
+    from rich.console import Console
+
+    from qnash.traces.monitor import table
+
+    c = Console(record=True, width=200)
+    c.print(table(s))
+    return c.export_text()
+
+
+def test_a_replay_ends_finished():
+    v = view(300)
+    for k in range(300):
+        v.on_round(wire.round_(k, wire.DELIVERED))
+    for i in range(1, N + 1):
+        for k in range(300 if i != 3 else 299):  # player 3's state of round 299 yet to come
+            v.on_state(wire.state(i, k, x_of(i, k), 0.5, k, 1, 1, 0, 0, 0, 0, 0, 0))
+    s = v.snapshot()
+    assert not s["finished"] and "finished" not in screen(s)
+    assert "300 / 300 decided (k = 299)" in screen(s)
+    v.on_state(wire.state(3, 299, x_of(3, 299), 0.5, 299, 1, 1, 0, 0, 0, 0, 0, 0))
+    s = v.snapshot()
+    assert s["finished"] and s["error_round"] == 299 and "finished" in screen(s)
+
+
+def test_a_live_run_ends_finished_without_the_coordinator_leaving():
+    v = view(3000)
+    v.on_round(bundle(0, wire.DELIVERED))
+    v.on_round(bundle(1, wire.JAMMED, 2999))
+    feed_out_of_step(v, {i: 2999 for i in range(1, N + 1)})
+    s = v.snapshot()
+    assert s["finished"] and s["round"] == 2999 and s["seen"]["jammed"] == 2999
+
+
+def test_quiet_is_shown(monkeypatch):
+    import time
+
+    v = view()
+    s = v.snapshot()
+    assert s["quiet_s"] is None and "quiet" not in screen(s)
+    v.on_round(bundle(0, wire.DELIVERED))
+    assert "quiet" not in screen(v.snapshot())
+    now = time.monotonic()
+    monkeypatch.setattr(time, "monotonic", lambda: now + 12.2)
+    s = v.snapshot()
+    assert s["quiet_s"] >= 12 and not s["finished"]
+    assert "quiet for 12 s: the run ended, or its router went away" in screen(s)

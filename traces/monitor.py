@@ -3,6 +3,12 @@
 It listens to the medium's round decisions and the players' states, asks the run's config
 (served by the coordinator, or by `qnash replay`) for x*, and shows: the round, whether it
 was jammed, ||x - x*||, theta, rounds/s and each player's saturations.
+
+||x - x*|| is of the latest round every player has reported (players report in batches and
+out of step: each one's last KEEP rounds are kept). The run is finished when the coordinator
+leaves, or when its last round is decided and every player's state of it has come; when
+nothing has come for QUIET seconds the table says so (the run ended, or its router went
+away), and the live view goes on waiting (a paused run may go on).
 """
 
 from __future__ import annotations
@@ -25,6 +31,8 @@ from qnash.errors import ConfigError
 # rounds and not in step (one may be ~1000 rounds ahead of another), and ||x - x*|| needs
 # every player's x of one round
 KEEP = 4096
+# seconds with no message, after some came, before the view says the run has gone quiet
+QUIET = 5.0
 
 
 class View:
@@ -46,6 +54,7 @@ class View:
         self.present: set[str] = set()
         self.coordinator_left = False
         self.first_t: float | None = None
+        self.last_t: float | None = None  # when the last message came
 
     # -- fed by the bus
     def on_round(self, data: bytes) -> None:
@@ -53,7 +62,7 @@ class View:
         k, code, count = wire.round_span(data)
         now = time.monotonic()
         with self._lock:
-            self.first_t = self.first_t or now
+            self.first_t, self.last_t = self.first_t or now, now
             self.seen[wire.DECISIONS[code]] += count
             if k < self.k:  # the run started again (a looped replay)
                 self._pace.clear()
@@ -68,7 +77,8 @@ class View:
     def on_state(self, data: bytes) -> None:
         for st in wire.decode_states(data):  # a player's batch, or one state (a replay)
             with self._lock:
-                self.first_t = self.first_t or time.monotonic()
+                self.last_t = time.monotonic()
+                self.first_t = self.first_t or self.last_t
                 i, k = st["id"], st["k"]
                 self.states[i] = st
                 xs = self._x.setdefault(i, {})
@@ -125,8 +135,14 @@ class View:
             if len(self._pace) >= 2 and self._pace[-1][0] > self._pace[0][0]:
                 (t0, k0), (t1, k1) = self._pace[0], self._pace[-1]
                 pace = (k1 - k0) / (t1 - t0)
+            # the coordinator left, or the last round is decided and every player's state
+            # of it came (a replay has no coordinator; after a live run its router may go
+            # with `up` before any liveliness DELETE reaches us)
+            last = None if self.rounds is None else self.rounds - 1
             finished = self.coordinator_left or (
-                self.rounds is not None and error_k == self.rounds - 1)
+                last is not None and bool(n) and self.k >= last
+                and all(self._latest.get(i, -1) >= last for i in range(1, n + 1)))
+            quiet = None if self.last_t is None else time.monotonic() - self.last_t
             return {
                 "run": self.run, "mode": self.mode, "rounds": self.rounds,
                 "round": self.k,
@@ -141,6 +157,8 @@ class View:
                 "players": sorted(self.states),
                 "present": sorted(self.present),
                 "finished": finished,
+                # seconds since the last message (None before the first)
+                "quiet_s": None if quiet is None else round(quiet, 1),
             }
 
 
@@ -150,7 +168,9 @@ def table(s: dict[str, Any]) -> Table:
     t.add_column(style="bold")
     t.add_column()
     of = f" / {s['rounds']}" if s["rounds"] else ""
-    t.add_row("round", f"{s['round']}{of}" if s["round"] >= 0 else "waiting")
+    # rounds 0 .. k are decided: k + 1 of them
+    t.add_row("round", f"{s['round'] + 1}{of} decided (k = {s['round']})" if s["round"] >= 0
+              else "waiting")
     t.add_row("DoS", {"jammed": "[red]jammed[/]", "incomplete": "[yellow]late[/]",
                       "delivered": "[green]delivered[/]"}.get(s["dos"], "-"))
     seen = s["seen"]
@@ -165,6 +185,9 @@ def table(s: dict[str, Any]) -> Table:
     t.add_row("on the bus", ", ".join(s["present"]) or "-")
     if s["finished"]:
         t.add_row("", "[bold]finished[/]")
+    elif s["quiet_s"] is not None and s["quiet_s"] >= QUIET:
+        t.add_row("", f"[yellow]quiet for {s['quiet_s']:.0f} s: the run ended, or its router "
+                      "went away[/]")
     return t
 
 
@@ -231,7 +254,8 @@ class Watch:
         return self.view.snapshot()
 
     def live(self) -> dict[str, Any]:
-        """Redraw the table four times a second until the run finishes or Ctrl-C."""
+        """Redraw the table four times a second until the run finishes or Ctrl-C (not on
+        silence alone: a paused run may go on; the table says how long it has been quiet)."""
         from rich.live import Live
 
         snap = self.view.snapshot()
