@@ -159,3 +159,11 @@ def test_quiet_is_shown(monkeypatch):
     s = v.snapshot()
     assert s["quiet_s"] >= 12 and not s["finished"]
     assert "quiet for 12 s: the run ended, or its router went away" in screen(s)
+
+
+def test_saturations_of_a_player_not_heard_yet():
+    v = view()
+    v.on_state(batch(3, range(0, 4)))
+    s = v.snapshot()
+    assert s["saturations"] == [None, None, 0, None, None]
+    assert "1: -, 2: -, 3: 0, 4: -, 5: -" in screen(s) and "None" not in screen(s)

@@ -180,8 +180,8 @@ def table(s: dict[str, Any]) -> Table:
               f"{s['error']:.6g} (after round {s['error_round']})")
     t.add_row("theta", "-" if s["theta"] is None else f"{s['theta']:.6g}")
     t.add_row("rounds/s", "-" if s["rounds_per_s"] is None else f"{s['rounds_per_s']:.1f}")
-    t.add_row("saturations", ", ".join(f"{i + 1}: {v}" for i, v in enumerate(s["saturations"]))
-              or "-")
+    t.add_row("saturations", ", ".join(f"{i + 1}: {'-' if v is None else v}"  # not heard yet
+                                       for i, v in enumerate(s["saturations"])) or "-")
     t.add_row("on the bus", ", ".join(s["present"]) or "-")
     if s["finished"]:
         t.add_row("", "[bold]finished[/]")
