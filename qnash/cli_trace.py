@@ -525,8 +525,9 @@ def monitor(
     """A live view of a running (or replayed) emulation: round, DoS state, ||x - x*||, theta,
     rounds/s and each player's saturations. --json prints one snapshot (implies --once);
     --foxglove serves the run to Foxglove instead."""
+    from qnash import runfile
     from qnash.bus import open_session
-    from qnash.traces.monitor import View, Watch, table
+    from qnash.traces.monitor import Moved, View, Watch, table
 
     signal.signal(signal.SIGTERM, interrupt)
     if foxglove:
@@ -539,12 +540,30 @@ def monitor(
     # (--once, --json: scripts) gives up after --wait (default 5 s)
     patient = wait is None and not (once or json)
 
-    def watch(connect: list[str] | None) -> dict[str, Any] | None:
-        with open_session(connect=connect, user_config=zenoh_config,
-                          wait_s=2.0 if patient else _wait(wait)) as s:
-            with Watch(s, View(run)) as w:
-                got: dict[str, Any] | None = w.once(for_s, timeout) if once or json else w.live()
-                return got
+    def watch(where: list[str] | None) -> dict[str, Any] | None:
+        while True:
+            at = where[0] if where else None
+
+            def moved(at: str | None = at) -> str | None:
+                """With no --connect or --zenoh-config: the run's router, if its run file
+                (written by `up` after we looked, at a port of its own) names another."""
+                try:
+                    found = runfile.find(run)
+                except runfile.SeveralRuns:
+                    return None  # two of this name: which one is the user's to say
+                return found if found not in (None, at) else None
+
+            try:
+                with open_session(connect=where, user_config=zenoh_config,
+                                  wait_s=2.0 if patient else _wait(wait)) as s:
+                    with Watch(s, View(run, at), None if connect or zenoh_config else moved) as w:
+                        got: dict[str, Any] | None = (w.once(for_s, timeout) if once or json
+                                                      else w.live())
+                        return got
+            except Moved as m:
+                say(f"qnash monitor: run {run!r} is at {m.endpoint} (its run file): watching "
+                    "there")
+                where = [m.endpoint]
     snap = _find_run("monitor", run, connect, zenoh_config, watch, patient)
     if snap is None:
         fail(f"qnash monitor: nothing from run {run!r} within {timeout:g} s", 1)

@@ -777,3 +777,53 @@ def test_the_live_monitor_waits_for_a_run_started_after_it(tmp_path):
     assert b"\x03" in raw, text  # and the table came once the run was there
     assert status is not None and os.waitstatus_to_exitcode(status) == 130, text
     assert "Traceback" not in text and "cannot open a Zenoh session" not in text, text
+
+
+def monitor_follows_up_elsewhere(tmp_path: Path) -> tuple[bytes, int | None, list[str]]:
+    """With tcp/127.0.0.1:7447 a router's that is not the run's: the monitor, started first,
+    waits there (saying where), then `qnash up` goes to another port and writes its run file;
+    the monitor must go there. (the raw screen, the wait status, up's stderr lines)"""
+    up: subprocess.Popen[bytes] | None = None
+    log = tmp_path / "up.err"
+
+    def shown(raw: bytes) -> bool:
+        nonlocal up
+        if up is None and b"waiting" in raw:  # at the wrong router
+            time.sleep(2.0)
+            with log.open("wb") as err:
+                up = subprocess.Popen([*QNASH, "up", str(CONFIGS / "paper-nodos.toml"),
+                                       "--rounds", "100000", "--out", str(tmp_path / "up.mcap")],
+                                      cwd=ROOT, stdin=subprocess.DEVNULL,
+                                      stdout=subprocess.DEVNULL, stderr=err)
+        return up is not None and b"/ 100000 decided" in raw  # the run's table
+
+    try:
+        raw, status = press_ctrl_c(qnash("monitor"), shown, 120)
+    finally:
+        if up is not None:
+            up.send_signal(signal.SIGINT)
+            up.wait(60)
+    assert up is not None, raw
+    return raw, status, log.read_text().splitlines()
+
+
+@pytest.mark.slow
+def test_the_live_monitor_follows_a_run_to_its_own_port(tmp_path):
+    """`qnash up CONFIG & qnash monitor` with 7447 held by another router: `up` picks another
+    port (its run file says which) after the monitor looked; the monitor, waiting at 7447,
+    finds the run file and watches there: the table, then Ctrl-C: 130, no traceback."""
+    if listening(7447):
+        pytest.skip("something else listens on tcp/127.0.0.1:7447")
+    other = start("router", "--listen", "tcp/127.0.0.1:7447", stderr=subprocess.DEVNULL)
+    try:
+        wait_for(lambda: listening(7447), 30, "our router on tcp/127.0.0.1:7447")
+        raw, status, up_err = monitor_follows_up_elsewhere(tmp_path)
+    finally:
+        stop([other])
+    text = Screen(raw.decode(errors="replace"))
+    assert any("7447 is taken" in ln for ln in up_err), up_err  # up went elsewhere
+    assert "waiting (at tcp/127.0.0.1:7447)" in text, text  # it said where it waited
+    assert b"\x03" in raw, text  # the table came
+    assert re.search(r"run 'default' is at tcp/127\.0\.0\.1:\d+ \(its run file\)", text), text
+    assert status is not None and os.waitstatus_to_exitcode(status) == 130, text
+    assert "Traceback" not in text, text

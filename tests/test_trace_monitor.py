@@ -58,3 +58,45 @@ def test_monitor_with_no_run_says_so():
     finally:
         router.send_signal(signal.SIGTERM)
         router.wait(10)
+
+
+def test_monitor_goes_where_the_run_file_says_once_it_comes(tmp_path):
+    """The run file, read before `up` wrote its own, named another router (here: a stale
+    file of a live router's pid); while nothing has come, the monitor looks again and goes
+    to the run's router. (The same with 7447 someone else's: tests/test_terminal.py.)"""
+    import json
+    import os
+    import time
+
+    env = {**os.environ, "XDG_RUNTIME_DIR": str(tmp_path)}
+    other = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen([*QNASH, "router", "--listen", other], cwd=ROOT,
+                              stderr=subprocess.DEVNULL)
+    files = tmp_path / "qnash"
+    files.mkdir()
+    stale = files / f"default.{router.pid}.json"
+    stale.write_text(json.dumps({"run": "default", "endpoint": other, "pid": router.pid}))
+    up = None
+    try:
+        mon = subprocess.Popen([*QNASH, "monitor", "--json", "--for", "0.5", "--timeout", "90"],
+                               cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+        time.sleep(3)  # it watches `other`, where nothing of the run comes
+        assert mon.poll() is None
+        stale.unlink()
+        up = subprocess.Popen([*QNASH, "up", CONFIGS / "paper-nodos.toml", "--rounds", "100000",
+                               "--out", tmp_path / "up.mcap"], cwd=ROOT, env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        out, err = mon.communicate(timeout=120)
+        assert mon.returncode == 0, err
+        snap = json.loads(out)
+        ep = router_endpoint(up.pid)
+        assert ep is not None and ep != other and snap["endpoint"] == ep
+        assert 0 <= snap["round"] < 100000 and snap["rounds"] == 100000
+        assert f"qnash monitor: run 'default' is at {ep} (its run file): watching there" in err
+    finally:
+        if up is not None:
+            up.send_signal(signal.SIGINT)
+            up.wait(60)
+        router.send_signal(signal.SIGTERM)
+        router.wait(10)

@@ -8,7 +8,8 @@ was jammed, ||x - x*||, theta, rounds/s and each player's saturations.
 out of step: each one's last KEEP rounds are kept). The run is finished when the coordinator
 leaves, or when its last round is decided and every player's state of it has come; when
 nothing has come for QUIET seconds the table says so (the run ended, or its router went
-away), and the live view goes on waiting (a paused run may go on).
+away), and the live view goes on waiting (a paused run may go on). Until the first message
+the table names the endpoint it watches, and Watch looks (moved) for the run elsewhere.
 """
 
 from __future__ import annotations
@@ -35,11 +36,20 @@ KEEP = 4096
 QUIET = 5.0
 
 
-class View:
-    """What the monitor knows of a run. Bus callbacks write it, the display reads it."""
+class Moved(Exception):
+    """The run's router is elsewhere: its run file came while the view waited at another."""
 
-    def __init__(self, run: str) -> None:
-        self.run = run
+    def __init__(self, endpoint: str) -> None:
+        super().__init__(endpoint)
+        self.endpoint = endpoint
+
+
+class View:
+    """What the monitor knows of a run. Bus callbacks write it, the display reads it.
+    where: the endpoint it watches, when known (named while it waits)."""
+
+    def __init__(self, run: str, where: str | None = None) -> None:
+        self.run, self.where = run, where
         self._lock = threading.Lock()
         self.cfg: Config | None = None
         self.rounds: int | None = None
@@ -144,7 +154,8 @@ class View:
                 and all(self._latest.get(i, -1) >= last for i in range(1, n + 1)))
             quiet = None if self.last_t is None else time.monotonic() - self.last_t
             return {
-                "run": self.run, "mode": self.mode, "rounds": self.rounds,
+                "run": self.run, "endpoint": self.where, "mode": self.mode,
+                "rounds": self.rounds,
                 "round": self.k,
                 # the cast: get(None), before the first decision, is None
                 "dos": cast("dict[int | None, str]", wire.DECISIONS).get(self.decision),
@@ -170,7 +181,7 @@ def table(s: dict[str, Any]) -> Table:
     of = f" / {s['rounds']}" if s["rounds"] else ""
     # rounds 0 .. k are decided: k + 1 of them
     t.add_row("round", f"{s['round'] + 1}{of} decided (k = {s['round']})" if s["round"] >= 0
-              else "waiting")
+              else "waiting" + (f" (at {s['endpoint']})" if s["endpoint"] else ""))
     t.add_row("DoS", {"jammed": "[red]jammed[/]", "incomplete": "[yellow]late[/]",
                       "delivered": "[green]delivered[/]"}.get(s["dos"], "-"))
     seen = s["seen"]
@@ -192,10 +203,14 @@ def table(s: dict[str, Any]) -> Table:
 
 
 class Watch:
-    """The view's subscriptions on a session, and a thread asking for the run's config."""
+    """The view's subscriptions on a session, and a thread asking for the run's config.
+    moved(): where the run is if not where the view watches (its run file, looked at once a
+    second until the first message): then once and live raise Moved."""
 
-    def __init__(self, session: zenoh.Session, view: View) -> None:
+    def __init__(self, session: zenoh.Session, view: View,
+                 moved: Callable[[], str | None] | None = None) -> None:
         self.view, self._stop = view, threading.Event()
+        self._moved, self._looked = moved, 0.0
         run = view.run
 
         def guard(fn: Callable[[bytes], None]) -> Callable[[zenoh.Sample], None]:
@@ -240,12 +255,22 @@ class Watch:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def _look(self) -> None:
+        """Nothing yet: is the run elsewhere? (once a second)"""
+        now = time.monotonic()
+        if self._moved is None or self.view.first_t is not None or now - self._looked < 1.0:
+            return
+        self._looked = now
+        if (ep := self._moved()) is not None:
+            raise Moved(ep)
+
     def once(self, for_s: float, timeout: float) -> dict[str, Any] | None:
         """The snapshot after for_s seconds of messages; None if none came within timeout."""
         deadline = time.monotonic() + timeout
         while self.view.first_t is None:
             if time.monotonic() > deadline:
                 return None
+            self._look()
             time.sleep(0.05)
         time.sleep(for_s)
         settle = time.monotonic() + 2.0  # the config (for x*) may still be on its way
@@ -264,6 +289,11 @@ class Watch:
         with Live(table(snap), refresh_per_second=4) as live:
             while not snap["finished"]:
                 time.sleep(0.25)
+                try:
+                    self._look()
+                except Moved:
+                    live.transient = True  # the waiting table goes: the run's comes instead
+                    raise
                 snap = self.view.snapshot()
                 live.update(table(snap))
         return snap
