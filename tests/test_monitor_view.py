@@ -153,11 +153,13 @@ def test_quiet_is_shown(monkeypatch):
     s = v.snapshot()
     assert s["quiet_s"] is None and "quiet" not in screen(s)
     v.on_round(bundle(0, wire.DELIVERED))
-    assert "quiet" not in screen(v.snapshot())
+    time.sleep(0.01)
+    v.on_round(bundle(1, wire.DELIVERED))
+    assert "quiet" not in screen(v.snapshot()) and v.snapshot()["rounds_per_s"] > 0
     now = time.monotonic()
     monkeypatch.setattr(time, "monotonic", lambda: now + 12.2)
     s = v.snapshot()
-    assert s["quiet_s"] >= 12 and not s["finished"]
+    assert s["quiet_s"] >= 12 and not s["finished"] and s["rounds_per_s"] is None
     assert "quiet for 12 s: the run ended, or its router went away" in screen(s)
 
 

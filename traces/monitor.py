@@ -153,6 +153,8 @@ class View:
                 last is not None and bool(n) and self.k >= last
                 and all(self._latest.get(i, -1) >= last for i in range(1, n + 1)))
             quiet = None if self.last_t is None else time.monotonic() - self.last_t
+            if not finished and quiet is not None and quiet >= QUIET:
+                pace = None  # not the pace of a run that has gone quiet
             return {
                 "run": self.run, "endpoint": self.where, "mode": self.mode,
                 "rounds": self.rounds,
