@@ -176,7 +176,7 @@ class CoordinatorNode:
         self.drops = wire.Drops(run)
         self.dropped: dict[str, dict[str, dict[str, int]]] = {}  # at -> key -> reason -> count
         self.late: dict[str, int] = {}  # real time: messages after their deadline, per sender
-        self.lateness: list[float] = []  # real time: s each tick was late (the ticker's)
+        self.lateness: list[float] = []  # real time: s each tick was late (given to result)
         # lines about drops: a few, then a count
         self._say = FewLines("coordinator", write=self._log, clock=lambda: self._now)
         # presence and the clocks (when, not what)
@@ -578,9 +578,10 @@ class CoordinatorNode:
         return out
 
     # -- the end --------------------------------------------------------------------------
-    def result(self) -> tuple[Summary, list[Effect]]:
+    def result(self, lateness: Sequence[float] = ()) -> tuple[Summary, list[Effect]]:
         """The summary (`lost` in it when the recording lacks anything after asking again),
-        and its lines."""
+        and its lines. lateness: real time, how late (s) the ticker published each tick."""
+        self.lateness = list(lateness)
         return self._complete(self._summary(self.wall)), self.take()
 
     def _summary(self, wall: float) -> Summary:

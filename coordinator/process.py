@@ -324,8 +324,7 @@ class Loop:
             if ticker is not None:
                 ticker.join()
             self._take_ticks()
-            node.lateness = list(self.lateness)
-            res, fx = node.result()
+            res, fx = node.result(self.lateness)
             self._carry(fx)
             return res
         except BaseException:
