@@ -772,6 +772,35 @@ def test_monitor_foxglove_at_a_terminal():
         stop([router])
 
 
+def monitor_then_up(tmp_path: Path, waiting: bytes, pause: float,
+                    table: bytes) -> tuple[bytes, int | None, list[str]]:
+    """`qnash monitor` at a terminal, started first; once its screen shows `waiting`, and
+    `pause` s later, `qnash up` of 100,000 rounds; Ctrl-C once the screen shows `table`.
+    (the raw screen, the monitor's wait status, up's stderr lines)"""
+    up: subprocess.Popen[bytes] | None = None
+    log = tmp_path / "up.err"
+
+    def shown(raw: bytes) -> bool:
+        nonlocal up
+        if up is None and waiting in raw:
+            time.sleep(pause)
+            with log.open("wb") as err:
+                up = subprocess.Popen([*QNASH, "up", str(CONFIGS / "paper-nodos.toml"),
+                                       "--rounds", "100000", "--out", str(tmp_path / "up.mcap")],
+                                      cwd=ROOT, stdin=subprocess.DEVNULL,
+                                      stdout=subprocess.DEVNULL, stderr=err)
+        return up is not None and table in raw
+
+    try:
+        raw, status = press_ctrl_c(qnash("monitor"), shown, 120)
+    finally:
+        if up is not None:
+            up.send_signal(signal.SIGINT)
+            up.wait(60)
+    assert up is not None, raw  # it said it waits
+    return raw, status, log.read_text().splitlines()
+
+
 @pytest.mark.slow
 def test_the_live_monitor_waits_for_a_run_started_after_it(tmp_path):
     """Started before the run, as one does (`ros2 topic echo` style): one line saying it
@@ -780,57 +809,12 @@ def test_the_live_monitor_waits_for_a_run_started_after_it(tmp_path):
         wait_for(lambda: not listening(7447), 60, "nothing listening on tcp/127.0.0.1:7447")
     except AssertionError:
         pytest.skip("something else listens on tcp/127.0.0.1:7447")
-    up: subprocess.Popen[bytes] | None = None
-
-    def shown(raw: bytes) -> bool:
-        nonlocal up
-        if up is None and b"waiting for run 'default'" in raw:
-            time.sleep(3.0)  # a while of waiting: it must not give up (it did after 5 s)
-            up = subprocess.Popen([*QNASH, "up", str(CONFIGS / "paper-nodos.toml"),
-                                   "--rounds", "100000", "--out", str(tmp_path / "up.mcap")],
-                                  cwd=ROOT, stdin=subprocess.DEVNULL,
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        return up is not None and b"/ 100000" in raw  # the run's table
-
-    try:
-        raw, status = press_ctrl_c(qnash("monitor"), shown, 120)
-    finally:
-        if up is not None:
-            up.send_signal(signal.SIGINT)
-            up.wait(60)
+    # a while of waiting (3 s): it must not give up (it did after 5 s)
+    raw, status, _ = monitor_then_up(tmp_path, b"waiting for run 'default'", 3.0, b"/ 100000")
     text = Screen(raw.decode(errors="replace"))
-    assert up is not None, text  # it said it waits
-    assert b"\x03" in raw, text  # and the table came once the run was there
+    assert b"\x03" in raw, text  # the table came once the run was there
     assert status is not None and os.waitstatus_to_exitcode(status) == 130, text
     assert "Traceback" not in text and "cannot open a Zenoh session" not in text, text
-
-
-def monitor_follows_up_elsewhere(tmp_path: Path) -> tuple[bytes, int | None, list[str]]:
-    """With tcp/127.0.0.1:7447 a router's that is not the run's: the monitor, started first,
-    waits there (saying where), then `qnash up` goes to another port and writes its run file;
-    the monitor must go there. (the raw screen, the wait status, up's stderr lines)"""
-    up: subprocess.Popen[bytes] | None = None
-    log = tmp_path / "up.err"
-
-    def shown(raw: bytes) -> bool:
-        nonlocal up
-        if up is None and b"waiting" in raw:  # at the wrong router
-            time.sleep(2.0)
-            with log.open("wb") as err:
-                up = subprocess.Popen([*QNASH, "up", str(CONFIGS / "paper-nodos.toml"),
-                                       "--rounds", "100000", "--out", str(tmp_path / "up.mcap")],
-                                      cwd=ROOT, stdin=subprocess.DEVNULL,
-                                      stdout=subprocess.DEVNULL, stderr=err)
-        return up is not None and b"/ 100000 decided" in raw  # the run's table
-
-    try:
-        raw, status = press_ctrl_c(qnash("monitor"), shown, 120)
-    finally:
-        if up is not None:
-            up.send_signal(signal.SIGINT)
-            up.wait(60)
-    assert up is not None, raw
-    return raw, status, log.read_text().splitlines()
 
 
 @pytest.mark.slow
@@ -843,7 +827,8 @@ def test_the_live_monitor_follows_a_run_to_its_own_port(tmp_path):
     other = start("router", "--listen", "tcp/127.0.0.1:7447", stderr=subprocess.DEVNULL)
     try:
         wait_for(lambda: listening(7447), 30, "our router on tcp/127.0.0.1:7447")
-        raw, status, up_err = monitor_follows_up_elsewhere(tmp_path)
+        # waiting at the wrong router, then up goes to another port and writes its run file
+        raw, status, up_err = monitor_then_up(tmp_path, b"waiting", 2.0, b"/ 100000 decided")
     finally:
         stop([other])
     text = Screen(raw.decode(errors="replace"))
