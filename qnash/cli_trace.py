@@ -291,7 +291,7 @@ def replay(
     if start_offset is not None and start_offset < 0:
         fail(f"qnash replay: --start-offset must be >= 0, got {start_offset:g}")
     from qnash.bus import open_session
-    from qnash.traces.replay import patterns, serve_config
+    from qnash.traces.replay import live_here, patterns, serve_config
     from qnash.traces.replay import replay as play
 
     try:
@@ -302,6 +302,11 @@ def replay(
 
     def run(connect: list[str] | None) -> dict[str, Any]:
         with open_session(connect=connect, user_config=zenoh_config, wait_s=_wait(wait)) as session:
+            if live_here(session, trace.run):
+                where = ", ".join(connect) if connect else "this router"
+                fail(f"qnash replay: run {trace.run!r} is live at {where} (its processes are "
+                     "there): a replay would mix its messages with theirs; replay on a router "
+                     "of its own (qnash router --listen EP, then --connect EP)", 1)
             served = serve_config(session, trace)
             say(f"qnash replay: {file} at rate {rate:g}" + (", looping" if loop else ""))
             try:

@@ -159,3 +159,23 @@ def test_a_rate_this_machine_cannot_keep_says_so(router, tmp_path):
     p = run_cli("replay", path, "--rate", 1, "--topics", "**/round", "--start-offset", 390,
                 "--connect", router)
     assert p.returncode == 0 and "behind" not in p.stderr, p.stderr
+
+
+def test_a_replay_into_a_live_run_of_its_name_refuses(realtime, router):
+    """A router where a run of the recording's name is live (one of its processes holds
+    its token; here a session of ours as player 1): replaying there would mix the two
+    runs' messages on the same keys. One line, exit 1, nothing published."""
+    path, _ = realtime
+    run = json.loads(run_cli("info", path, "--json").stdout)["run"]
+    s = open_session(connect=[router], wait_s=10)
+    token = s.liveliness().declare_token(wire.key(run, "alive", "player", "1"))
+    try:
+        time.sleep(0.3)
+        p = run_cli("replay", path, "--connect", router, timeout=60)
+    finally:
+        token.undeclare()
+        s.close()
+    assert p.returncode == 1 and "Traceback" not in p.stderr, p.stderr
+    (line,) = p.stderr.splitlines()
+    assert line.startswith(f"qnash replay: run {run!r} is live at {router} "), line
+    assert "qnash router --listen EP" in line, line

@@ -38,6 +38,16 @@ def patterns(trace: Trace, topics: list[str] | None) -> list[zenoh.KeyExpr] | No
     return out
 
 
+def live_here(session: zenoh.Session, run: str) -> bool:
+    """Whether a process of `run` holds its liveliness token on this bus: a live run of the
+    recording's name, which a replay (the same keys) would mix with its own messages."""
+    try:
+        replies = session.liveliness().get(wire.key(run, "alive", "**"), timeout=1.0)
+        return any(r.ok is not None for r in replies)
+    except zenoh.ZError:
+        return False
+
+
 def serve_config(session: zenoh.Session, trace: Trace) -> zenoh.Queryable[None] | None:
     """The config queryable, answered from the recording (players and monitors ask it)."""
     try:
