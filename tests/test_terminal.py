@@ -579,7 +579,8 @@ def test_report_at_a_terminal(recording, tmp_path):
     rc, text = at_terminal(qnash("report", recording, "--out", tmp_path / "rep"), 300)
     assert_clean(rc, text)
     lines = text.lines
-    assert lines[0].startswith(f"report of {recording}: 300 rounds, ||x - x*|| = "), text
+    assert lines[0] == f"qnash report: created the folder {tmp_path / 'rep'}", text
+    assert lines[1].startswith(f"report of {recording}: 300 rounds, ||x - x*|| = "), text
     assert (tmp_path / "rep" / "report.md").is_file()
     assert any(ln.strip().endswith("fig1.png") for ln in lines), text
 

@@ -434,8 +434,9 @@ def _log_labels(ax: Axes, values: NDArray[np.float64]) -> None:
 
 def _time_axis(ax: Axes, s: Curves) -> None:
     """t from 0 to the last round's end, K Delta, in every figure: Fig. 3, which draws only
-    delivered rounds, ends where the run does, not where its last delivered round does."""
-    ax.set_xlim(0.0, s.K * s.Delta)
+    delivered rounds, ends where the run does, not where its last delivered round does. A
+    file holding no whole round (K = 0) gets one round's width, not an empty axis."""
+    ax.set_xlim(0.0, max(s.K, 1) * s.Delta)
 
 
 def draw_theta(ax: Axes, s: Curves, lw: float = 1.2) -> None:
