@@ -253,13 +253,11 @@ class CoordinatorNode:
         self._fx.append(Say(line))
 
     def _record(self, key: str, kind: str, data: bytes) -> None:
-        self.sequence += 1
-        self.counts[kind] = self.counts.get(kind, 0) + 1
+        self._counted(kind, 1)
         self._fx.append(Record(key, kind, data))
 
     def _record_many(self, key: str, kind: str, datas: Sequence[bytes]) -> None:
-        self.sequence += len(datas)
-        self.counts[kind] = self.counts.get(kind, 0) + len(datas)
+        self._counted(kind, len(datas))
         self._fx.append(RecordMany(key, kind, datas))
 
     def _counted(self, kind: str, c: int) -> None:
@@ -376,10 +374,8 @@ class CoordinatorNode:
         try:
             self._take_states(i, topic, data, now, records)
         finally:
-            if records:  # (inline: the commonest effect)
-                self.sequence += len(records)
-                self.counts["state"] = self.counts.get("state", 0) + len(records)
-                self._fx.append(RecordMany(topic, "state", records))
+            if records:
+                self._record_many(topic, "state", records)
 
     def _take_states(self, i: int, topic: str, data: bytes, now: float,
                      records: list[bytes]) -> None:
